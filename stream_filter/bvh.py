@@ -1,0 +1,415 @@
+"""BVH (Biovision Hierarchy) reader and writer.
+
+Reads any channel order and rotation order, CRLF or LF line endings (mixed, as in CMU 13_26), position
+channels on any joint, and angles beyond ±180°. Rotations become unit quaternions (xyzw) once, vectorised
+over all frames and joints; the writer turns them back into the file's own channel order and picks, for
+every angle, the equivalent Euler solution closest to a reference (the source frame's angles), so a file
+keeps its wrap-around convention and read → write → read returns the same values.
+
+The first frame of the CMU conversions is a synthetic T-pose (see ``data/mocap/README.md``): the reader
+keeps it; :func:`drop_tpose` removes it for analysis.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import quat as Q
+from .errors import BVHError
+from .pose import FrameBlock, Layout, Skeleton
+
+__all__ = ["BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose"]
+
+F64 = NDArray[np.float64]
+
+#: CMU FAQ: (1.0/0.45)*2.54/100 metres per CMU unit
+CMU_UNIT_M = (1.0 / 0.45) * 2.54 / 100.0
+
+_POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
+_ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
+
+
+@dataclass(frozen=True, eq=False)
+class BvhClip:
+    """A BVH file: hierarchy, channel layout, raw channel values and the same motion as packed frames."""
+
+    skeleton: Skeleton
+    channels: tuple[tuple[str, ...], ...]  # per joint, in file order
+    end_sites: tuple[tuple[int, tuple[float, float, float]], ...]  # (parent joint, offset)
+    frame_time: float
+    frame_time_text: str
+    motion: F64  # (T, C) channel values as in the file (degrees, file units)
+    frames: FrameBlock
+    newline: str = "\n"
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.motion)
+
+    @property
+    def fps(self) -> float:
+        return 1.0 / self.frame_time
+
+    @property
+    def layout(self) -> Layout:
+        return self.frames.layout
+
+    @property
+    def duration(self) -> float:
+        return self.n_frames * self.frame_time
+
+    def with_frames(self, frames: FrameBlock, ref_motion: F64 | None = None,
+                    frame_time: float | None = None) -> BvhClip:
+        """A clip with the same hierarchy and new motion. ``ref_motion`` (defaults to this clip's own motion
+        when the frame counts match) picks each angle's Euler solution and turn."""
+        if ref_motion is None and len(frames) == self.n_frames:
+            ref_motion = self.motion
+        motion = _motion_from_frames(self, frames, ref_motion)
+        ft = self.frame_time if frame_time is None else frame_time
+        text = self.frame_time_text if frame_time is None else f"{ft:.7f}"
+        return replace(self, motion=motion, frames=frames, frame_time=ft, frame_time_text=text)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# reading
+@dataclass
+class _Joint:
+    name: str
+    parent: int
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    channels: tuple[str, ...] = ()
+
+
+def _floats(parts: Sequence[str], n: int, line: int, what: str) -> tuple[float, ...]:
+    if len(parts) != n:
+        raise BVHError(f"{what} needs {n} numbers, got {len(parts)}", line)
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        raise BVHError(f"{what} has a value that is not a number: {' '.join(parts)}", line) from None
+    if not all(np.isfinite(vals)):
+        raise BVHError(f"{what} has a non-finite value", line)
+    return vals
+
+
+def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
+    """Parse BVH text. ``unit_m`` is metres per file unit (guessed: CMU units for CMU-like skeletons)."""
+    newline = "\r\n" if text.count("\r\n") * 2 > text.count("\n") else "\n"
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    i = 0
+
+    def next_line() -> tuple[int, list[str]]:
+        nonlocal i
+        while i < len(lines):
+            parts = lines[i].split()
+            i += 1
+            if parts:
+                return i, parts
+        raise BVHError("unexpected end of file", i)
+
+    ln, parts = next_line()
+    if parts[0].upper() != "HIERARCHY":
+        raise BVHError(f"expected HIERARCHY, got {parts[0]!r}", ln)
+    joints: list[_Joint] = []
+    end_sites: list[tuple[int, tuple[float, float, float]]] = []
+    stack: list[int] = []  # joint indices; -2 marks an End Site block
+    ln, parts = next_line()
+    if parts[0].upper() != "ROOT" or len(parts) < 2:
+        raise BVHError("expected ROOT <name>", ln)
+    pending: tuple[str, int] | None = (" ".join(parts[1:]), -1)
+    in_end_site = False
+    while True:
+        ln, parts = next_line()
+        key = parts[0]
+        if key == "{":
+            if pending is not None:
+                name, parent = pending
+                joints.append(_Joint(name, parent))
+                stack.append(len(joints) - 1)
+                pending = None
+            elif in_end_site:
+                stack.append(-2)
+            else:
+                raise BVHError("'{' without a joint", ln)
+        elif key == "}":
+            if not stack:
+                raise BVHError("unbalanced '}'", ln)
+            top = stack.pop()
+            if top == -2:
+                in_end_site = False
+            if not stack:
+                break
+        elif key.upper() == "OFFSET":
+            vals = _floats(parts[1:], 3, ln, "OFFSET")
+            if stack and stack[-1] == -2:
+                parent = stack[-2]
+                end_sites.append((parent, (vals[0], vals[1], vals[2])))
+            elif stack:
+                joints[stack[-1]].offset = (vals[0], vals[1], vals[2])
+            else:
+                raise BVHError("OFFSET outside a joint", ln)
+        elif key.upper() == "CHANNELS":
+            if not stack or stack[-1] == -2:
+                raise BVHError("CHANNELS outside a joint", ln)
+            try:
+                count = int(parts[1])
+            except (IndexError, ValueError):
+                raise BVHError("CHANNELS needs a count", ln) from None
+            names = tuple(parts[2:])
+            if len(names) != count:
+                raise BVHError(f"CHANNELS says {count} but lists {len(names)}", ln)
+            for c in names:
+                if c not in _POS and c not in _ROT:
+                    raise BVHError(f"unknown channel {c!r}", ln)
+            rot_axes = [c for c in names if c in _ROT]
+            if len(set(rot_axes)) != len(rot_axes):
+                raise BVHError("a rotation axis appears twice", ln)
+            joints[stack[-1]].channels = names
+        elif key.upper() == "JOINT":
+            if not stack or stack[-1] == -2 or len(parts) < 2:
+                raise BVHError("JOINT needs a name and a parent joint", ln)
+            pending = (" ".join(parts[1:]), stack[-1])
+        elif key.upper() == "END":
+            if not stack or stack[-1] == -2:
+                raise BVHError("End Site outside a joint", ln)
+            in_end_site = True
+        else:
+            raise BVHError(f"unexpected {key!r} in HIERARCHY", ln)
+
+    ln, parts = next_line()
+    if parts[0].upper() != "MOTION":
+        raise BVHError(f"expected MOTION, got {parts[0]!r}", ln)
+    ln, parts = next_line()
+    if parts[0] != "Frames:" or len(parts) != 2:
+        raise BVHError("expected 'Frames: N'", ln)
+    try:
+        n_frames = int(parts[1])
+    except ValueError:
+        raise BVHError(f"bad frame count {parts[1]!r}", ln) from None
+    ln, parts = next_line()
+    if parts[:2] != ["Frame", "Time:"] or len(parts) != 3:
+        raise BVHError("expected 'Frame Time: seconds'", ln)
+    try:
+        frame_time = float(parts[2])
+    except ValueError:
+        raise BVHError(f"bad frame time {parts[2]!r}", ln) from None
+    if not (np.isfinite(frame_time) and frame_time > 0):
+        raise BVHError(f"frame time must be positive, got {parts[2]}", ln)
+    n_channels = sum(len(j.channels) for j in joints)
+    body = "\n".join(lines[i:])
+    try:
+        values = np.array(body.split(), dtype=np.float64)
+    except ValueError:
+        raise BVHError("MOTION holds a value that is not a number", i + 1) from None
+    if len(values) != n_frames * n_channels:
+        raise BVHError(
+            f"MOTION should hold {n_frames} frames x {n_channels} channels = {n_frames * n_channels} values, "
+            f"found {len(values)}", i + 1)
+    if not np.isfinite(values).all():
+        raise BVHError("MOTION holds a non-finite value", i + 1)
+    motion = values.reshape(n_frames, n_channels)
+
+    names = tuple(j.name for j in joints)
+    parents = tuple(j.parent for j in joints)
+    offsets = np.array([j.offset for j in joints], dtype=np.float64)
+    has_pos = any(c in _POS for j in joints[1:] for c in j.channels)
+    if unit_m is None:
+        unit_m = CMU_UNIT_M if "LHipJoint" in names or "LeftUpLeg" in names else 1.0
+    skeleton = Skeleton(names, parents, offsets, (), has_pos, unit_m, 1, "bvh")
+    channels = tuple(j.channels for j in joints)
+    clip = BvhClip(skeleton, channels, tuple(end_sites), frame_time, parts[2], motion,
+                   FrameBlock.empty(Layout(skeleton), 0), newline)
+    return replace(clip, frames=_frames_from_motion(clip))
+
+
+def read_bvh(path: str | os.PathLike[str], unit_m: float | None = None) -> BvhClip:
+    """Read a BVH file (see :func:`parse_bvh`)."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise BVHError(f"cannot read {path}: {e.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        text = raw.decode("latin-1")
+    return parse_bvh(text, unit_m)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# channel layout <-> packed frames
+@dataclass(frozen=True)
+class _Columns:
+    root_pos: tuple[int, ...]  # column per axis (or -1)
+    rot_groups: tuple[tuple[str, NDArray[np.intp], NDArray[np.intp]], ...]  # (axes, joints, cols (Jg, k))
+    pos_joints: NDArray[np.intp]
+    pos_cols: NDArray[np.intp]  # (Jp, 3), -1 where the axis has no channel
+
+
+def _columns(clip: BvhClip) -> _Columns:
+    col = 0
+    root_pos = [-1, -1, -1]
+    groups: dict[str, tuple[list[int], list[list[int]]]] = {}
+    pos_joints: list[int] = []
+    pos_cols: list[list[int]] = []
+    for j, chans in enumerate(clip.channels):
+        axes = ""
+        rcols: list[int] = []
+        pcols = [-1, -1, -1]
+        for c in chans:
+            if c in _ROT:
+                axes += _ROT[c]
+                rcols.append(col)
+            else:
+                pcols[_POS[c]] = col
+            col += 1
+        if axes:
+            g = groups.setdefault(axes, ([], []))
+            g[0].append(j)
+            g[1].append(rcols)
+        if j == 0:
+            root_pos = pcols
+        elif any(p >= 0 for p in pcols):
+            pos_joints.append(j)
+            pos_cols.append(pcols)
+    return _Columns(
+        tuple(root_pos),
+        tuple(
+            (axes, np.asarray(js, dtype=np.intp), np.asarray(cs, dtype=np.intp)) for axes, (js, cs) in groups.items()
+        ),
+        np.asarray(pos_joints, dtype=np.intp),
+        np.asarray(pos_cols, dtype=np.intp).reshape(-1, 3),
+    )
+
+
+def _frames_from_motion(clip: BvhClip) -> FrameBlock:
+    sk = clip.skeleton
+    layout = Layout(sk)
+    t = len(clip.motion)
+    cols = _columns(clip)
+    motion = clip.motion
+    rot = np.zeros((t, sk.n_joints, 4))
+    rot[..., 3] = 1.0
+    for axes, joints, c in cols.rot_groups:
+        rot[:, joints] = Q.from_euler(np.radians(motion[:, c]), axes)
+    rot, _ = Q.continuous(rot)
+    root = np.broadcast_to(sk.offsets[0], (t, 3)).copy()
+    for axis, col in enumerate(cols.root_pos):
+        if col >= 0:
+            root[:, axis] = motion[:, col]
+    pos = None
+    if sk.has_positions:
+        pos = np.broadcast_to(sk.offsets, (t, sk.n_joints, 3)).copy()
+        for k, j in enumerate(cols.pos_joints):
+            for axis in range(3):
+                c = cols.pos_cols[k, axis]
+                if c >= 0:
+                    pos[:, j, axis] = motion[:, c]
+    times = np.arange(t) * clip.frame_time
+    return FrameBlock.from_arrays(layout, times, root, rot, pos)
+
+
+def _motion_from_frames(clip: BvhClip, frames: FrameBlock, ref_motion: F64 | None) -> F64:
+    t = len(frames)
+    cols = _columns(clip)
+    motion = np.zeros((t, clip.motion.shape[1]))
+    if ref_motion is not None and len(ref_motion) != t:
+        raise ValueError("ref_motion must have one row per frame")
+    rot = frames.rot
+    for axes, joints, c in cols.rot_groups:
+        q = rot[:, joints]
+        if len(axes) == 3:
+            ref = None if ref_motion is None else np.radians(ref_motion[:, c])
+            motion[:, c] = np.degrees(Q.to_euler(q, axes, ref))
+        else:
+            # fewer than three rotation channels: decompose in a full order starting with these axes and
+            # keep the ones the file has (the rest is lost, as the file cannot hold it)
+            full = axes + "".join(a for a in "XYZ" if a not in axes)
+            ref = None
+            if ref_motion is not None:
+                ref = np.zeros((*q.shape[:-1], 3))
+                ref[..., : len(axes)] = np.radians(ref_motion[:, c])
+            motion[:, c] = np.degrees(Q.to_euler(q, full, ref))[..., : len(axes)]
+    root = frames.root
+    for axis, col in enumerate(cols.root_pos):
+        if col >= 0:
+            motion[:, col] = root[:, axis]
+    pos = frames.pos
+    if pos is not None:
+        for k, j in enumerate(cols.pos_joints):
+            for axis in range(3):
+                c = cols.pos_cols[k, axis]
+                if c >= 0:
+                    motion[:, c] = pos[:, j, axis]
+    return motion
+
+
+# ---------------------------------------------------------------------------------------------------------
+# writing
+def _num(v: float) -> str:
+    return repr(float(v))
+
+
+def _hierarchy_text(clip: BvhClip) -> list[str]:
+    sk = clip.skeleton
+    children: dict[int, list[int]] = {}
+    for j, p in enumerate(sk.parents):
+        children.setdefault(p, []).append(j)
+    ends: dict[int, list[tuple[float, float, float]]] = {}
+    for parent, off in clip.end_sites:
+        ends.setdefault(parent, []).append(off)
+    out = ["HIERARCHY"]
+
+    def emit(j: int, depth: int) -> None:
+        ind = "\t" * depth
+        out.append(f"{ind}{'ROOT' if sk.parents[j] < 0 else 'JOINT'} {sk.names[j]}")
+        out.append(f"{ind}{{")
+        o = sk.offsets[j]
+        out.append(f"{ind}\tOFFSET {_num(o[0])} {_num(o[1])} {_num(o[2])}")
+        chans = clip.channels[j]
+        out.append(f"{ind}\tCHANNELS {len(chans)}" + "".join(f" {c}" for c in chans))
+        for c in children.get(j, []):
+            emit(c, depth + 1)
+        for off in ends.get(j, []):
+            out.append(f"{ind}\tEnd Site")
+            out.append(f"{ind}\t{{")
+            out.append(f"{ind}\t\tOFFSET {_num(off[0])} {_num(off[1])} {_num(off[2])}")
+            out.append(f"{ind}\t}}")
+        out.append(f"{ind}}}")
+
+    for root in children.get(-1, []):
+        emit(root, 0)
+    return out
+
+
+def write_bvh(dest: str | os.PathLike[str] | io.TextIOBase, clip: BvhClip, precision: int = 6) -> None:
+    """Write ``clip`` (hierarchy as read, motion with ``precision`` decimals, the clip's line endings)."""
+    nl = clip.newline
+    header = _hierarchy_text(clip)
+    header += ["MOTION", f"Frames: {clip.n_frames}", f"Frame Time: {clip.frame_time_text}"]
+    buf = io.StringIO()
+    buf.write(nl.join(header) + nl)
+    if clip.n_frames:
+        fmt = " ".join([f"%.{precision}f"] * clip.motion.shape[1]) + nl
+        m = clip.motion + 0.0  # normalises -0.0 from arithmetic to the sign the value has
+        buf.write("".join(fmt % tuple(row) for row in m.tolist()))
+    text = buf.getvalue()
+    if isinstance(dest, io.TextIOBase):
+        dest.write(text)
+    else:
+        with open(dest, "w", newline="") as f:
+            f.write(text)
+
+
+def drop_tpose(clip: BvhClip) -> BvhClip:
+    """The clip without its first frame (the CMU converter's synthetic T-pose)."""
+    frames = clip.frames[1:]
+    frames = FrameBlock(frames.layout, frames.meta.copy(), frames.data.copy())
+    frames.meta[:, 0] -= clip.frame_time
+    return replace(clip, motion=clip.motion[1:].copy(), frames=frames)

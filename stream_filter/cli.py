@@ -1,0 +1,181 @@
+"""The ``stream-filter`` command line.
+
+Every command reports bad configuration as ``stream-filter: <key> = <value> is not valid: <allowed>`` and
+exits with status 2; unreadable input exits with status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from . import __version__
+from .config import Config, load_config, preset_names
+from .errors import ConfigError, InputError, StreamFilterError, UsageError
+
+__all__ = ["main", "build_parser"]
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", metavar="NAME", help=f"style preset ({', '.join(preset_names()) or 'see configs/'})")
+    p.add_argument("--config", metavar="FILE", help="TOML configuration file")
+    p.add_argument("--set", metavar="F.P=V", action="append", default=[], dest="sets",
+                   help="override one parameter, e.g. --set exaggerate.amount=1.5 (repeatable)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="stream-filter",
+        description="Stylise motion capture with the principles of traditional animation, live or offline.",
+    )
+    parser.add_argument("--version", action="version", version=f"stream-filter {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    ap = sub.add_parser("apply", help="stylise a BVH take offline with the same pipeline as live")
+    ap.add_argument("input", metavar="IN.bvh")
+    ap.add_argument("-o", "--output", metavar="OUT.bvh", required=True)
+    _add_config_args(ap)
+    ap.add_argument("--report", action="store_true", help="print quality metrics of input and output")
+    ap.add_argument("--first-frame", choices=("auto", "pass", "filter"), default="auto",
+                    help="frame 0: pass a glued-on T-pose through unchanged (auto), always pass, or filter it")
+    ap.add_argument("--performer", metavar="ID", help="use this performer's overrides from the config")
+    ap.add_argument("--precision", type=int, default=6, help="decimals written per channel (default 6)")
+    ap.add_argument("--no-progress", action="store_true", help="never show a progress bar")
+
+    cp = sub.add_parser("check-config", help="validate a configuration and show the chain it builds")
+    cp.add_argument("file", metavar="FILE", nargs="?")
+    cp.add_argument("--preset", metavar="NAME")
+    cp.add_argument("--set", metavar="F.P=V", action="append", default=[], dest="sets")
+    cp.add_argument("--json", action="store_true", help="print the resolved configuration as JSON")
+
+    bp = sub.add_parser("bench", help="run the benchmark with its baselines")
+    bp.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
+    bp.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    bp.add_argument("--only", metavar="SUITE", action="append", default=[], help="run only this suite")
+
+    dp = sub.add_parser("demo", help="the built-in synthetic performer through the cartoony chain")
+    dp.add_argument("--bvh", metavar="FILE", help="use this take instead of the synthetic performer")
+    dp.add_argument("--seconds", type=float, default=10.0, help="length of the synthetic take (offline demo)")
+    _add_config_args(dp)
+    return parser
+
+
+def _describe(cfg: Config) -> str:
+    chain = cfg.chain
+    needs = chain.needs_ms()
+    lines = [f"configuration {cfg.source}" + (f" (preset {cfg.preset})" if cfg.preset else "")]
+    lines.append("chain: " + " -> ".join(chain.order))
+    budget = "auto" if chain.lookahead_ms is None else f"{chain.lookahead_ms:g} ms budget"
+    lines.append(f"look-ahead: {sum(needs.values())} ms ({budget}); ramp {chain.ramp_ms:g} ms")
+    for name in chain.order:
+        params = chain.filters[name]
+        shown = ", ".join(f"{k}={v}" for k, v in params.items() if k != "joints" or v)
+        lines.append(f"  {name:<12} look-ahead {needs[name]:>4} ms  {shown}")
+    for pid in cfg.performers:
+        lines.append(f"performer {pid}: look-ahead {cfg.performers[pid].total_lookahead_ms()} ms")
+    return "\n".join(lines)
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    cfg = load_config(args.file, args.preset, args.sets)
+    if args.json:
+        print(json.dumps(cfg.chain.to_dict(), indent=2, default=list))
+    else:
+        print(_describe(cfg))
+        print("OK")
+    return 0
+
+
+def _cmd_apply(args: argparse.Namespace) -> int:
+    from .bvh import read_bvh, write_bvh
+    from .metrics import quality_report
+    from .offline import apply_clip
+
+    cfg = load_config(args.config, args.preset, args.sets)
+    chain = cfg.chain_for(args.performer) if args.performer else cfg.chain
+    t0 = time.perf_counter()
+    clip = read_bvh(args.input)
+    bar = None
+    if not args.no_progress and clip.n_frames >= 2000 and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=clip.n_frames, unit="frame", desc=Path(args.input).name, file=sys.stderr, leave=False)
+    try:
+        out, result = apply_clip(clip, chain, first_frame=args.first_frame,
+                                 progress=bar.update if bar is not None else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    write_bvh(args.output, out, precision=args.precision)
+    elapsed = time.perf_counter() - t0
+    speed = clip.duration / elapsed if elapsed > 0 else float("inf")
+    print(f"{args.input} -> {args.output}: {out.n_frames} frames, look-ahead {result.lookahead_ms:.1f} ms, "
+          f"{elapsed:.2f} s ({speed:.0f}x real time)")
+    if args.report:
+        start = 1 if result.passed_first else 0
+        rep = quality_report(clip.frames[start:], out.frames[start:], clip.fps, result.lookahead_ms)
+        print(rep.format())
+    return 0
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    try:
+        from bench.run import main as bench_main
+    except ImportError:
+        raise UsageError("the benchmark lives in the source checkout's bench/ (pip install -e .)") from None
+    return int(bench_main(quick=args.quick, json_path=args.json, only=args.only))
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .bvh import read_bvh
+    from .metrics import quality_report
+    from .offline import apply_frames, looks_like_tpose
+    from .synthetic import SyntheticPerformer
+
+    cfg = load_config(args.config, args.preset or "cartoony", args.sets)
+    if args.bvh:
+        clip = read_bvh(args.bvh)
+        frames, fps = clip.frames, clip.fps
+        what = args.bvh
+    else:
+        perf = SyntheticPerformer(fps=60.0)
+        frames, fps = perf.clip(args.seconds), perf.fps
+        what = f"synthetic performer ({args.seconds:g} s, 55 bones, {fps:g} fps)"
+    t0 = time.perf_counter()
+    result = apply_frames(frames, cfg.chain, fps, pass_first=looks_like_tpose(frames))
+    elapsed = time.perf_counter() - t0
+    print(f"demo: {what} through {cfg.preset or 'custom'}: " + " -> ".join(cfg.chain.order))
+    print(f"processed {len(frames)} frames in {elapsed * 1000:.0f} ms "
+          f"({len(frames) / fps / max(elapsed, 1e-9):.0f}x real time)")
+    print(quality_report(frames, result.frames, fps, result.lookahead_ms).format())
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handlers = {"apply": _cmd_apply, "check-config": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo}
+    try:
+        return handlers[args.command](args)
+    except ConfigError as e:
+        print(f"stream-filter: {e}", file=sys.stderr)
+        return 2
+    except UsageError as e:
+        print(f"stream-filter: {e}", file=sys.stderr)
+        return 2
+    except InputError as e:
+        print(f"stream-filter: {e}", file=sys.stderr)
+        return 1
+    except StreamFilterError as e:  # pragma: no cover - every raise site uses a subclass above
+        print(f"stream-filter: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,317 @@
+"""Configuration: TOML files, presets, ``--set`` overrides, per-performer overrides.
+
+Layers, later wins::
+
+    every filter at its neutral default  <  preset (configs/NAME.toml)  <  --config FILE  <  --set K=V
+
+A file may name its preset with ``preset = "cartoony"``; ``--preset`` on the command line replaces it. The
+top level holds the chain keys (``chain``, ``lookahead_ms``, ``ramp_ms``, ``fps``), one table per filter,
+``[performers.<id>]`` tables that override any of those for one performer, and the service's own tables
+(``[vmc]``, ``[http]``, … — validated by the modules that own them, registered with
+:func:`register_section`). Every error names the key, the bad value and what is allowed, and all errors
+of a file are reported together.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import tomllib
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError, ConfigErrors, UsageError
+from .filters import DEFAULT_ORDER, FILTERS
+
+__all__ = [
+    "ChainConfig",
+    "Config",
+    "load_config",
+    "parse_set",
+    "preset_dir",
+    "preset_names",
+    "register_section",
+    "CHAIN_KEYS",
+]
+
+CHAIN_KEYS = ("chain", "lookahead_ms", "ramp_ms", "fps")
+DEFAULT_RAMP_MS = 200.0
+DEFAULT_FPS = 60.0
+
+SectionValidator = Callable[[Mapping[str, Any], str], dict[str, Any]]
+_SECTIONS: dict[str, tuple[SectionValidator, Callable[[], dict[str, Any]]]] = {}
+
+
+def register_section(name: str, validate: SectionValidator, defaults: Callable[[], dict[str, Any]]) -> None:
+    """Let a service module own a top-level table: ``validate(table, source)`` returns the cleaned table
+    (raising :class:`ConfigError`), ``defaults()`` what it is when absent."""
+    _SECTIONS[name] = (validate, defaults)
+
+
+def preset_dir() -> Path:
+    """Where presets live: ``$STREAM_FILTER_CONFIGS``, the copy inside an installed wheel, or the
+    repository's ``configs/``."""
+    env = os.environ.get("STREAM_FILTER_CONFIGS")
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "configs", here.parent / "configs"):
+        if candidate.is_dir():
+            return candidate
+    return here.parent / "configs"
+
+
+def preset_names() -> list[str]:
+    d = preset_dir()
+    return sorted(p.stem for p in d.glob("*.toml") if p.stem != "default") if d.is_dir() else []
+
+
+# ---------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ChainConfig:
+    """A validated filter chain: order, look-ahead budget, ramp time and every filter's parameters."""
+
+    order: tuple[str, ...]
+    lookahead_ms: float | None
+    ramp_ms: float
+    fps: float
+    filters: Mapping[str, Mapping[str, Any]]
+
+    def needs_ms(self) -> dict[str, int]:
+        """Look-ahead each filter in the chain needs, in ms (frames at 1 kHz)."""
+        return {name: FILTERS[name].lookahead_for(self.filters[name], 1000.0) for name in self.order}
+
+    def total_lookahead_ms(self) -> int:
+        return sum(self.needs_ms().values())
+
+    def params(self, name: str) -> Mapping[str, Any]:
+        return self.filters[name]
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "chain": list(self.order),
+            "lookahead_ms": self.lookahead_ms,
+            "ramp_ms": self.ramp_ms,
+            "fps": self.fps,
+        }
+        for name, params in self.filters.items():
+            out[name] = {k: (list(v) if isinstance(v, tuple) else copy.deepcopy(v)) for k, v in params.items()}
+        return out
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything one invocation runs with."""
+
+    chain: ChainConfig
+    performers: Mapping[str, ChainConfig] = field(default_factory=dict)
+    sections: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    preset: str | None = None
+    source: str = "<defaults>"
+    raw: Mapping[str, Any] = field(default_factory=dict)
+
+    def chain_for(self, performer: str) -> ChainConfig:
+        return self.performers.get(performer, self.chain)
+
+    def section(self, name: str) -> Mapping[str, Any]:
+        if name in self.sections:
+            return self.sections[name]
+        if name in _SECTIONS:
+            return _SECTIONS[name][1]()
+        raise KeyError(name)
+
+
+# ---------------------------------------------------------------------------------------------------------
+def _deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _deep_merge(dict(out[k]), v)
+        else:
+            out[k] = v
+    return out
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise UsageError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("<file>", str(path), f"valid TOML ({e})", source=str(path)) from None
+
+
+def _preset_path(name: str) -> Path:
+    p = Path(name)
+    if p.suffix == ".toml" and p.exists():
+        return p
+    candidate = preset_dir() / f"{name}.toml"
+    if not candidate.exists():
+        raise ConfigError("preset", name, "one of " + ", ".join(preset_names()))
+    return candidate
+
+
+def parse_set(item: str) -> tuple[list[str], Any]:
+    """``"exaggerate.amount=1.5"`` → ``(["exaggerate", "amount"], 1.5)``. Values are TOML (numbers, true,
+    strings, arrays, inline tables); a bare word is taken as a string."""
+    if "=" not in item:
+        raise ConfigError("--set", item, "KEY=VALUE, e.g. exaggerate.amount=1.5")
+    key, text = item.split("=", 1)
+    key = key.strip()
+    path = [p for p in key.split(".") if p]
+    if not path:
+        raise ConfigError("--set", item, "KEY=VALUE with a non-empty key")
+    text = text.strip()
+    try:
+        value = tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text
+    return path, value
+
+
+def _nest(path: list[str], value: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {path[-1]: value}
+    for p in reversed(path[:-1]):
+        out = {p: out}
+    return out
+
+
+def _validate_chain(raw: Mapping[str, Any], where: str, errors: list[ConfigError]) -> ChainConfig:
+    prefix = f"{where}." if where else ""
+    order_raw = raw.get("chain", list(DEFAULT_ORDER))
+    order: tuple[str, ...] = DEFAULT_ORDER
+    if not isinstance(order_raw, list) or not all(isinstance(x, str) for x in order_raw):
+        errors.append(ConfigError(f"{prefix}chain", order_raw, "a list of filter names"))
+    elif bad := [x for x in order_raw if x not in FILTERS]:
+        errors.append(ConfigError(f"{prefix}chain", bad[0], "filters are " + ", ".join(FILTERS)))
+    elif len(set(order_raw)) != len(order_raw):
+        errors.append(ConfigError(f"{prefix}chain", order_raw, "each filter at most once"))
+    else:
+        order = tuple(order_raw)
+
+    def number(key: str, default: float | None, lo: float, hi: float, nullable: bool = False) -> float | None:
+        v = raw.get(key, default)
+        if v is None and nullable:
+            return None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= float(v) <= hi:
+            extra = " (or leave it out for the sum of what the filters need)" if nullable else ""
+            errors.append(ConfigError(f"{prefix}{key}", v, f"a number in [{lo:g}, {hi:g}]{extra}"))
+            return default
+        return float(v)
+
+    lookahead = number("lookahead_ms", None, 0.0, 10000.0, nullable=True)
+    ramp = number("ramp_ms", DEFAULT_RAMP_MS, 0.0, 10000.0)
+    fps = number("fps", DEFAULT_FPS, 1.0, 1000.0)
+
+    filters: dict[str, dict[str, Any]] = {}
+    for name, cls in FILTERS.items():
+        table = raw.get(name, {})
+        params = cls.defaults()
+        if not isinstance(table, Mapping):
+            errors.append(ConfigError(f"{prefix}{name}", table, "a table of parameters"))
+            table = {}
+        for key, value in table.items():
+            try:
+                spec = cls.spec(key)
+            except KeyError:
+                errors.append(ConfigError(f"{prefix}{name}.{key}", value,
+                                          f"{name} has " + ", ".join(p.name for p in cls.PARAMS)))
+                continue
+            try:
+                params[key] = spec.validate(value, f"{prefix}{name}.{key}")
+            except ConfigError as e:
+                errors.append(e)
+        filters[name] = params
+    chain = ChainConfig(order, lookahead, ramp if ramp is not None else DEFAULT_RAMP_MS,
+                        fps if fps is not None else DEFAULT_FPS, filters)
+    if lookahead is not None:
+        needs = chain.needs_ms()
+        total = sum(needs.values())
+        if total > lookahead + 1e-9:
+            parts = " + ".join(f"{k} {v} ms" for k, v in needs.items() if v)
+            errors.append(ConfigError(f"{prefix}lookahead_ms", raw.get("lookahead_ms"),
+                                      f"at least {total} ms, what the chain needs ({parts}); raise the budget "
+                                      "or shorten those filters' windows"))
+    return chain
+
+
+_FILTER_AND_CHAIN = set(FILTERS) | set(CHAIN_KEYS)
+
+
+def _validate(raw: Mapping[str, Any], source: str, preset: str | None) -> Config:
+    errors: list[ConfigError] = []
+    top_allowed = _FILTER_AND_CHAIN | {"preset", "performers"} | set(_SECTIONS)
+    for key in raw:
+        if key not in top_allowed:
+            errors.append(ConfigError(key, raw[key], "a known key: " + ", ".join(sorted(top_allowed))))
+    chain = _validate_chain(raw, "", errors)
+    performers: dict[str, ChainConfig] = {}
+    per = raw.get("performers", {})
+    if not isinstance(per, Mapping):
+        errors.append(ConfigError("performers", per, "a table of performer id -> overrides"))
+        per = {}
+    base = {k: v for k, v in raw.items() if k in _FILTER_AND_CHAIN}
+    for pid, over in per.items():
+        if not isinstance(over, Mapping):
+            errors.append(ConfigError(f"performers.{pid}", over, "a table of chain/filter overrides"))
+            continue
+        for key in over:
+            if key not in _FILTER_AND_CHAIN:
+                errors.append(ConfigError(f"performers.{pid}.{key}", over[key],
+                                          "a filter or chain key: " + ", ".join(sorted(_FILTER_AND_CHAIN))))
+        merged = _deep_merge(base, {k: v for k, v in over.items() if k in _FILTER_AND_CHAIN})
+        performers[str(pid)] = _validate_chain(merged, f"performers.{pid}", errors)
+    sections: dict[str, dict[str, Any]] = {}
+    for name, (validate, _defaults) in _SECTIONS.items():
+        table = raw.get(name, {})
+        if not isinstance(table, Mapping):
+            errors.append(ConfigError(name, table, "a table"))
+            continue
+        try:
+            sections[name] = validate(table, name)
+        except ConfigErrors as e:
+            errors.extend(e.errors)
+        except ConfigError as e:
+            errors.append(e)
+    if errors:
+        for err in errors:
+            err.source = err.source or source
+        raise ConfigErrors(errors) if len(errors) > 1 else errors[0]
+    return Config(chain, performers, sections, preset, source, raw)
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    preset: str | None = None,
+    sets: Iterable[str] = (),
+    extra: Mapping[str, Any] | None = None,
+) -> Config:
+    """Build a :class:`Config` from the layers described in the module docstring.
+
+    ``extra`` is merged after the file and before ``--set`` (the CLI's own flags, like ``--vmc-in``).
+    """
+    file_raw: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        file_raw = _read_toml(Path(path))
+        source = str(path)
+    preset_name = preset if preset is not None else file_raw.get("preset")
+    merged: dict[str, Any] = {}
+    if preset_name is not None:
+        if not isinstance(preset_name, str):
+            raise ConfigError("preset", preset_name, "a preset name", source=source)
+        preset_raw = _read_toml(_preset_path(preset_name))
+        preset_raw.pop("preset", None)
+        merged = _deep_merge(merged, preset_raw)
+    merged = _deep_merge(merged, {k: v for k, v in file_raw.items() if k != "preset"})
+    if extra:
+        merged = _deep_merge(merged, extra)
+    for item in sets:
+        key_path, value = parse_set(item)
+        merged = _deep_merge(merged, _nest(key_path, value))
+    if sets:
+        source = f"{source} + --set"
+    return _validate(merged, source, preset_name)

@@ -1,0 +1,276 @@
+"""What every filter is, and the small DSP helpers they share.
+
+A filter is a block operator on one performer's frames. It declares how many frames of the future
+(``lookahead``) and of the past (``history``) each output needs; the stage runner in
+:mod:`stream_filter.pipeline` feeds it a window covering absolute frame indices
+``[start - history, start + n + lookahead)`` and takes ``n`` output rows for ``[start, start + n)``. A
+filter never sees a clock or a socket, and it must give the same rows for any split of the stream into
+blocks (that is the streaming-equals-offline contract, tested with random chunkings).
+
+Filters change ``data`` only (root, rotations, positions, curves); the runner carries ``meta`` (capture
+time and pass-through values) of frame ``i`` to output ``i`` unchanged.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+from numpy.typing import NDArray
+
+from .. import quat as Q
+from .. import weights as W
+from ..errors import ConfigError
+from ..params import Param, Ramp, column
+from ..pose import Layout, Skeleton
+from ..ring import RollingArray
+
+__all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms"]
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FilterContext:
+    """What a filter knows about the stream it runs on."""
+
+    skeleton: Skeleton
+    layout: Layout
+    fps: float
+    ramp_frames: int
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Joint names followed by curve names (what weight patterns match)."""
+        return self.skeleton.names + self.skeleton.curve_names
+
+
+def frames_for_ms(ms: float, fps: float) -> int:
+    """Whole frames covering ``ms`` milliseconds at ``fps`` (rounded to nearest)."""
+    return round(ms * fps / 1000.0)
+
+
+def fir(x: F64, taps: F64) -> F64:
+    """Valid-mode correlation along axis 0: ``out[i] = sum_k taps[k] * x[i + k]``.
+
+    ``x`` is ``(m, C)``; the result ``(m - K + 1, C)``. One BLAS call for any block length (a single frame
+    uses the same matrix-vector kernel), so block and frame-at-a-time processing agree.
+    """
+    k = len(taps)
+    if len(x) == k:
+        return (taps @ x)[None]
+    return sliding_window_view(x, k, axis=0) @ taps
+
+
+def increment_taps(mask: F64, past: int) -> F64:
+    """Turn a mask on samples into taps on increments (Lee & Shin 2002, §4).
+
+    For a mask ``g`` on offsets ``m = -past .. future`` with ``sum(g) = 0`` (or applied to ``x(t+m) - x(t)``),
+    ``sum_m g[m] (x(t+m) - x(t)) = sum_k b[k] w(t+k)`` where ``w(i) = x(i+1) - x(i)`` and ``k = -past ..
+    future-1``. On rotations, ``w(i) = log(q_i⁻¹ q_{i+1})`` and the filtered orientation is
+    ``q(t) · exp(sum_k b[k] w(t+k))``: coordinate-invariant, unit by construction, and equal to the scalar
+    filter on the angle for a single-axis rotation.
+    """
+    future = len(mask) - 1 - past
+    b = np.empty(past + future)
+    m = np.arange(-past, future + 1)
+    for idx, k in enumerate(range(-past, future)):
+        if k >= 0:
+            b[idx] = mask[m > k].sum()
+        else:
+            b[idx] = -mask[m <= k].sum()
+    return b
+
+
+class Increments:
+    """Cache of per-frame increments by absolute frame index, computed once per new input frame.
+
+    Row ``i`` holds ``w(i) = log(q_i⁻¹ q_{i+1})`` for every joint (half-angle vectors, ``3J`` values) and
+    then ``x(i+1) − x(i)`` for the requested linear columns. A filter with ``K`` taps then costs one
+    quaternion log per frame and one matmul over the cached rows, not ``K`` logs.
+    """
+
+    def __init__(self, n_joints: int, keep: int, layout: Layout, lin_cols: NDArray[np.intp] | None = None) -> None:
+        self._j = n_joints
+        self._keep = keep + 1
+        self._layout = layout
+        self._lin = lin_cols if lin_cols is not None and len(lin_cols) else None
+        self._lin_contig = (
+            self._lin is not None and bool(np.all(np.diff(self._lin) == 1))
+        )
+        self.width = 3 * n_joints + (0 if self._lin is None else len(self._lin))
+        self._w: RollingArray | None = None
+
+    def update(self, data: F64, a: int) -> None:
+        """Take the rows ``data`` ``(m, D)`` of absolute frames ``[a, a + m)``."""
+        if self._w is None:
+            self._w = RollingArray((self.width,), self._keep, origin=a)
+        lo = self._w.end
+        hi = a + len(data) - 1  # w(i) needs row i + 1
+        if hi <= lo:
+            return
+        i0 = lo - a
+        prev = data[i0 : hi - a]
+        nxt = data[i0 + 1 : hi - a + 1]
+        rot_prev = self._layout.rot_view(prev)
+        rot_next = self._layout.rot_view(nxt)
+        inc = Q.log_canonical(Q.mul_conj(rot_prev, rot_next)).reshape(hi - lo, 3 * self._j)
+        if self._lin is not None:
+            if self._lin_contig:
+                c0, c1 = int(self._lin[0]), int(self._lin[-1]) + 1
+                lin = nxt[:, c0:c1] - prev[:, c0:c1]
+            else:
+                lin = nxt[:, self._lin] - prev[:, self._lin]
+            inc = np.concatenate([inc, lin], axis=1)
+        self._w.append(inc)
+
+    def window(self, a: int, b: int) -> F64:
+        assert self._w is not None
+        return self._w.window(a, b)
+
+    def trim(self, a: int) -> None:
+        if self._w is not None:
+            self._w.trim(a)
+
+
+class Filter(ABC):
+    """Base of the animation-principle filters. Subclasses set ``name`` and ``PARAMS`` and implement
+    :meth:`process`; live numeric parameters named in ``RAMPED`` are kept in :class:`Ramp` objects."""
+
+    name: ClassVar[str]
+    PARAMS: ClassVar[tuple[Param, ...]]
+    #: numeric live parameters that ramp (others switch at the filter's next safe point)
+    RAMPED: ClassVar[tuple[str, ...]] = ()
+
+    lookahead: int = 0
+    history: int = 0
+
+    def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
+        self.ctx = ctx
+        self.params: dict[str, Any] = dict(params)
+        self.ramps: dict[str, Ramp] = {k: Ramp(self.params[k], ctx.ramp_frames) for k in self.RAMPED}
+        self._ramp_list = tuple(self.ramps.values())
+        self.weights = Ramp(W.resolve(ctx.names, self.params.get("joints", {})), ctx.ramp_frames)
+        self._uniform = bool(np.all(self.weights.value == 1.0))
+        #: capture times of frames [a, b) — set by the pipeline (filters never read a clock)
+        self.times: Callable[[int, int], F64] = lambda a, b: np.arange(a, b) / ctx.fps
+
+    @classmethod
+    def spec(cls, name: str) -> Param:
+        for p in cls.PARAMS:
+            if p.name == name:
+                return p
+        raise KeyError(name)
+
+    @classmethod
+    def defaults(cls) -> dict[str, Any]:
+        return {p.name: p.default for p in cls.PARAMS}
+
+    @classmethod
+    def lookahead_for(cls, params: Mapping[str, Any], fps: float) -> int:
+        """Look-ahead in frames these (structural) parameters need; 0 unless a filter says otherwise."""
+        return 0
+
+    def update(self, changes: Mapping[str, Any]) -> None:
+        """Apply validated live changes: numbers ramp, switches take effect at the next safe point."""
+        for key, value in changes.items():
+            spec = self.spec(key)
+            if not spec.live:
+                raise ConfigError(f"{self.name}.{key}", value, "a structural parameter: it needs a pipeline rebuild")
+            self.params[key] = value
+            if key in self.ramps:
+                self.ramps[key].set(value)
+            elif key == "joints":
+                w = W.resolve(self.ctx.names, value)
+                self.weights.set(w)
+                self._uniform = bool(np.all(w == 1.0))
+
+    def take_weights(self, n: int) -> tuple[Any, Any]:
+        """Weights for the next ``n`` frames: joints and curves. ``(1.0, 1.0)`` when every weight is 1,
+        the constant arrays ``(J,)``/``(C,)`` otherwise, ``(n, J)``/``(n, C)`` while a new table ramps in.
+
+        Call once per :meth:`process` (it advances the ramp)."""
+        if self._uniform and not self.weights.ramping:
+            return 1.0, 1.0
+        w = self.weights.take(n)
+        j = self.ctx.skeleton.n_joints
+        return w[..., :j], w[..., j:]
+
+    def ramping(self) -> bool:
+        if self.weights.remaining:
+            return True
+        return any(r.remaining for r in self._ramp_list)
+
+    @abstractmethod
+    def process(self, data: F64, start: int, n: int) -> F64:
+        """Rows ``(n, D)`` for frames ``[start, start + n)``; ``data`` holds input rows
+        ``[start - history, start + n + lookahead)``. May return a view of ``data``."""
+
+    def center(self, data: F64, n: int) -> F64:
+        """The input rows of the frames being output (a view)."""
+        return data[self.history : self.history + n]
+
+
+class RowCache:
+    """``fn`` applied to each new row of a stream once, kept by absolute frame index.
+
+    ``fn`` maps rows ``(m, ...)`` to ``(m, width)``; :meth:`update` computes only rows not seen before.
+    """
+
+    def __init__(self, fn: Any, width: int, keep: int) -> None:
+        self._fn = fn
+        self._width = width
+        self._keep = keep
+        self._rows: RollingArray | None = None
+
+    @property
+    def end(self) -> int:
+        return self._rows.end if self._rows is not None else 0
+
+    def update(self, rows: F64, a: int) -> None:
+        if self._rows is None:
+            self._rows = RollingArray((self._width,), self._keep, origin=a)
+        lo = self._rows.end
+        hi = a + len(rows)
+        if hi > lo:
+            self._rows.append(self._fn(rows[lo - a :]))
+
+    def append(self, values: F64) -> None:
+        assert self._rows is not None
+        self._rows.append(values)
+
+    def start_at(self, a: int) -> None:
+        if self._rows is None:
+            self._rows = RollingArray((self._width,), self._keep, origin=a)
+
+    def window(self, a: int, b: int) -> F64:
+        assert self._rows is not None
+        return self._rows.window(a, b)
+
+    def trim(self, a: int) -> None:
+        if self._rows is not None:
+            self._rows.trim(a)
+
+
+def clamp_half_angle(d: F64, max_deg: Any) -> F64:
+    """Limit half-angle vectors ``d`` ``(n, J, 3)`` to full angles of ``max_deg`` degrees (a float or
+    ``(n,)``)."""
+    lim = np.radians(column(max_deg)) / 2.0
+    norm = np.sqrt(np.vecdot(d, d))
+    over = norm > lim
+    if not np.count_nonzero(over):
+        return d
+    scale = np.where(over, lim / np.maximum(norm, 1e-300), 1.0)
+    return d * scale[..., None]
+
+
+def align_to(q: F64, ref: F64) -> F64:
+    """Flip quaternions ``q`` into the hemisphere of ``ref`` (keeps a stream continuous)."""
+    neg = np.vecdot(q, ref) < 0.0
+    if np.count_nonzero(neg):
+        q = np.where(neg[..., None], -q, q)
+    return q

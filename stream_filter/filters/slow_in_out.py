@@ -1,0 +1,97 @@
+"""Slow in and slow out by re-spacing time between key poses (ALGORITHMS.md §3).
+
+The dissertation's add-on offsets curve *values* towards an easing curve; the principle is about the
+*spacing* of in-betweens, so here the poses and their path are kept and only time is re-spaced. Inside a
+segment ``[t0, t1]`` between key poses (found in the look-ahead window, see
+:mod:`~stream_filter.filters.segments`), output frame ``t`` at ``u = (t − t0)/T`` shows the source at::
+
+    s = t + T · α · (E(u) − u)
+
+with ``E`` one of the 15 easing curves and ``α = amount``. ``s(t0) = t0`` and ``s(t1) = t1``: key poses stay
+where and when they were, ``α = 0`` is the identity (exactly: the offset is zero), and all joints share
+one warp, so the body stays coherent. Rotations are slerped, everything else linear. Segments longer
+than ``max_segment_ms`` (the filter's look-ahead, minus the detection delay) pass through unchanged;
+``type`` and ``function`` changes take effect at the next segment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..easing import FUNCTIONS, TYPES, easing
+from ..params import Param, per_frame
+from .base import Filter, FilterContext, frames_for_ms
+from .segments import KeyPoseDetector, SegmentTracker, sample_rows
+
+__all__ = ["SlowInOut"]
+
+F64 = NDArray[np.float64]
+
+
+class SlowInOut(Filter):
+    name = "slow_in_out"
+    PARAMS = (
+        Param("amount", "float", 0.0, lo=0.0, hi=1.0, doc="how far spacing moves towards the easing curve"),
+        Param("type", "choice", "both", choices=TYPES, doc="in: accelerate out of key poses' neighbourhood "
+              "(concave), out: decelerate (convex), both: sigmoid"),
+        Param("function", "choice", "sine", choices=FUNCTIONS, doc="easing function family"),
+        Param("min_segment_ms", "float", 100.0, lo=10.0, hi=5000.0, unit="ms",
+              doc="shortest time between two key poses"),
+        Param("max_segment_ms", "float", 300.0, lo=0.0, hi=5000.0, live=False, unit="ms",
+              doc="longest segment that can be eased: this is the filter's look-ahead"),
+        Param("hysteresis", "float", 0.3, lo=0.01, hi=0.99,
+              doc="how much the speed must rise again (of its drop) to confirm a key pose"),
+        Param("joints", "weights", {}, doc="per-joint weight in the pose speed that finds key poses"),
+    )
+    RAMPED = ("amount",)
+
+    @classmethod
+    def lookahead_for(cls, params: Mapping[str, Any], fps: float) -> int:
+        return frames_for_ms(params["max_segment_ms"], fps)
+
+    def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
+        super().__init__(ctx, params)
+        self.lookahead = self.history = self.lookahead_for(params, ctx.fps)
+        detector = KeyPoseDetector(
+            float(params["hysteresis"]), frames_for_ms(params["min_segment_ms"], ctx.fps),
+            floor=0.02 * ctx.layout.n_joints,
+        )
+        self.tracker = SegmentTracker(detector, self.lookahead, max(frames_for_ms(25.0, ctx.fps), 1))
+
+    def update(self, changes: Mapping[str, Any]) -> None:
+        super().update(changes)
+        det = self.tracker.detector
+        if "hysteresis" in changes:
+            det.hysteresis = float(changes["hysteresis"])
+        if "min_segment_ms" in changes:
+            det.min_segment = frames_for_ms(changes["min_segment_ms"], self.ctx.fps)
+
+    def process(self, data: F64, start: int, n: int) -> F64:
+        lay = self.ctx.layout
+        wj, _ = self.take_weights(n)
+        weights = wj if isinstance(wj, float) or wj.ndim == 1 else wj[-1]
+        self.tracker.feed_window(data, start - self.history, lay, weights, self.ctx.fps, 1.0,
+                                 self.ctx.skeleton.height)
+        amount = per_frame(self.ramps["amount"].take(n), n)
+        offsets = np.zeros(n)
+        latch = (self.params["type"], self.params["function"])
+        warped = False
+        for i in range(n):
+            t = start + i
+            seg = self.tracker.segment_at(t, latch)
+            if seg is None or amount[i] == 0.0:
+                continue
+            span = seg.t1 - seg.t0
+            u = (t - seg.t0) / span
+            curve = easing(*seg.latched)
+            offsets[i] = span * amount[i] * (float(curve(np.array(u))) - u)
+            warped = True
+        x = self.center(data, n)
+        if not warped:
+            return x
+        out = sample_rows(data, self.history + np.arange(n), offsets, lay)
+        return out

@@ -1,0 +1,145 @@
+"""Timing: animating on twos/threes, and live retiming around key poses (ALGORITHMS.md §4).
+
+``mode = "steps"``
+    Output holds the pose of every ``steps``-th frame for exactly ``steps`` frames (the stepped look of
+    hand-drawn animation). With ``base_fps`` set (24 for film), ``steps`` counts frames of that rate, so
+    "on twos" holds each pose 1/12 s whatever the capture rate. No look-ahead. A change of ``steps``
+    takes effect at the next hold.
+
+``mode = "retime"``
+    Hold key poses longer and move faster between them, with zero net drift. In a segment ``[t0, t1]``
+    (length ``T``) between key poses, the output time map is piecewise linear: it holds ``t0`` for
+    ``h/2`` frames, reaches ``t1`` ``h/2`` frames early and holds it, and runs at rate ``T/(T − h)`` in
+    between, with ``h = min(2·max_lag, T·(1 − 1/max_rate))``. The lag ``D = t − τ(t)`` therefore stays in
+    ``[−h/2, h/2]`` — never beyond ``max_lag_ms`` — and is exactly zero at every key pose. Segments are
+    found as in slow-in/out; a segment longer than ``max_segment_ms`` (the look-ahead) plays at nominal
+    speed.
+
+``scale`` and ``range`` change a clip's duration and only make sense offline; :mod:`stream_filter.offline`
+applies them after the streaming chain. Live, they are ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import ConfigError
+from ..params import Param
+from .base import Filter, FilterContext, frames_for_ms
+from .segments import KeyPoseDetector, SegmentTracker, sample_rows
+
+__all__ = ["Timing", "MAX_STEPS"]
+
+F64 = NDArray[np.float64]
+MAX_STEPS = 12
+
+
+class Timing(Filter):
+    name = "timing"
+    PARAMS = (
+        Param("mode", "choice", "off", choices=("off", "steps", "retime"),
+              doc="off, steps (hold every N-th pose) or retime (hold key poses, bounded lag)"),
+        Param("steps", "int", 2, lo=1, hi=MAX_STEPS, doc="steps mode: hold each pose for this many frames"),
+        Param("base_fps", "float", 0.0, lo=0.0, hi=240.0, live=False, unit="fps",
+              doc="steps mode: the frame rate 'steps' counts in (24 = film: on twos is 12 poses/s); "
+                  "0 = the stream's own rate"),
+        Param("max_lag_ms", "float", 50.0, lo=0.0, hi=1000.0, unit="ms",
+              doc="retime: largest lead or lag against nominal time"),
+        Param("max_rate", "float", 2.0, lo=1.0, hi=8.0, doc="retime: fastest playback rate between holds"),
+        Param("max_segment_ms", "float", 300.0, lo=0.0, hi=5000.0, live=False, unit="ms",
+              doc="retime: longest segment that can be retimed (its look-ahead)"),
+        Param("min_segment_ms", "float", 100.0, lo=10.0, hi=5000.0, unit="ms",
+              doc="retime: shortest time between two key poses"),
+        Param("scale", "float", 1.0, lo=0.05, hi=20.0, offline_only=True,
+              doc="offline only: multiply the clip's duration"),
+        Param("range", "range", (), offline_only=True,
+              doc="offline only: [start_s, end_s] — scale only this range, shift what follows"),
+    )
+
+    @classmethod
+    def lookahead_for(cls, params: Mapping[str, Any], fps: float) -> int:
+        return frames_for_ms(params["max_segment_ms"], fps) if params["mode"] == "retime" else 0
+
+    def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
+        super().__init__(ctx, params)
+        self.lookahead = self.lookahead_for(params, ctx.fps)
+        base = float(params["base_fps"]) or ctx.fps
+        self._frames_per_step = ctx.fps / base
+        self.history = max(math.ceil(MAX_STEPS * self._frames_per_step), self.lookahead)
+        self._hold_start: int | None = None
+        self._hold_n = 0
+        self.tracker: SegmentTracker | None = None
+        if self.lookahead:
+            det = KeyPoseDetector(0.3, frames_for_ms(params["min_segment_ms"], ctx.fps),
+                                  floor=0.02 * ctx.layout.n_joints)
+            self.tracker = SegmentTracker(det, self.lookahead, max(frames_for_ms(25.0, ctx.fps), 1))
+
+    def update(self, changes: Mapping[str, Any]) -> None:
+        if changes.get("mode") == "retime" and self.tracker is None:
+            raise ConfigError("timing.mode", "retime",
+                              "retime needs look-ahead reserved when the pipeline is built (rebuild it)")
+        super().update(changes)
+        if "min_segment_ms" in changes and self.tracker is not None:
+            self.tracker.detector.min_segment = frames_for_ms(changes["min_segment_ms"], self.ctx.fps)
+
+    def _steps_sources(self, start: int, n: int) -> F64:
+        """Offsets (frames, <= 0) from each output frame to the pose it holds."""
+        src = np.empty(n)
+        steps = max(round(int(self.params["steps"]) * self._frames_per_step), 1)
+        for i in range(n):
+            t = start + i
+            if self._hold_start is None or t - self._hold_start >= self._hold_n:
+                self._hold_start, self._hold_n = t, steps
+            src[i] = self._hold_start - t
+        return src
+
+    def _feed(self, data: F64, start: int) -> None:
+        assert self.tracker is not None
+        self.tracker.feed_window(data, start - self.history, self.ctx.layout, 1.0, self.ctx.fps, 1.0,
+                                 self.ctx.skeleton.height)
+
+    def _retime_sources(self, data: F64, start: int, n: int) -> F64:
+        assert self.tracker is not None
+        fps = self.ctx.fps
+        self._feed(data, start)
+        latch = (float(self.params["max_lag_ms"]) * fps / 1000.0, float(self.params["max_rate"]))
+        src = np.zeros(n)  # offsets from each output frame to its source time
+        for i in range(n):
+            t = start + i
+            seg = self.tracker.segment_at(t, latch)
+            if seg is None or seg.latched is None:  # began while retime was off
+                continue
+            max_lag, max_rate = seg.latched
+            span = seg.t1 - seg.t0
+            hold = min(2.0 * max_lag, span * (1.0 - 1.0 / max_rate))
+            if hold <= 0.0:
+                continue
+            half = hold / 2.0
+            since = t - seg.t0
+            if since <= half:
+                src[i] = -since
+            elif seg.t1 - t <= half:
+                src[i] = seg.t1 - t
+            else:
+                src[i] = (since - half) * span / (span - hold) - since
+        return src
+
+    def process(self, data: F64, start: int, n: int) -> F64:
+        mode = self.params["mode"]
+        if self.tracker is not None and mode != "retime":
+            # keep key detection current so switching back to retime needs no warm-up
+            self._feed(data, start)
+            for i in range(n):
+                self.tracker.segment_at(start + i, None)
+        if mode == "off":
+            self._hold_start = None
+            return self.center(data, n)
+        src = self._steps_sources(start, n) if mode == "steps" else self._retime_sources(data, start, n)
+        self.center(data, n)
+        out = sample_rows(data, self.history + np.arange(n), src, self.ctx.layout)
+        return out

@@ -1,0 +1,126 @@
+"""Offline processing of a recorded take: the same pipeline as live, plus the offline-only timing scales.
+
+``apply_frames`` pushes a whole clip through :class:`~stream_filter.pipeline.Pipeline` (in blocks, so a
+progress bar can follow) and flushes it — exactly what the live service does frame by frame. Only then
+are ``timing.scale`` and ``timing.range`` applied, because they change the clip's duration and so have
+no live equivalent (ALGORITHMS.md §4):
+
+* ``scale = A``: ``t' = t0 + A·(t − t0)``, resampled to the clip's frame rate (slerp for rotations);
+* ``range = [ta, tb]`` with ``scale = A``: only ``[ta, tb]`` is stretched by ``A``; what follows shifts
+  by ``(A − 1)(tb − ta)`` (the add-on's keyframe mode, without its compounding).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import quat as Q
+from .bvh import BvhClip
+from .config import ChainConfig
+from .filters.segments import sample_rows
+from .pipeline import Pipeline
+from .pose import FrameBlock
+
+__all__ = ["apply_frames", "apply_clip", "retime_offline", "source_times", "looks_like_tpose", "ApplyResult"]
+
+F64 = NDArray[np.float64]
+
+
+def looks_like_tpose(frames: FrameBlock) -> bool:
+    """Is frame 0 a synthetic rest pose glued onto the take (as in the CMU conversions)?
+
+    True when the jump from frame 0 to 1 is over 30° on some joint and over ten times the largest
+    frame-to-frame change in the rest of the clip."""
+    if len(frames) < 3:
+        return False
+    rot = frames.rot
+    first = Q.angle_between(rot[0], rot[1]).max()
+    rest = Q.angle_between(rot[1:-1], rot[2:]).max()
+    return bool(first > math.radians(30.0) and first > 10.0 * rest)
+
+
+@dataclass(frozen=True)
+class ApplyResult:
+    frames: FrameBlock
+    lookahead_ms: float
+    passed_first: bool
+
+
+def apply_frames(
+    frames: FrameBlock,
+    chain: ChainConfig,
+    fps: float,
+    *,
+    pass_first: bool = False,
+    block: int = 2048,
+    progress: Callable[[int], None] | None = None,
+) -> ApplyResult:
+    """Run a clip through the pipeline and the offline timing scales.
+
+    ``pass_first`` keeps frame 0 as it is and filters the rest (for a glued-on T-pose, which would
+    otherwise ring through every filter with a look-ahead).
+    """
+    pipe = Pipeline(frames.layout.skeleton, chain, fps)
+    body = frames[1:] if pass_first else frames
+    outs = []
+    for at in range(0, len(body), block):
+        outs.append(pipe.push_block(body[at : at + block]))
+        if progress is not None:
+            progress(min(block, len(body) - at))
+    outs.append(pipe.flush())
+    out = FrameBlock.concat(frames.layout, outs)
+    if pass_first:
+        out = FrameBlock.concat(frames.layout, [frames[:1].copy(), out])
+    timing = chain.filters["timing"]
+    if "timing" in chain.order and (timing["scale"] != 1.0 or timing["range"]):
+        out = retime_offline(out, fps, float(timing["scale"]), timing["range"] or None)
+    return ApplyResult(out, pipe.lookahead_ms, pass_first)
+
+
+def source_times(n_in: int, fps: float, scale: float, span: tuple[float, float] | None) -> F64:
+    """Source frame position (fractional) shown by each output frame of a retimed clip."""
+    if span is None:
+        n_out = round((n_in - 1) * scale) + 1
+        return np.minimum(np.arange(n_out) / scale, n_in - 1)
+    ta, tb = (max(0.0, min(x * fps, n_in - 1)) for x in span)
+    stretched = (tb - ta) * scale
+    n_out = round(n_in - 1 + stretched - (tb - ta)) + 1
+    u = np.arange(n_out, dtype=np.float64)
+    src = np.where(u < ta, u, np.where(u < ta + stretched, ta + (u - ta) / scale, u - stretched + (tb - ta)))
+    return np.clip(src, 0.0, n_in - 1)
+
+
+def retime_offline(frames: FrameBlock, fps: float, scale: float, span: tuple[float, float] | None) -> FrameBlock:
+    """Resample ``frames`` along :func:`source_times` (rotations slerp, the rest linear)."""
+    src = source_times(len(frames), fps, scale, span)
+    whole = np.floor(src)
+    out = sample_rows(frames.data, whole.astype(np.intp), src - whole, frames.layout)
+    meta = np.repeat(frames.meta[:1], len(src), axis=0)
+    meta[:, 0] = frames.meta[0, 0] + np.arange(len(src)) / fps
+    return FrameBlock(frames.layout, meta, out)
+
+
+def apply_clip(
+    clip: BvhClip,
+    chain: ChainConfig,
+    *,
+    first_frame: str = "auto",
+    progress: Callable[[int], None] | None = None,
+) -> tuple[BvhClip, ApplyResult]:
+    """Stylise a BVH take; returns the new clip (same hierarchy and channel layout) and the run's facts.
+
+    ``first_frame``: ``"auto"`` passes a detected glued-on T-pose through unchanged, ``"pass"`` always
+    passes frame 0 through, ``"filter"`` filters it like any other frame."""
+    pass_first = first_frame == "pass" or (first_frame == "auto" and looks_like_tpose(clip.frames))
+    result = apply_frames(clip.frames, chain, clip.fps, pass_first=pass_first, progress=progress)
+    ref = None
+    if len(result.frames) != clip.n_frames:
+        timing = chain.filters["timing"]
+        src = source_times(clip.n_frames, clip.fps, float(timing["scale"]), timing["range"] or None)
+        ref = clip.motion[np.rint(src).astype(np.intp)]
+    return clip.with_frames(result.frames, ref_motion=ref), result

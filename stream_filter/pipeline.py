@@ -1,0 +1,234 @@
+"""The per-performer pipeline: ingest, a chain of look-ahead stages, output. Sans-I/O.
+
+Theory of operation
+-------------------
+``push(frame)`` takes one pose and returns the poses that became ready; ``push_block`` does the same for
+many at once (offline processing is one block); ``flush()`` ends the stream. Time is data: each frame
+carries its capture time, and nothing in here reads a clock.
+
+Each filter runs inside a :class:`StageRunner` that owns a look-ahead buffer. A filter with look-ahead
+``L_f`` and history ``H_f`` emits output ``i`` once input ``i + L_f`` has arrived, reading inputs
+``[i − H_f, i + L_f]``; before the first frame the buffer holds copies of it, so every filter sees a full
+window from the start. Stages are chained, so output ``i`` of the pipeline appears when input
+``i + L`` arrives, ``L = Σ L_f`` — exactly ``L`` frames behind, the budget shown to the operator. At the end
+of a stream ``flush`` pushes ``L`` copies of the last frame to drain the stages; only real frames come out.
+
+On ingest, quaternions are made hemisphere-continuous (filters assume neighbouring frames are close); on
+output each rotation is put back in the sender's own hemisphere, so a chain of neutral filters returns
+the input bit for bit. ``bypass`` swaps the filtered output for the raw input of the same frame (the
+stages keep running, so switching back is seamless).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import quat as Q
+from .config import ChainConfig
+from .errors import ConfigError, FrameError
+from .filters import FILTERS, Filter, FilterContext
+from .filters.base import align_to, frames_for_ms
+from .pose import Frame, FrameBlock, Layout, Skeleton
+from .ring import RollingArray
+
+__all__ = ["Pipeline", "StageRunner"]
+
+F64 = NDArray[np.float64]
+
+
+class StageRunner:
+    """Buffers one filter's input rows and calls it on every window that has become complete."""
+
+    __slots__ = ("_ahead", "_hist", "buf", "filter", "next_out", "started")
+
+    def __init__(self, flt: Filter, width: int) -> None:
+        self.filter = flt
+        self._hist = flt.history
+        self._ahead = flt.lookahead
+        self.buf = RollingArray((width,), keep=flt.history + flt.lookahead + 1, origin=-flt.history)
+        self.next_out = 0
+        self.started = False
+
+    def push(self, data: F64) -> F64 | None:
+        """Take input rows; return the output rows that became ready (or ``None``)."""
+        if not self.started:
+            if self._hist:
+                self.buf.append(np.repeat(data[:1], self._hist, axis=0))
+            self.started = True
+        buf = self.buf
+        buf.append(data)
+        start = self.next_out
+        n = buf.end - self._ahead - start
+        if n <= 0:
+            return None
+        out = self.filter.process(buf.window(start - self._hist, start + n + self._ahead), start, n)
+        self.next_out = start + n
+        buf.trim(start + n - self._hist)
+        return out
+
+
+class Pipeline:
+    """Look-ahead ring buffers and the filter chain of one performer."""
+
+    def __init__(
+        self,
+        skeleton: Skeleton,
+        chain: ChainConfig,
+        fps: float | None = None,
+        aux_size: int = 0,
+        performer: str = "",
+    ) -> None:
+        self.performer = performer
+        self.chain = chain
+        self.fps = float(fps or chain.fps)
+        self.layout = Layout(skeleton, aux_size)
+        self.ctx = FilterContext(skeleton, self.layout, self.fps, frames_for_ms(chain.ramp_ms, self.fps))
+        self.filters: list[Filter] = [FILTERS[name](self.ctx, chain.filters[name]) for name in chain.order]
+        self.runners = [StageRunner(f, self.layout.width) for f in self.filters]
+        self.lookahead = sum(f.lookahead for f in self.filters)
+        self._meta = RollingArray((self.layout.meta_width,), self.lookahead + 1)
+        for f in self.filters:
+            f.times = self._times
+        self.bypass = False
+        self.n_in = 0
+        self.n_out = 0
+        self.closed = False
+        self._prev_rot: F64 | None = None
+        self._last: FrameBlock | None = None
+        self._raw = RollingArray((self.layout.width,), self.lookahead + 1)
+
+    # -- introspection ---------------------------------------------------------------------------------------
+    @property
+    def lookahead_ms(self) -> float:
+        return self.lookahead * 1000.0 / self.fps
+
+    def lookahead_by_filter(self) -> dict[str, int]:
+        return {f.name: f.lookahead for f in self.filters}
+
+    def filter(self, name: str) -> Filter:
+        for f in self.filters:
+            if f.name == name:
+                return f
+        raise KeyError(name)
+
+    # -- live control ----------------------------------------------------------------------------------------
+    def validate_update(self, changes: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+        """Check a whole change set (``{filter: {param: value}}``) without applying any of it."""
+        clean: dict[str, dict[str, Any]] = {}
+        for fname, params in changes.items():
+            if fname not in FILTERS:
+                raise ConfigError(fname, params, "a filter: " + ", ".join(FILTERS))
+            if fname not in self.chain.order:
+                raise ConfigError(fname, params, "a filter in this performer's chain: " + ", ".join(self.chain.order))
+            cls = FILTERS[fname]
+            clean[fname] = {}
+            for key, value in params.items():
+                try:
+                    spec = cls.spec(key)
+                except KeyError:
+                    raise ConfigError(f"{fname}.{key}", value,
+                                      f"{fname} has " + ", ".join(p.name for p in cls.PARAMS)) from None
+                v = spec.validate(value, f"{fname}.{key}")
+                if not spec.live:
+                    if v == self.filter(fname).params[key]:
+                        continue
+                    raise ConfigError(f"{fname}.{key}", value, "structural: changing it rebuilds the pipeline")
+                clean[fname][key] = v
+        if "timing" in clean and clean["timing"].get("mode") == "retime" and not self.filter("timing").lookahead:
+            raise ConfigError("timing.mode", "retime", "retime needs look-ahead reserved when the pipeline is built")
+        return clean
+
+    def update(self, changes: Mapping[str, Mapping[str, Any]]) -> None:
+        """Validate the whole change set, then apply it (all or nothing). Numbers ramp over ``ramp_ms``."""
+        clean = self.validate_update(changes)
+        for fname, params in clean.items():
+            if params:
+                self.filter(fname).update(params)
+
+    # -- streaming -------------------------------------------------------------------------------------------
+    def _times(self, a: int, b: int) -> F64:
+        return self._meta.window(a, b)[:, 0]
+
+    def _ingest(self, block: FrameBlock) -> F64:
+        """Validated, hemisphere-continuous copy of the block's data rows."""
+        lay = block.layout
+        if lay.width != self.layout.width or lay.meta_width != self.layout.meta_width:
+            raise FrameError("frame layout does not match this performer's skeleton")
+        data = block.data
+        meta = block.meta
+        if np.count_nonzero(np.isfinite(data)) != data.size or np.count_nonzero(np.isfinite(meta)) != meta.size:
+            raise FrameError("frame holds NaN or infinite values")
+        rot = lay.rot_view(data)
+        if np.count_nonzero(np.abs(np.vecdot(rot, rot) - 1.0) > 0.05):
+            raise FrameError("rotation is not a unit quaternion")
+        data = data.copy()
+        rot = lay.rot_view(data)
+        prev = self._prev_rot
+        if len(data) == 1 and prev is not None:
+            neg = np.vecdot(rot[0], prev) < 0.0
+            if np.count_nonzero(neg):
+                rot[0, neg] *= -1.0
+        else:
+            rot[:], _ = Q.continuous(rot, prev)
+        self._prev_rot = rot[-1].copy()
+        return data
+
+    def _run(self, block: FrameBlock) -> FrameBlock:
+        data: F64 | None = self._ingest(block)
+        self._raw.append(block.data)
+        self._meta.append(block.meta)
+        for runner in self.runners:
+            assert data is not None
+            data = runner.push(data)
+            if data is None:
+                return FrameBlock.empty(self.layout, 0)
+        assert data is not None
+        k = len(data)
+        a = self.n_out
+        raw = self._raw.window(a, a + k)
+        if self.bypass:
+            out = raw.copy()
+        else:
+            out = data.copy()
+            rot = self.layout.rot_view(out)
+            rot[:] = align_to(rot, self.layout.rot_view(raw))
+        meta = self._meta.window(a, a + k).copy()
+        self._raw.trim(a + k)
+        self._meta.trim(a + k)
+        self.n_out = a + k
+        return FrameBlock(self.layout, meta, out)
+
+    def push_block(self, block: FrameBlock) -> FrameBlock:
+        """Feed ``n`` frames; returns the frames that became ready (possibly none)."""
+        if self.closed:
+            raise FrameError("pipeline already flushed")
+        if len(block) == 0:
+            return FrameBlock.empty(self.layout, 0)
+        out = self._run(block)
+        self.n_in += len(block)
+        self._last = block
+        return out
+
+    def push(self, frame: Frame) -> list[Frame]:
+        """Feed one frame; returns the frames that became ready (0 while warming up, then 1)."""
+        return self.push_block(frame.as_block()).frames()
+
+    def flush(self) -> FrameBlock:
+        """End of stream: drain the look-ahead and return the remaining frames."""
+        if self.closed or self._last is None:
+            self.closed = True
+            return FrameBlock.empty(self.layout, 0)
+        self.closed = True
+        remaining = self.n_in - self.n_out
+        if remaining <= 0:
+            return FrameBlock.empty(self.layout, 0)
+        last = self._last[len(self._last) - 1 :]
+        pad = FrameBlock(self.layout, np.repeat(last.meta, self.lookahead, axis=0),
+                         np.repeat(last.data, self.lookahead, axis=0))
+        pad.meta[:, 0] = last.meta[0, 0] + np.arange(1, self.lookahead + 1) / self.fps
+        out = self._run(pad)
+        return out[:remaining]
