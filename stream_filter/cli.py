@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     dp = sub.add_parser("demo", help="the built-in synthetic performer through the cartoony chain")
     dp.add_argument("--bvh", metavar="FILE", help="use this take instead of the synthetic performer")
     dp.add_argument("--seconds", type=float, default=10.0, help="length of the synthetic take (offline demo)")
+    dp.add_argument("--offline", action="store_true",
+                    help="process a take offline and print the quality report instead of serving it live")
     _add_config_args(dp)
     return parser
 

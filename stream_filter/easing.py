@@ -14,7 +14,7 @@ from typing import Final
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["TYPES", "FUNCTIONS", "ease", "easing"]
+__all__ = ["TYPES", "FUNCTIONS", "ease", "easing", "easing_scalar"]
 
 F64 = NDArray[np.float64]
 Curve = Callable[[F64], F64]
@@ -24,7 +24,7 @@ FUNCTIONS: Final = ("sine", "quad", "cubic", "quart", "expo")
 
 
 def _sine_in(n: F64) -> F64:
-    return 1.0 - np.cos(np.pi * n / 2.0)
+    return np.where(n >= 1.0, 1.0, 1.0 - np.cos(np.pi * n / 2.0))  # cos(π/2) is 6e-17, not 0
 
 
 def _sine_out(n: F64) -> F64:
@@ -105,6 +105,66 @@ _CURVES: Final[dict[tuple[str, str], Curve]] = {
     ("out", "expo"): _expo_out,
     ("both", "expo"): _expo_both,
 }
+
+
+def _scalar(kind: str, function: str) -> Callable[[float], float]:
+    """The same curve on one Python float (no numpy call: the per-frame path uses it)."""
+    import math
+
+    def sine(n: float) -> float:
+        if kind == "in":
+            return 1.0 if n >= 1.0 else 1.0 - math.cos(math.pi * n / 2.0)
+        if kind == "out":
+            return math.sin(math.pi * n / 2.0)
+        return -(math.cos(math.pi * n) - 1.0) / 2.0
+
+    def power(p: int) -> Callable[[float], float]:
+        def f(n: float) -> float:
+            if kind == "in":
+                return n**p
+            if kind == "out":
+                return 1.0 - (1.0 - n) ** p if p % 2 == 0 else (n - 1.0) ** p + 1.0
+            m = 2.0 * n
+            if m < 1.0:
+                return m**p / 2.0
+            return ((m - 2.0) ** p + 2.0) / 2.0 if p % 2 else -((m - 2.0) ** p - 2.0) / 2.0
+
+        return f
+
+    def quad(n: float) -> float:
+        if kind == "in":
+            return n * n
+        if kind == "out":
+            return -n * (n - 2.0)
+        if n < 0.5:
+            return 2.0 * n * n
+        m = 2.0 * n - 1.0
+        return -(m * (m - 2.0) - 1.0) / 2.0
+
+    def expo(n: float) -> float:
+        if kind == "in":
+            return 0.0 if n == 0.0 else 2.0 ** (10.0 * (n - 1.0))
+        if kind == "out":
+            return 1.0 if n == 1.0 else 1.0 - 2.0 ** (-10.0 * n)
+        if n in (0.0, 1.0):
+            return n
+        m = 2.0 * n
+        return 2.0 ** (10.0 * (m - 1.0)) / 2.0 if m < 1.0 else (2.0 - 2.0 ** (-10.0 * (m - 1.0))) / 2.0
+
+    table: dict[str, Callable[[float], float]] = {
+        "sine": sine, "quad": quad, "cubic": power(3), "quart": power(4), "expo": expo,
+    }
+    return table[function]
+
+
+_SCALAR: Final[dict[tuple[str, str], Callable[[float], float]]] = {
+    (k, f): _scalar(k, f) for k in TYPES for f in FUNCTIONS
+}
+
+
+def easing_scalar(kind: str, function: str) -> Callable[[float], float]:
+    """``E`` for one float; agrees with :func:`easing` to the last bit or two."""
+    return _SCALAR[(kind, function)]
 
 
 def easing(kind: str, function: str) -> Curve:

@@ -39,8 +39,11 @@ class ConfigError(StreamFilterError):
         self.value = value
         self.allowed = allowed
         self.source = source
-        where = f"{source}: " if source else ""
-        super().__init__(f"{where}{key} = {value!r} is not valid: {allowed}")
+        super().__init__(key, value, allowed)
+
+    def __str__(self) -> str:  # built on demand: the loader fills in ``source`` after the fact
+        where = f"{self.source}: " if self.source else ""
+        return f"{where}{self.key} = {self.value!r} is not valid: {self.allowed}"
 
 
 class ConfigErrors(ConfigError):
@@ -49,8 +52,11 @@ class ConfigErrors(ConfigError):
     def __init__(self, errors: Iterable[ConfigError]) -> None:
         self.errors = list(errors)
         first = self.errors[0]
-        StreamFilterError.__init__(self, "\n".join(str(e) for e in self.errors))
+        StreamFilterError.__init__(self, *(e.key for e in self.errors))
         self.key, self.value, self.allowed, self.source = first.key, first.value, first.allowed, first.source
+
+    def __str__(self) -> str:
+        return "\n".join(str(e) for e in self.errors)
 
 
 class UsageError(StreamFilterError):

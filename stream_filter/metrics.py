@@ -135,18 +135,19 @@ def peak_gain(x_in: F64, x_out: F64, skip: int = 0) -> float:
 
 def anticipation_overshoot(x_in: F64, x_out: F64) -> tuple[float, float]:
     """For one movement from ``x_in[0]`` to ``x_in[-1]``: how far the output goes against the movement
-    before it starts, and past its end after it stops, each divided by the amplitude."""
+    around its start, and past its end around its stop, each divided by the amplitude.
+
+    "Around" means on either side of the moment the input is halfway: the dip of an anticipating filter
+    straddles the onset, so only looking before the first moving sample would miss part of it."""
     start, end = float(x_in[0]), float(x_in[-1])
     amp = end - start
     if amp == 0:
         return 0.0, 0.0
     sign = math.copysign(1.0, amp)
-    moving = np.flatnonzero(np.abs(x_in - start) > 1e-12)
-    onset = int(moving[0]) if len(moving) else len(x_in)
-    settled = np.flatnonzero(np.abs(x_in - end) > 1e-12)
-    stop = int(settled[-1]) + 1 if len(settled) else 0
-    before = (x_out[: onset + 1] - start) * sign
-    after = (x_out[stop:] - end) * sign
+    progress = (x_in - start) * sign / abs(amp)
+    mid = int(np.argmax(progress >= 0.5))
+    before = (x_out[:mid] - start) * sign
+    after = (x_out[mid:] - end) * sign
     anticipation = max(0.0, -float(before.min())) / abs(amp) if len(before) else 0.0
     overshoot = max(0.0, float(after.max())) / abs(amp) if len(after) else 0.0
     return anticipation, overshoot

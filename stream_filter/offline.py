@@ -34,14 +34,15 @@ F64 = NDArray[np.float64]
 def looks_like_tpose(frames: FrameBlock) -> bool:
     """Is frame 0 a synthetic rest pose glued onto the take (as in the CMU conversions)?
 
-    True when the jump from frame 0 to 1 is over 30° on some joint and over ten times the largest
-    frame-to-frame change in the rest of the clip."""
+    The whole body jumps from frame 0 to frame 1: the median joint turns by over 5° and by more than
+    three times the largest median frame-to-frame turn in the rest of the clip. (A per-joint maximum
+    would be fooled by single glitching joints, which real takes have.)"""
     if len(frames) < 3:
         return False
     rot = frames.rot
-    first = Q.angle_between(rot[0], rot[1]).max()
-    rest = Q.angle_between(rot[1:-1], rot[2:]).max()
-    return bool(first > math.radians(30.0) and first > 10.0 * rest)
+    first = float(np.median(Q.angle_between(rot[0], rot[1])))
+    rest = float(np.median(Q.angle_between(rot[1:-1], rot[2:]), axis=1).max())
+    return first > math.radians(5.0) and first > 3.0 * rest
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ stages keep running, so switching back is seamless).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -31,7 +32,7 @@ from . import quat as Q
 from .config import ChainConfig
 from .errors import ConfigError, FrameError
 from .filters import FILTERS, Filter, FilterContext
-from .filters.base import align_to, frames_for_ms
+from .filters.base import frames_for_ms
 from .pose import Frame, FrameBlock, Layout, Skeleton
 from .ring import RollingArray
 
@@ -41,27 +42,34 @@ F64 = NDArray[np.float64]
 
 
 class StageRunner:
-    """Buffers one filter's input rows and calls it on every window that has become complete."""
+    """Buffers one filter's input rows and calls it on every window that has become complete.
 
-    __slots__ = ("_ahead", "_hist", "buf", "filter", "next_out", "started")
+    A filter with neither look-ahead nor history needs no buffer: it is called on the incoming rows
+    directly."""
+
+    __slots__ = ("filter", "buf", "next_out", "started", "_hist", "_ahead", "_direct")
 
     def __init__(self, flt: Filter, width: int) -> None:
         self.filter = flt
         self._hist = flt.history
         self._ahead = flt.lookahead
+        self._direct = flt.history == 0 and flt.lookahead == 0
         self.buf = RollingArray((width,), keep=flt.history + flt.lookahead + 1, origin=-flt.history)
         self.next_out = 0
         self.started = False
 
     def push(self, data: F64) -> F64 | None:
         """Take input rows; return the output rows that became ready (or ``None``)."""
+        start = self.next_out
+        if self._direct:
+            self.next_out = start + len(data)
+            return self.filter.process(data, start, len(data))
         if not self.started:
             if self._hist:
                 self.buf.append(np.repeat(data[:1], self._hist, axis=0))
             self.started = True
         buf = self.buf
         buf.append(data)
-        start = self.next_out
         n = buf.end - self._ahead - start
         if n <= 0:
             return None
@@ -81,16 +89,18 @@ class Pipeline:
         fps: float | None = None,
         aux_size: int = 0,
         performer: str = "",
+        registry: Mapping[str, type[Filter]] | None = None,
     ) -> None:
         self.performer = performer
         self.chain = chain
         self.fps = float(fps or chain.fps)
         self.layout = Layout(skeleton, aux_size)
         self.ctx = FilterContext(skeleton, self.layout, self.fps, frames_for_ms(chain.ramp_ms, self.fps))
-        self.filters: list[Filter] = [FILTERS[name](self.ctx, chain.filters[name]) for name in chain.order]
+        registry = FILTERS if registry is None else registry
+        self.filters: list[Filter] = [registry[name](self.ctx, chain.filters[name]) for name in chain.order]
         self.runners = [StageRunner(f, self.layout.width) for f in self.filters]
         self.lookahead = sum(f.lookahead for f in self.filters)
-        self._meta = RollingArray((self.layout.meta_width,), self.lookahead + 1)
+        self._held = RollingArray((self.layout.meta_width + self.layout.width,), self.lookahead + 1)
         for f in self.filters:
             f.times = self._times
         self.bypass = False
@@ -99,7 +109,6 @@ class Pipeline:
         self.closed = False
         self._prev_rot: F64 | None = None
         self._last: FrameBlock | None = None
-        self._raw = RollingArray((self.layout.width,), self.lookahead + 1)
 
     # -- introspection ---------------------------------------------------------------------------------------
     @property
@@ -151,27 +160,30 @@ class Pipeline:
 
     # -- streaming -------------------------------------------------------------------------------------------
     def _times(self, a: int, b: int) -> F64:
-        return self._meta.window(a, b)[:, 0]
+        return self._held.window(a, b)[:, 0]
 
     def _ingest(self, block: FrameBlock) -> F64:
-        """Validated, hemisphere-continuous copy of the block's data rows."""
+        """Validated, hemisphere-continuous copy of the block's data rows.
+
+        One reduction each answers "any NaN or infinity?" (a sum is finite only if every term is, barring
+        an overflow that only absurd values reach) and "any non-unit quaternion?"."""
         lay = block.layout
         if lay.width != self.layout.width or lay.meta_width != self.layout.meta_width:
             raise FrameError("frame layout does not match this performer's skeleton")
         data = block.data
-        meta = block.meta
-        if np.count_nonzero(np.isfinite(data)) != data.size or np.count_nonzero(np.isfinite(meta)) != meta.size:
+        if not (math.isfinite(float(data.sum())) and math.isfinite(float(block.meta.sum()))):
             raise FrameError("frame holds NaN or infinite values")
         rot = lay.rot_view(data)
-        if np.count_nonzero(np.abs(np.vecdot(rot, rot) - 1.0) > 0.05):
+        norms = np.vecdot(rot, rot)
+        if norms.min() < 0.9025 or norms.max() > 1.1025:  # |q| outside [0.95, 1.05]
             raise FrameError("rotation is not a unit quaternion")
         data = data.copy()
         rot = lay.rot_view(data)
         prev = self._prev_rot
         if len(data) == 1 and prev is not None:
-            neg = np.vecdot(rot[0], prev) < 0.0
-            if np.count_nonzero(neg):
-                rot[0, neg] *= -1.0
+            dots = np.vecdot(rot[0], prev)
+            if dots.min() < 0.0:
+                rot[0, dots < 0.0] *= -1.0
         else:
             rot[:], _ = Q.continuous(rot, prev)
         self._prev_rot = rot[-1].copy()
@@ -179,8 +191,10 @@ class Pipeline:
 
     def _run(self, block: FrameBlock) -> FrameBlock:
         data: F64 | None = self._ingest(block)
-        self._raw.append(block.data)
-        self._meta.append(block.meta)
+        m = self.layout.meta_width
+        held = self._held.extend(len(block))  # meta and raw data of each frame until it is output
+        held[:, :m] = block.meta
+        held[:, m:] = block.data
         for runner in self.runners:
             assert data is not None
             data = runner.push(data)
@@ -189,16 +203,18 @@ class Pipeline:
         assert data is not None
         k = len(data)
         a = self.n_out
-        raw = self._raw.window(a, a + k)
+        rows = self._held.window(a, a + k)
+        raw = rows[:, m:]
         if self.bypass:
             out = raw.copy()
         else:
             out = data.copy()
             rot = self.layout.rot_view(out)
-            rot[:] = align_to(rot, self.layout.rot_view(raw))
-        meta = self._meta.window(a, a + k).copy()
-        self._raw.trim(a + k)
-        self._meta.trim(a + k)
+            dots = np.vecdot(rot, self.layout.rot_view(raw))
+            if dots.min() < 0.0:  # back into the sender's hemisphere
+                rot[dots < 0.0] *= -1.0
+        meta = rows[:, :m].copy()
+        self._held.trim(a + k)
         self.n_out = a + k
         return FrameBlock(self.layout, meta, out)
 

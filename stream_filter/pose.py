@@ -140,10 +140,16 @@ class Layout:
     pos: slice | None = field(init=False)
     curves: slice = field(init=False)
     width: int = field(init=False)
+    n_joints: int = field(init=False)
+    n_curves: int = field(init=False)
+    meta_width: int = field(init=False)
 
     def __post_init__(self) -> None:
         j = self.skeleton.n_joints
         c = len(self.skeleton.curve_names)
+        object.__setattr__(self, "n_joints", j)
+        object.__setattr__(self, "n_curves", c)
+        object.__setattr__(self, "meta_width", 1 + self.aux_size)
         at = 3
         object.__setattr__(self, "root", slice(0, 3))
         object.__setattr__(self, "rot", slice(at, at + 4 * j))
@@ -156,18 +162,6 @@ class Layout:
         object.__setattr__(self, "curves", slice(at, at + c))
         at += c
         object.__setattr__(self, "width", at)
-
-    @property
-    def n_joints(self) -> int:
-        return self.skeleton.n_joints
-
-    @property
-    def n_curves(self) -> int:
-        return len(self.skeleton.curve_names)
-
-    @property
-    def meta_width(self) -> int:
-        return 1 + self.aux_size
 
     @cached_property
     def linear(self) -> NDArray[np.intp]:

@@ -149,7 +149,11 @@ def power(q: F64, t: ArrayLike, max_half: float | F64 | None = None) -> F64:
     if max_half is not None:
         half = np.minimum(half, max_half)
     out = np.empty(q.shape)
-    out[..., :3] = v * (np.sin(half) * np.copysign(1.0 / np.maximum(n, 1e-300), w))[..., None]
+    if max_half is not None and np.all(np.asarray(max_half) <= np.pi):
+        # sin(half) >= 0 for half in [0, pi], so the sign of w can be copied onto the ratio
+        out[..., :3] = v * np.copysign(np.sin(half) / (n + 1e-300), w)[..., None]
+    else:
+        out[..., :3] = v * (np.sin(half) * np.copysign(1.0 / (n + 1e-300), w))[..., None]
     out[..., 3] = np.cos(half)
     return out
 

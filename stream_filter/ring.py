@@ -36,7 +36,10 @@ class RollingArray:
         return self.end - self.start
 
     def append(self, rows: F64) -> None:
-        n = len(rows)
+        self.extend(len(rows))[:] = rows
+
+    def extend(self, n: int) -> F64:
+        """Make room for ``n`` new rows at the end and return them (uninitialised) to be filled in."""
         used = self.end - self.start
         if self._lo + used + n > len(self._store):
             if used + n > len(self._store):
@@ -47,8 +50,8 @@ class RollingArray:
                 self._store[:used] = self._store[self._lo : self._lo + used]
             self._lo = 0
         at = self._lo + used
-        self._store[at : at + n] = rows
         self.end += n
+        return self._store[at : at + n]
 
     def window(self, a: int, b: int) -> F64:
         """View of rows ``[a, b)``; valid until the next :meth:`append`."""

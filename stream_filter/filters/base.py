@@ -98,11 +98,21 @@ class Increments:
         self._j = n_joints
         self._keep = keep + 1
         self._layout = layout
-        self._lin = lin_cols if lin_cols is not None and len(lin_cols) else None
-        self._lin_contig = (
-            self._lin is not None and bool(np.all(np.diff(self._lin) == 1))
-        )
-        self.width = 3 * n_joints + (0 if self._lin is None else len(self._lin))
+        # linear columns as contiguous runs, so each is one slice (root, curves, ...)
+        self._runs: list[tuple[int, int, int]] = []  # (first column, last column + 1, offset in the row)
+        at = 3 * n_joints
+        if lin_cols is not None and len(lin_cols):
+            cols = [int(c) for c in lin_cols]
+            begin = prev = cols[0]
+            for c in [*cols[1:], None]:
+                if c is not None and c == prev + 1:
+                    prev = c
+                    continue
+                self._runs.append((begin, prev + 1, at))
+                at += prev + 1 - begin
+                if c is not None:
+                    begin = prev = c
+        self.width = at
         self._w: RollingArray | None = None
 
     def update(self, data: F64, a: int) -> None:
@@ -116,17 +126,11 @@ class Increments:
         i0 = lo - a
         prev = data[i0 : hi - a]
         nxt = data[i0 + 1 : hi - a + 1]
-        rot_prev = self._layout.rot_view(prev)
-        rot_next = self._layout.rot_view(nxt)
-        inc = Q.log_canonical(Q.mul_conj(rot_prev, rot_next)).reshape(hi - lo, 3 * self._j)
-        if self._lin is not None:
-            if self._lin_contig:
-                c0, c1 = int(self._lin[0]), int(self._lin[-1]) + 1
-                lin = nxt[:, c0:c1] - prev[:, c0:c1]
-            else:
-                lin = nxt[:, self._lin] - prev[:, self._lin]
-            inc = np.concatenate([inc, lin], axis=1)
-        self._w.append(inc)
+        rows = self._w.extend(hi - lo)
+        rel = Q.mul_conj(self._layout.rot_view(prev), self._layout.rot_view(nxt))
+        rows[:, : 3 * self._j] = Q.log_canonical(rel).reshape(hi - lo, 3 * self._j)
+        for c0, c1, at in self._runs:
+            np.subtract(nxt[:, c0:c1], prev[:, c0:c1], out=rows[:, at : at + c1 - c0])
 
     def window(self, a: int, b: int) -> F64:
         assert self._w is not None
@@ -203,7 +207,10 @@ class Filter(ABC):
     def ramping(self) -> bool:
         if self.weights.remaining:
             return True
-        return any(r.remaining for r in self._ramp_list)
+        for r in self._ramp_list:  # noqa: SIM110 - a plain loop: any() over a generator costs more per frame
+            if r.remaining:
+                return True
+        return False
 
     @abstractmethod
     def process(self, data: F64, start: int, n: int) -> F64:

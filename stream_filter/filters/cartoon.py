@@ -107,5 +107,5 @@ class Cartoon(Filter):
         out[:, 0:3] = x[:, 0:3] - gain_root * v[:, 3 * j : 3 * j + 3]
         if lay.n_curves:
             curves = lay.curves
-            out[:, curves] = np.clip(x[:, curves] - (big_a * wc) * v[:, 3 * j + 3 :], 0.0, 1.0)
+            out[:, curves] = np.minimum(np.maximum(x[:, curves] - (big_a * wc) * v[:, 3 * j + 3 :], 0.0), 1.0)
         return out

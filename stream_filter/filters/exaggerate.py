@@ -93,6 +93,7 @@ class Exaggerate(Filter):
         self.lin_cols = np.concatenate(cols)
         self.n_curves = lay.n_curves
         self._first: F64 | None = None
+        self._lin_base: F64 | None = None
         self._chan_prev: F64 | None = None
         self.rest_rot: F64 | None = None  # calibrated rest rotations (J, 4), or identity
         self.rest_root: F64 | None = None
@@ -122,6 +123,7 @@ class Exaggerate(Filter):
         """Use this pose as the ``rest`` base (live recalibration)."""
         self.rest_rot = np.array(rot, dtype=np.float64)
         self.rest_root = np.array(root, dtype=np.float64)
+        self._lin_base = None
 
     def _is_identity(self) -> bool:
         if self.ramping():
@@ -185,16 +187,19 @@ class Exaggerate(Filter):
         ext = self._extreme_bases(data, start, n) if self.base in ("min", "max", "center") else None
 
         # --- rotations
-        if self.base == "mean":
+        if isinstance(aj, float) and aj == 1.0 and isinstance(max_deg, float) and max_deg >= 180.0:
+            pass  # only the root or curves change: rotations stay exactly as they are
+        elif self.base == "mean":
             v = fir(self._inc.window(start - self.half, start + n + self.half - 1), self._ctaps)
             v = v.reshape(n, j, 3)
             d = clamp_half_angle(v * -aj3, max_deg)
             q = Q.mul(Q.mul(rot, Q.exp(v)), Q.exp(d))
-            self._inc.trim(start + n - self.half)
+            out[:, lay.rot] = q.reshape(n, 4 * j)
         elif ext is not None:
             q_ext = Q.exp(0.5 * ext[:, : 3 * j].reshape(n, j, 3))
             d = clamp_half_angle(Q.log_canonical(Q.mul_conj(q_ext, rot)) * aj3, max_deg)
             q = Q.mul(q_ext, Q.exp(d))
+            out[:, lay.rot] = q.reshape(n, 4 * j)
         else:
             # about a fixed pose: q' = q_b · (q_b⁻¹ q)^A, the half angle capped at max_angle/2
             max_half = np.radians(column(max_deg)) * 0.5
@@ -207,34 +212,45 @@ class Exaggerate(Filter):
                 q = Q.power(rot, aj, max_half)
             else:
                 q = Q.mul(q_b, Q.power(Q.mul_conj(q_b, rot), aj, max_half))
-        out[:, lay.rot] = q.reshape(n, 4 * j)
-
-        # --- linear channels: root, curves, optional positions
-        if not self.touch_pos and not self.n_curves and root_gain == 1.0 and self.base != "none":
-            return out  # root gain 1 about any base is the identity on the root
-        lin = x[:, self.lin_cols]
+            out[:, lay.rot] = q.reshape(n, 4 * j)
         if self.base == "mean":
-            b = fir(data[:, self.lin_cols], self._mask)
-        elif ext is not None:
-            b = ext[:, 3 * j :]
-        elif self.base == "first":
-            assert self._first is not None
-            b = self._first[self.lin_cols]
-        else:
-            b = np.zeros(len(self.lin_cols))
-            if self.base == "rest":
-                assert self._first is not None
-                b[:3] = self._first[:3] if self.rest_root is None else self.rest_root
-                if self.touch_pos:
-                    b[3 + self.n_curves :] = lay.skeleton.offsets[1:].ravel()
-        gain = np.empty((n, len(self.lin_cols)))
-        gain[:, :3] = column(root_gain)
+            self._inc.trim(start + n - self.half)
+
+        # --- linear channels: root, curves, optional positions (each a slice of the row)
+        lay_c = lay.curves
+        if root_gain == 1.0 and not self.n_curves and not self.touch_pos:
+            return out  # root gain 1 about any base is the identity on the root
+        b = self._linear_base(data, start, n, ext)
+        if root_gain != 1.0:
+            br = b[..., :3]
+            out[:, 0:3] = br + column(root_gain) * (x[:, 0:3] - br)
         if self.n_curves:
-            gain[:, 3 : 3 + self.n_curves] = 1.0 + wc * (column(amount) - 1.0)
+            bc = b[..., 3 : 3 + self.n_curves]
+            gc = 1.0 + wc * (column(amount) - 1.0)
+            cur = bc + gc * (x[:, lay_c] - bc)
+            out[:, lay_c] = np.minimum(np.maximum(cur, 0.0), 1.0)
         if self.touch_pos:
-            gain[:, 3 + self.n_curves :] = np.repeat(np.broadcast_to(aj, (n, j))[:, 1:], 3, axis=1)
-        res = b + gain * (lin - b)
-        if self.n_curves:
-            res[:, 3 : 3 + self.n_curves] = np.clip(res[:, 3 : 3 + self.n_curves], 0.0, 1.0)
-        out[:, self.lin_cols] = res
+            assert lay.pos is not None
+            bp = b[..., 3 + self.n_curves :]
+            gp = np.repeat(np.broadcast_to(aj, (n, j))[:, 1:], 3, axis=1)
+            out[:, lay.pos.start + 3 : lay.pos.stop] = bp + gp * (x[:, lay.pos.start + 3 : lay.pos.stop] - bp)
         return out
+
+    def _linear_base(self, data: F64, start: int, n: int, ext: F64 | None) -> F64:
+        """Base of the linear channels (root, curves, positions): ``(n, L)`` or ``(L,)`` when fixed."""
+        if self.base == "mean":
+            return fir(data[:, self.lin_cols], self._mask)
+        if ext is not None:
+            return ext[:, 3 * self.ctx.layout.n_joints :]
+        if self._lin_base is None:
+            assert self._first is not None
+            if self.base == "first":
+                b = self._first[self.lin_cols].copy()
+            else:
+                b = np.zeros(len(self.lin_cols))
+                if self.base == "rest":
+                    b[:3] = self._first[:3] if self.rest_root is None else self.rest_root
+                    if self.touch_pos:
+                        b[3 + self.n_curves :] = self.ctx.skeleton.offsets[1:].ravel()
+            self._lin_base = b
+        return self._lin_base

@@ -88,7 +88,7 @@ class Overlap(Filter):
         lo_i, hi_i, frac, exact = self._gather_plan(n)
         rot = lay.rot_view(data)
         q = rot[lo_i, self._cols]
-        if not exact.all():
+        if np.count_nonzero(exact) != exact.size:
             b = rot[hi_i, self._cols]
             q = np.where(exact[..., None], q, Q.slerp(q, b, frac))
         out = x.copy()

@@ -131,6 +131,7 @@ class SegmentTracker:
         self.baseline = baseline
         detector.shift = baseline // 2
         self.active: Segment | None = None
+        self.recent: deque[tuple[int, int]] = deque(maxlen=256)  # warped segments, for inspection
         self._fed = baseline  # next speed index to feed (m(i) needs rows i - baseline .. i)
 
     def feed_window(self, data: F64, a: int, layout: Layout, weights: Any, fps: float, root_weight: float,
@@ -158,6 +159,7 @@ class SegmentTracker:
             k, confirmed = keys[1]
             if confirmed <= known:
                 self.active = Segment(t, k, latch)
+                self.recent.append((t, k))
         return self.active
 
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..easing import FUNCTIONS, TYPES, easing
+from ..easing import FUNCTIONS, TYPES, easing_scalar
 from ..params import Param, per_frame
 from .base import Filter, FilterContext, frames_for_ms
 from .segments import KeyPoseDetector, SegmentTracker, sample_rows
@@ -36,8 +36,9 @@ class SlowInOut(Filter):
     name = "slow_in_out"
     PARAMS = (
         Param("amount", "float", 0.0, lo=0.0, hi=1.0, doc="how far spacing moves towards the easing curve"),
-        Param("type", "choice", "both", choices=TYPES, doc="in: accelerate out of key poses' neighbourhood "
-              "(concave), out: decelerate (convex), both: sigmoid"),
+        Param("type", "choice", "both", choices=TYPES,
+              doc="in: leave each key slowly and speed up (concave, ease-in); out: arrive slowly (convex, "
+                  "ease-out); both: sigmoid"),
         Param("function", "choice", "sine", choices=FUNCTIONS, doc="easing function family"),
         Param("min_segment_ms", "float", 100.0, lo=10.0, hi=5000.0, unit="ms",
               doc="shortest time between two key poses"),
@@ -78,7 +79,7 @@ class SlowInOut(Filter):
                                  self.ctx.skeleton.height)
         amount = per_frame(self.ramps["amount"].take(n), n)
         offsets = np.zeros(n)
-        latch = (self.params["type"], self.params["function"])
+        latch = easing_scalar(self.params["type"], self.params["function"])
         warped = False
         for i in range(n):
             t = start + i
@@ -87,8 +88,7 @@ class SlowInOut(Filter):
                 continue
             span = seg.t1 - seg.t0
             u = (t - seg.t0) / span
-            curve = easing(*seg.latched)
-            offsets[i] = span * amount[i] * (float(curve(np.array(u))) - u)
+            offsets[i] = span * amount[i] * (seg.latched(u) - u)
             warped = True
         x = self.center(data, n)
         if not warped:

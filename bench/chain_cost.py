@@ -1,0 +1,110 @@
+"""Chain cost: per-frame cost of the ``cartoony`` chain (31-joint CMU and 55-joint humanoid skeletons)
+against the per-joint Python loop of the same chain, and offline ``apply`` of the 25-second take."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+
+import numpy as np
+
+from stream_filter.bvh import read_bvh, write_bvh
+from stream_filter.config import load_config
+from stream_filter.offline import apply_clip
+from stream_filter.pipeline import Pipeline
+from stream_filter.pose import FrameBlock
+from stream_filter.synthetic import SyntheticPerformer
+
+from .baseline import LOOP_FILTERS
+from .run import Context, Row, median_us, suite, temp_path
+
+LONG_CLIP = "cmu_13_26_direct_traffic_wave.bvh"
+
+
+def _per_frame_ns(pipe: Pipeline, frames: FrameBlock, warm: int, count: int) -> tuple[list[int], list[FrameBlock]]:
+    """Push frames one at a time; time each push after ``warm`` frames."""
+    samples: list[int] = []
+    outs: list[FrameBlock] = []
+    clock = time.perf_counter_ns
+    for i in range(warm + count):
+        block = frames[i : i + 1]
+        t0 = clock()
+        out = pipe.push_block(block)
+        t1 = clock()
+        outs.append(out)
+        if i >= warm:
+            samples.append(t1 - t0)
+    return samples, outs
+
+
+def _frames_for(name: str, ctx: Context, n: int) -> tuple[FrameBlock, float]:
+    if name == "cmu31":
+        clip = read_bvh(ctx.data_dir / LONG_CLIP)
+        return clip.frames[1 : 1 + n], clip.fps
+    perf = SyntheticPerformer(fps=120.0)
+    return perf.frames(0, n), perf.fps
+
+
+@suite("chain")
+def chain_cost(ctx: Context) -> list[Row]:
+    rows: list[Row] = []
+    cfg = load_config(preset="cartoony")
+    count = 800 if ctx.quick else 3000
+    loop_count = 60 if ctx.quick else 300
+    warm = 200
+    for skel, label in (("cmu31", "31-joint CMU"), ("human55", "55-joint humanoid")):
+        frames, fps = _frames_for(skel, ctx, warm + count)
+        # correctness first: the loop baseline must produce the same frames
+        loop_pipe = Pipeline(frames.layout.skeleton, cfg.chain, fps, registry=LOOP_FILTERS)
+        vec_pipe = Pipeline(frames.layout.skeleton, cfg.chain, fps)
+        loop_ns, loop_out = _per_frame_ns(loop_pipe, frames, warm, loop_count)
+        vec_check = [vec_pipe.push_block(frames[i : i + 1]) for i in range(warm + loop_count)]
+        a = FrameBlock.concat(frames.layout, loop_out)
+        b = FrameBlock.concat(frames.layout, vec_check)
+        same = len(a) == len(b) and bool(np.allclose(a.data, b.data, rtol=0, atol=1e-9))
+        # then the vectorised chain on many frames (best of three passes of the median)
+        meds = []
+        for _ in range(1 if ctx.quick else 3):
+            pipe = Pipeline(frames.layout.skeleton, cfg.chain, fps)
+            ns, _ = _per_frame_ns(pipe, frames, warm, count)
+            meds.append(median_us(ns))
+        vec_us = min(meds)
+        loop_us = median_us(loop_ns)
+        rows.append(Row("chain", f"cartoony chain per frame, {label}", vec_us, "us",
+                        goal="<= 100 us", ok=vec_us <= 100.0,
+                        note=f"median of {count} single-frame pushes; best of {len(meds)} passes: "
+                             + ", ".join(f"{m:.1f}" for m in meds)))
+        rows.append(Row("chain", f"  vs per-joint Python loop, {label}", loop_us / vec_us, "x",
+                        baseline="per-joint loop", baseline_value=loop_us, ratio=loop_us / vec_us,
+                        goal=">= 20x", ok=loop_us / vec_us >= 20.0,
+                        note=f"loop median {loop_us:.0f} us over {loop_count} frames; outputs equal: {same}"))
+        neutral = load_config(preset="neutral")
+        pipe = Pipeline(frames.layout.skeleton, neutral.chain, fps)
+        ns, _ = _per_frame_ns(pipe, frames, warm, count // 2)
+        rows.append(Row("chain", f"neutral chain per frame, {label}", median_us(ns), "us",
+                        note="pipeline and buffering overhead with every filter idle"))
+    return rows
+
+
+@suite("offline")
+def offline_apply(ctx: Context) -> list[Row]:
+    cfg = load_config(preset="cartoony")
+    path = ctx.data_dir / LONG_CLIP
+    out_path = temp_path(".bvh")
+    times = []
+    duration = 0.0
+    try:
+        for _ in range(2 if ctx.quick else 5):
+            t0 = time.perf_counter()
+            clip = read_bvh(path)
+            out, _ = apply_clip(clip, cfg.chain)
+            write_bvh(out_path, out)
+            times.append(time.perf_counter() - t0)
+            duration = clip.duration
+    finally:
+        os.unlink(out_path)
+    t = statistics.median(times)
+    return [Row("offline", f"apply cartoony to {LONG_CLIP[:-4]} ({duration:.1f} s)", duration / t, "x rt",
+                baseline="real time", baseline_value=1.0, ratio=duration / t, goal=">= 50x", ok=duration / t >= 50,
+                note=f"read + filter + write, median of {len(times)}: {t * 1000:.0f} ms")]

@@ -1,0 +1,153 @@
+"""BVH reader and writer: every CMU clip round-trips value for value; other layouts; malformed files."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from conftest import MOCAP, clip
+
+from stream_filter import quat as Q
+from stream_filter.bvh import CMU_UNIT_M, BvhClip, parse_bvh, read_bvh, write_bvh
+from stream_filter.errors import BVHError
+
+
+def _round_trip(c: BvhClip, precision: int = 6) -> BvhClip:
+    buf = io.StringIO()
+    write_bvh(buf, c.with_frames(c.frames), precision=precision)
+    return parse_bvh(buf.getvalue())
+
+
+def test_every_clip_round_trips_value_identical(any_clip: BvhClip) -> None:
+    """read -> quaternions -> write -> read gives the same channel values (wrap-around, CRLF included)."""
+    again = _round_trip(any_clip)
+    assert again.skeleton.names == any_clip.skeleton.names
+    assert again.channels == any_clip.channels
+    assert np.array_equal(again.skeleton.offsets, any_clip.skeleton.offsets)
+    assert again.end_sites == any_clip.end_sites
+    assert again.frame_time_text == any_clip.frame_time_text
+    assert np.array_equal(again.motion, any_clip.motion)
+    assert again.newline == any_clip.newline
+
+
+def test_cmu_facts_from_the_data_readme(any_clip: BvhClip) -> None:
+    assert any_clip.skeleton.n_joints == 31
+    assert any_clip.motion.shape[1] == 96
+    assert any_clip.fps == pytest.approx(120.0, abs=0.01)
+    assert any_clip.skeleton.unit_m == pytest.approx(CMU_UNIT_M)
+    # unit quaternions, hemisphere-continuous along time
+    rot = any_clip.frames.rot
+    assert np.allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-12)
+    assert np.all(np.vecdot(rot[1:], rot[:-1]) >= 0.0)
+
+
+def test_crlf_file_is_detected_and_kept() -> None:
+    c = clip("cmu_13_26_direct_traffic_wave.bvh")
+    assert c.newline == "\r\n"
+    buf = io.StringIO()
+    write_bvh(buf, c)
+    assert buf.getvalue().count("\r\n") == buf.getvalue().count("\n")
+
+
+def test_angles_beyond_180_survive() -> None:
+    """cmu_13_26 has consecutive-frame jumps over 180 degrees and angles up to 448 (data README)."""
+    c = clip("cmu_13_26_direct_traffic_wave.bvh")
+    rot_cols = c.motion[:, 3:]  # the root's rotations included
+    assert np.abs(rot_cols).max() > 360.0
+    assert np.count_nonzero(np.abs(np.diff(rot_cols, axis=0)) > 180.0) == 12
+    again = _round_trip(c)
+    assert np.array_equal(again.motion, c.motion)
+
+
+def test_euler_to_quaternion_against_channel_order() -> None:
+    """A frame of Zrotation Yrotation Xrotation means Rz·Ry·Rx."""
+    c = clip("cmu_07_01_walk.bvh")
+    j = 2  # LeftUpLeg: 3 rotation channels starting at column 6 + 3*(j-1)
+    z, y, x = np.radians(c.motion[10, 6 + 3 * (j - 1) : 9 + 3 * (j - 1)])
+    expected = Q.mul(Q.mul(Q.from_axis_angle([0, 0, 1], z), Q.from_axis_angle([0, 1, 0], y)),
+                     Q.from_axis_angle([1, 0, 0], x))
+    got = c.frames.rot[10, j]
+    assert abs(abs(float(np.dot(got, expected))) - 1.0) < 1e-14
+
+
+OTHER = """HIERARCHY\r
+ROOT pelvis\r
+{\r
+  OFFSET 0 0 0\r
+  CHANNELS 6 Zrotation Xrotation Yrotation Xposition Yposition Zposition\r
+  JOINT arm\r
+  {\r
+    OFFSET 1.5 0 0\r
+    CHANNELS 6 Xposition Yposition Zposition Xrotation Yrotation Zrotation\r
+    End Site\r
+    {\r
+      OFFSET 1 0 0\r
+    }\r
+  }\r
+  JOINT leg\r
+  {\r
+    OFFSET 0 -1 0\r
+    CHANNELS 2 Yrotation Xrotation\r
+  }\r
+}\r
+MOTION\r
+Frames: 3\r
+Frame Time: 0.033333\r
+10 20 30 1 2 3 1.5 0.1 0 5 -190 170 15 25\r
+-170 80 400 1.1 2.2 3.3 1.6 0 0.2 0 0 0 -15 -25\r
+0 0 0 0 0 0 1.5 0 0 90 45 30 0.5 0.25\r
+"""
+
+
+def test_any_channel_order_position_channels_and_partial_rotations() -> None:
+    c = parse_bvh(OTHER)
+    assert c.skeleton.names == ("pelvis", "arm", "leg")
+    assert c.skeleton.has_positions
+    assert c.frames.root[1].tolist() == [1.1, 2.2, 3.3]
+    assert c.frames.pos is not None
+    assert c.frames.pos[0, 1].tolist() == [1.5, 0.1, 0.0]  # per-joint position channels
+    assert c.frames.pos[0, 2].tolist() == [0.0, -1.0, 0.0]  # no channels: the rest offset
+    again = _round_trip(c)
+    assert np.allclose(again.motion, c.motion, atol=5e-7)
+    assert again.newline == "\r\n"
+
+
+def test_two_rotation_channels_keep_what_the_file_can_hold() -> None:
+    c = parse_bvh(OTHER)
+    again = _round_trip(c)
+    assert np.allclose(again.motion[:, -2:], c.motion[:, -2:], atol=5e-7)
+
+
+@pytest.mark.parametrize(
+    ("text", "where"),
+    [
+        ("", "end of file"),
+        ("ROOT a\n", "expected HIERARCHY"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET 0 0\n", "OFFSET needs 3"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 2 Xrotation\n}\n", "CHANNELS says 2"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 1 Wrotation\n}\n", "unknown channel"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 1 Xrotation\n}\nMOTION\nFrames: 2\nFrame Time: 0.01\n1\n",
+         "should hold 2 frames"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 1 Xrotation\n}\nMOTION\nFrames: 1\nFrame Time: 0.01\nnan\n",
+         "non-finite"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 1 Xrotation\n}\nMOTION\nFrames: 1\nFrame Time: -1\n1\n",
+         "positive"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET 0 0 0\n CHANNELS 1 Xrotation\n}\n}\n", "expected MOTION"),
+        ("HIERARCHY\nROOT a\n{\n OFFSET x 0 0\n", "not a number"),
+    ],
+)
+def test_malformed_files_raise_bvh_error_with_reason(text: str, where: str) -> None:
+    with pytest.raises(BVHError, match=where):
+        parse_bvh(text)
+
+
+def test_truncated_real_file_raises() -> None:
+    text = (MOCAP / "cmu_09_01_run.bvh").read_text()
+    with pytest.raises(BVHError, match="MOTION should hold"):
+        parse_bvh(text[: len(text) // 2])
+
+
+def test_missing_file_is_an_input_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(BVHError, match="cannot read"):
+        read_bvh(tmp_path / "nope.bvh")

@@ -1,0 +1,194 @@
+"""The pipeline contract: exact L-frame delay, flush, identity, streaming equals offline, live updates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import PRESETS, clip
+from helpers import chain, run, run_chunked
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from stream_filter.bvh import BvhClip
+from stream_filter.errors import ConfigError, FrameError
+from stream_filter.pipeline import Pipeline
+from stream_filter.pose import FrameBlock
+from stream_filter.synthetic import SyntheticPerformer
+
+# each filter switched on over the neutral preset (every base/mode the filter has)
+FILTER_SETTINGS = {
+    "smooth": ["smooth.enabled=true", "smooth.beta=0.5", "smooth.min_cutoff=2.0"],
+    "exaggerate_rest": ["exaggerate.amount=1.4", "exaggerate.root=1.2", "exaggerate.joints={'@legs'=0.5}"],
+    "exaggerate_first": ["exaggerate.amount=1.4", "exaggerate.base='first'"],
+    "exaggerate_mean": ["exaggerate.amount=1.6", "exaggerate.base='mean'", "exaggerate.window_ms=300"],
+    "exaggerate_min": ["exaggerate.amount=1.3", "exaggerate.base='min'", "exaggerate.window_ms=200"],
+    "exaggerate_max": ["exaggerate.amount=1.3", "exaggerate.base='max'", "exaggerate.window_ms=200"],
+    "exaggerate_center": ["exaggerate.amount=1.3", "exaggerate.base='center'", "exaggerate.window_ms=200"],
+    "exaggerate_none": ["exaggerate.amount=0.8", "exaggerate.base='none'", "exaggerate.root=0.9"],
+    "slow_in_out": ["slow_in_out.amount=0.8", "slow_in_out.type='out'", "slow_in_out.function='cubic'"],
+    "steps": ["timing.mode='steps'", "timing.steps=3"],
+    "retime": ["timing.mode='retime'", "timing.max_lag_ms=40"],
+    "cartoon": ["cartoon.strength=1.0", "cartoon.sigma_ms=40", "cartoon.anticipation_ms=80"],
+    "overlap": ["overlap.delay_ms=12", "overlap.falloff=0.7"],
+}
+
+
+def _walk_frames(n: int = 260) -> tuple[FrameBlock, float]:
+    c = clip("cmu_07_01_walk.bvh")
+    return c.frames[1 : 1 + n], c.fps
+
+
+def _synthetic(n: int = 240) -> tuple[FrameBlock, float]:
+    p = SyntheticPerformer(fps=60.0)
+    return p.frames(0, n), p.fps
+
+
+# --------------------------------------------------------------------------------------------------------
+def test_output_is_exactly_lookahead_frames_behind() -> None:
+    frames, fps = _walk_frames(120)
+    cfg = chain(preset="cartoony")
+    pipe = Pipeline(frames.layout.skeleton, cfg, fps)
+    L = pipe.lookahead
+    assert L == round(300 * fps / 1000)  # cartoony: slow_in_out 200 ms + cartoon 100 ms
+    assert pipe.lookahead_ms == pytest.approx(L * 1000 / fps)
+    emitted = []
+    for i in range(len(frames)):
+        out = pipe.push(frames.frame(i))
+        emitted.append(len(out))
+        for f in out:  # frame k comes out when frame k + L goes in, carrying its own capture time
+            assert f.time == pytest.approx(frames.time[i - L])
+    assert emitted[:L] == [0] * L and emitted[L:] == [1] * (len(frames) - L)
+    rest = pipe.flush()
+    assert len(rest) == L
+    assert pipe.n_out == len(frames)
+
+
+def test_flush_on_empty_and_twice() -> None:
+    frames, fps = _walk_frames(10)
+    pipe = Pipeline(frames.layout.skeleton, chain(preset="cartoony"), fps)
+    assert len(pipe.flush()) == 0
+    pipe = Pipeline(frames.layout.skeleton, chain(preset="cartoony"), fps)
+    pipe.push_block(frames)
+    assert len(pipe.flush()) == len(frames)
+    assert len(pipe.flush()) == 0
+    with pytest.raises(FrameError):
+        pipe.push_block(frames)
+
+
+def test_neutral_is_exact_identity_on_every_clip(any_clip: BvhClip) -> None:
+    out = run(any_clip.frames, chain(preset="neutral"), any_clip.fps)
+    assert np.array_equal(out.data, any_clip.frames.data)
+    assert np.array_equal(out.meta, any_clip.frames.meta)
+
+
+def test_neutral_keeps_the_senders_hemisphere() -> None:
+    """Quaternion signs as sent come back as sent, even when the sender flips hemispheres."""
+    frames, fps = _walk_frames(100)
+    flipped = frames.copy()
+    rng = np.random.default_rng(5)
+    signs = np.where(rng.random(flipped.rot.shape[:2]) < 0.4, -1.0, 1.0)
+    flipped.rot[:] *= signs[..., None]
+    out = run(flipped, chain(preset="neutral"), fps)
+    assert np.array_equal(out.data, flipped.data)
+
+
+@pytest.mark.parametrize("name", list(FILTER_SETTINGS))
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cuts=st.lists(st.integers(1, 259), max_size=12))
+def test_streaming_equals_offline_for_every_filter(name: str, cuts: list[int]) -> None:
+    frames, fps = _walk_frames(260)
+    cfg = chain(*FILTER_SETTINGS[name])
+    whole = run(frames, cfg, fps)
+    parts = run_chunked(frames, cfg, fps, cuts)
+    assert np.array_equal(parts.data, whole.data)
+    assert not np.array_equal(whole.data, frames.data)  # the filter did something
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+@settings(max_examples=8, deadline=None)
+@given(cuts=st.lists(st.integers(1, 239), max_size=10), one_by_one=st.booleans())
+def test_streaming_equals_offline_for_every_preset(preset: str, cuts: list[int], one_by_one: bool) -> None:
+    frames, fps = _synthetic(240)
+    cfg = chain(preset=preset)
+    whole = run(frames, cfg, fps)
+    parts = run_chunked(frames, cfg, fps, list(range(1, 240)) if one_by_one else cuts)
+    assert np.array_equal(parts.data, whole.data)
+
+
+def test_frames_api_equals_block_api() -> None:
+    frames, fps = _synthetic(120)
+    cfg = chain(preset="cartoony")
+    pipe = Pipeline(frames.layout.skeleton, cfg, fps)
+    outs = []
+    for i in range(len(frames)):
+        outs += pipe.push(frames.frame(i))
+    got = np.array([f.data for f in outs] + list(pipe.flush().data))
+    assert np.array_equal(got, run(frames, cfg, fps).data)
+
+
+def test_bad_frames_are_rejected_and_leave_the_pipeline_usable() -> None:
+    frames, fps = _synthetic(40)
+    pipe = Pipeline(frames.layout.skeleton, chain(preset="cartoony"), fps)
+    got = len(pipe.push_block(frames[:20]))
+    bad = frames[20:21].copy()
+    bad.rot[0, 3] = np.nan
+    with pytest.raises(FrameError):
+        pipe.push_block(bad)
+    bad = frames[20:21].copy()
+    bad.rot[0, 3] *= 3.0
+    with pytest.raises(FrameError, match="unit quaternion"):
+        pipe.push_block(bad)
+    bad = frames[20:21].copy()
+    bad.curves[0, 0] = np.inf
+    with pytest.raises(FrameError):
+        pipe.push_block(bad)
+    got += len(pipe.push_block(frames[20:]))
+    got += len(pipe.flush())
+    assert got == pipe.n_out == pipe.n_in == 40
+
+
+def test_bypass_returns_the_raw_input_of_the_same_frame() -> None:
+    frames, fps = _synthetic(200)
+    pipe = Pipeline(frames.layout.skeleton, chain(preset="cartoony"), fps)
+    a = pipe.push_block(frames[:100])
+    pipe.bypass = True
+    b = pipe.push_block(frames[100:150])
+    pipe.bypass = False
+    c = pipe.push_block(frames[150:])
+    L = pipe.lookahead
+    assert np.array_equal(b.data, frames.data[100 - L : 150 - L])
+    assert not np.array_equal(a.data, frames.data[: 100 - L])
+    assert not np.array_equal(c.data, frames.data[150 - L : 200 - L])
+
+
+def test_live_update_is_all_or_nothing() -> None:
+    frames, fps = _synthetic(60)
+    pipe = Pipeline(frames.layout.skeleton, chain(preset="cartoony"), fps)
+    before = pipe.filter("exaggerate").params["amount"]
+    with pytest.raises(ConfigError, match="cartoon.strength"):
+        pipe.update({"exaggerate": {"amount": 2.0}, "cartoon": {"strength": -1}})
+    assert pipe.filter("exaggerate").params["amount"] == before
+    with pytest.raises(ConfigError, match="structural"):
+        pipe.update({"cartoon": {"sigma_ms": 80}})
+    with pytest.raises(ConfigError, match="nope"):
+        pipe.update({"exaggerate": {"nope": 1}})
+    pipe.update({"exaggerate": {"amount": 2.0}})
+    assert pipe.filter("exaggerate").params["amount"] == 2.0
+
+
+def test_parameter_changes_ramp_without_steps() -> None:
+    """A slider jump becomes a linear ramp over ramp_ms: the output moves by small steps only."""
+    fps = 100.0
+    frames, _ = _synthetic(300)
+    cfg = chain("ramp_ms=200", "chain=['exaggerate']")
+    pipe = Pipeline(frames.layout.skeleton, cfg, fps)
+    pipe.push_block(frames[:100])
+    amounts = []
+    pipe.update({"exaggerate": {"amount": 3.0}})
+    ramp = pipe.filter("exaggerate").ramps["amount"]
+    for i in range(100, 140):
+        pipe.push_block(frames[i : i + 1])
+        amounts.append(float(ramp.value))
+    steps = np.diff([1.0, *amounts])
+    assert np.allclose(steps[:20], 2.0 / 20)  # 200 ms at 100 fps = 20 frames of (3 - 1) / 20
+    assert amounts[19] == 3.0 and np.all(steps[20:] == 0.0)
