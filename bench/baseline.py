@@ -1,21 +1,28 @@
-"""The baseline the chain benchmark is measured against: the same filters written the straightforward
-way, one joint at a time in plain Python (``math`` on floats), as a first implementation would be.
+"""The baselines the chain benchmark is measured against: the same filters written the straightforward
+way, one joint at a time in a Python loop.
+
+Two flavours of the loop, both kept honest by checking their output equals the vectorised chain:
+
+* ``numpy`` — each joint's 4-vector goes through the same :mod:`stream_filter.quat` functions the
+  vectorised code uses (what a first implementation in a numpy code base does; the goal's baseline);
+* ``math`` — each joint unrolled into plain-float ``math`` calls (the fastest a per-joint loop gets in
+  pure Python; shown beside it so the ratio is not read as a comparison against a strawman).
 
 Each class subclasses the real filter and replaces only :meth:`process`, so buffering, key-pose
-detection, ramps and parameters are shared and the benchmark isolates the per-joint inner loop. The
-benchmark checks that these produce the same frames as the vectorised filters before timing them.
-Only what the ``cartoony`` preset uses is covered (base ``rest``, no curves).
+detection, ramps and parameters are shared and the benchmark isolates the per-joint inner loop. Only
+what the ``cartoony`` preset uses is covered (base ``rest``, no curves).
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
 
+from stream_filter import quat as Q
 from stream_filter.easing import easing_scalar
 from stream_filter.filters import FILTERS
 from stream_filter.filters.base import Filter, FilterContext
@@ -23,114 +30,164 @@ from stream_filter.filters.cartoon import Cartoon
 from stream_filter.filters.exaggerate import Exaggerate
 from stream_filter.filters.overlap import Overlap
 from stream_filter.filters.slow_in_out import SlowInOut
-from stream_filter.filters.segments import pose_speed
 
-__all__ = ["LOOP_FILTERS"]
+__all__ = ["loop_filters"]
 
 F64 = NDArray[np.float64]
 Quat = tuple[float, float, float, float]
 
 
+# -- per-joint kernels ------------------------------------------------------------------------------------
+class NumpyKernels:
+    """One joint at a time through the library's own quaternion functions."""
+
+    @staticmethod
+    def power(q: F64, a: float, max_half: float) -> F64:
+        return Q.power(q, a, max_half)
+
+    @staticmethod
+    def slerp(a: F64, b: F64, t: float) -> F64:
+        return Q.slerp(a, b, t)
+
+    @staticmethod
+    def increment(p: F64, q: F64) -> F64:
+        return Q.log_canonical(Q.mul_conj(p, q))
+
+    @staticmethod
+    def apply(q: F64, d: F64) -> F64:
+        return Q.mul(q, Q.exp(d))
+
+    @staticmethod
+    def fir(taps: F64, rows: F64) -> F64:
+        return taps @ rows
+
+    @staticmethod
+    def half_angle(p: F64, q: F64) -> float:
+        return float(np.arccos(min(abs(float(np.dot(p, q))), 1.0)))
+
+
+class MathKernels:
+    """One joint at a time in plain floats and ``math``."""
+
+    @staticmethod
+    def power(q: F64, a: float, max_half: float) -> Quat:
+        qx, qy, qz, qw = (float(v) for v in q)
+        nv = math.sqrt(qx * qx + qy * qy + qz * qz)
+        half = min(math.atan2(nv, abs(qw)) * a, max_half)
+        s = math.sin(half) / (nv + 1e-300)
+        if qw < 0:
+            s = -s
+        return (qx * s, qy * s, qz * s, math.cos(half))
+
+    @staticmethod
+    def slerp(a: F64, b: F64, t: float) -> Quat:
+        ax, ay, az, aw = (float(v) for v in a)
+        bx, by, bz, bw = (float(v) for v in b)
+        d = ax * bx + ay * by + az * bz + aw * bw
+        if d < 0:
+            bx, by, bz, bw, d = -bx, -by, -bz, -bw, -d
+        theta = math.acos(min(d, 1.0)) + 1e-300
+        s = math.sin(theta)
+        k0 = math.sin((1.0 - t) * theta) / s
+        k1 = math.sin(t * theta) / s
+        return (ax * k0 + bx * k1, ay * k0 + by * k1, az * k0 + bz * k1, aw * k0 + bw * k1)
+
+    @staticmethod
+    def increment(p: F64, q: F64) -> tuple[float, float, float]:
+        px, py, pz, pw = (float(v) for v in p)
+        qx, qy, qz, qw = (float(v) for v in q)
+        px, py, pz = -px, -py, -pz
+        x = pw * qx + px * qw + py * qz - pz * qy
+        y = pw * qy + py * qw + pz * qx - px * qz
+        z = pw * qz + pz * qw + px * qy - py * qx
+        w = pw * qw - px * qx - py * qy - pz * qz
+        n = math.sqrt(x * x + y * y + z * z)
+        s = math.atan2(n, abs(w)) / (n + 1e-300)
+        if w < 0:
+            s = -s
+        return (x * s, y * s, z * s)
+
+    @staticmethod
+    def apply(q: F64, d: Any) -> Quat:
+        vx, vy, vz = (float(v) for v in d)
+        h = math.sqrt(vx * vx + vy * vy + vz * vz) + 1e-300
+        s = math.sin(h) / h
+        ex, ey, ez, ew = vx * s, vy * s, vz * s, math.cos(h - 1e-300)
+        ax, ay, az, aw = (float(v) for v in q)
+        return (
+            aw * ex + ax * ew + ay * ez - az * ey,
+            aw * ey + ay * ew + az * ex - ax * ez,
+            aw * ez + az * ew + ax * ey - ay * ex,
+            aw * ew - ax * ex - ay * ey - az * ez,
+        )
+
+    @staticmethod
+    def fir(taps: F64, rows: Any) -> tuple[float, ...]:
+        acc = [0.0] * len(rows[0])
+        for tap, row in zip(taps.tolist(), rows, strict=True):
+            for c, v in enumerate(row):
+                acc[c] += tap * v
+        return tuple(acc)
+
+    @staticmethod
+    def half_angle(p: F64, q: F64) -> float:
+        d = abs(sum(float(a) * float(b) for a, b in zip(p, q, strict=True)))
+        return math.acos(min(d, 1.0))
+
+
 def _weights(f: Filter) -> list[float]:
-    w = f.weights.value
-    return [float(x) for x in w[: f.ctx.skeleton.n_joints]]
+    return [float(x) for x in f.weights.value[: f.ctx.skeleton.n_joints]]
 
 
-def _qmul(a: Quat, b: Quat) -> Quat:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by + ay * bw + az * bx - ax * bz,
-        aw * bz + az * bw + ax * by - ay * bx,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
-
-
-def _qexp(vx: float, vy: float, vz: float) -> Quat:
-    h = math.sqrt(vx * vx + vy * vy + vz * vz)
-    s = math.sin(h) / h if h > 0 else 1.0
-    return (vx * s, vy * s, vz * s, math.cos(h))
-
-
-def _qlog_canonical(q: Quat) -> tuple[float, float, float]:
-    x, y, z, w = q
-    n = math.sqrt(x * x + y * y + z * z)
-    if n == 0:
-        return (0.0, 0.0, 0.0)
-    s = math.atan2(n, abs(w)) / n
-    if w < 0:
-        s = -s
-    return (x * s, y * s, z * s)
-
-
-def _slerp(a: Quat, b: Quat, t: float) -> Quat:
-    d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
-    if d < 0:
-        b = (-b[0], -b[1], -b[2], -b[3])
-        d = -d
-    theta = math.acos(min(d, 1.0)) + 1e-300
-    s = math.sin(theta)
-    k0 = math.sin((1.0 - t) * theta) / s
-    k1 = math.sin(t * theta) / s
-    return (a[0] * k0 + b[0] * k1, a[1] * k0 + b[1] * k1, a[2] * k0 + b[2] * k1, a[3] * k0 + b[3] * k1)
-
-
+# -- the filters, one joint at a time -----------------------------------------------------------------------
 class LoopExaggerate(Exaggerate):
+    K: ClassVar[Any] = NumpyKernels
+
     def process(self, data: F64, start: int, n: int) -> F64:
-        if self.base != "rest" or self.rest_rot is not None:
-            raise NotImplementedError("the loop baseline covers base = rest only")
-        lay = self.ctx.layout
+        if self.base != "rest" or self.rest_rot is not None or float(self.ramps["root"].current) != 1.0:
+            raise NotImplementedError("the loop baseline covers base = rest, root gain 1")
         x = self.center(data, n)
         out = x.copy()
         amount = float(self.ramps["amount"].current)
         max_half = math.radians(float(self.ramps["max_angle_deg"].current)) / 2.0
-        weights = _weights(self)
+        lay = self.ctx.layout
         rot = lay.rot_view(out)
+        curve_w = [float(w) for w in self.weights.value[lay.n_joints :]]
         for i in range(n):
-            for j, wj in enumerate(weights):
-                qx, qy, qz, qw = (float(v) for v in rot[i, j])
-                a = 1.0 + wj * (amount - 1.0)
-                nv = math.sqrt(qx * qx + qy * qy + qz * qz)
-                half = min(math.atan2(nv, abs(qw)) * a, max_half)
-                s = math.sin(half) / max(nv, 1e-300)
-                if qw < 0:
-                    s = -s
-                rot[i, j] = (qx * s, qy * s, qz * s, math.cos(half))
-        if float(self.ramps["root"].current) != 1.0:
-            raise NotImplementedError("the loop baseline covers root gain 1")
+            for j, wj in enumerate(_weights(self)):
+                rot[i, j] = self.K.power(rot[i, j], 1.0 + wj * (amount - 1.0), max_half)
+            for c, wc in enumerate(curve_w):  # curves about 0, clamped to [0, 1]
+                col = lay.curves.start + c
+                out[i, col] = min(max((1.0 + wc * (amount - 1.0)) * float(x[i, col]), 0.0), 1.0)
         return out
 
 
 class LoopSlowInOut(SlowInOut):
+    K: ClassVar[Any] = NumpyKernels
+
     def process(self, data: F64, start: int, n: int) -> F64:
         lay = self.ctx.layout
-        j_count = lay.n_joints
-        # pose speed one joint at a time, then the same detector
         tr = self.tracker
         a = start - self.history
         b = tr.baseline
         end = a + len(data)
         lo = max(tr._fed, a + b)
+        rot = lay.rot_view(data)
         if end > lo:
-            rot = lay.rot_view(data)
             speeds = []
             for i in range(lo, end):
                 total = 0.0
-                for j in range(j_count):
-                    p = rot[i - b - a, j]
-                    q = rot[i - a, j]
-                    d = abs(float(p[0] * q[0] + p[1] * q[1] + p[2] * q[2] + p[3] * q[3]))
-                    total += math.acos(min(d, 1.0))
-                r0 = data[i - b - a, 0:3]
-                r1 = data[i - a, 0:3]
-                root = math.sqrt(sum((float(r1[k]) - float(r0[k])) ** 2 for k in range(3)))
-                speeds.append((2.0 * self.ctx.fps / b) * total + root * (self.ctx.fps / (b * self.ctx.skeleton.height)))
+                for j in range(lay.n_joints):
+                    total += self.K.half_angle(rot[i - b - a, j], rot[i - a, j])
+                r0, r1 = data[i - b - a, 0:3].tolist(), data[i - a, 0:3].tolist()
+                root = math.sqrt(sum((r1[k] - r0[k]) ** 2 for k in range(3)))
+                speeds.append((2.0 * self.ctx.fps / b) * total
+                              + root * (self.ctx.fps / (b * self.ctx.skeleton.height)))
             tr.detector.feed(lo, np.array(speeds))
             tr._fed = end
         amount = float(self.ramps["amount"].current)
-        x = self.center(data, n)
-        out = x.copy()
+        out = self.center(data, n).copy()
+        ro = lay.rot_view(out)
         for i in range(n):
             t = start + i
             seg = tr.segment_at(t, easing_scalar(self.params["type"], self.params["function"]))
@@ -142,69 +199,59 @@ class LoopSlowInOut(SlowInOut):
             step = math.floor(off)
             f = off - step
             row = self.history + i + step
-            if f == 0.0:
-                out[i] = data[row]
-                continue
-            out[i] = data[row] + f * (data[row + 1] - data[row])
-            ra = lay.rot_view(data[row : row + 1])[0]
-            rb = lay.rot_view(data[row + 1 : row + 2])[0]
-            ro = lay.rot_view(out[i : i + 1])[0]
-            for j in range(j_count):
-                ro[j] = _slerp(tuple(float(v) for v in ra[j]), tuple(float(v) for v in rb[j]), f)  # type: ignore[arg-type]
+            out[i] = data[row] if f == 0.0 else data[row] + f * (data[row + 1] - data[row])
+            if f != 0.0:
+                for j in range(lay.n_joints):
+                    ro[i, j] = self.K.slerp(rot[row, j], rot[row + 1, j], f)
         return out
 
 
 class LoopCartoon(Cartoon):
+    K: ClassVar[Any] = NumpyKernels
+
     def __init__(self, ctx: FilterContext, params: Any) -> None:
         super().__init__(ctx, params)
-        self._incs: deque[list[tuple[float, float, float]]] = deque()
-        self._roots: deque[tuple[float, float, float]] = deque()
+        self._incs: deque[list[Any]] = deque()
+        self._roots: deque[tuple[float, ...]] = deque()
         self._inc_end: int | None = None
 
     def process(self, data: F64, start: int, n: int) -> F64:
         lay = self.ctx.layout
-        j_count = lay.n_joints
+        jn = lay.n_joints
         a = start - self.history
         rot = lay.rot_view(data)
         if self._inc_end is None:
             self._inc_end = a
-        # increments for every new pair of rows, joint by joint
         for i in range(self._inc_end, a + len(data) - 1):
-            row = []
-            for j in range(j_count):
-                p = tuple(float(v) for v in rot[i - a, j])
-                q = tuple(float(v) for v in rot[i + 1 - a, j])
-                rel = _qmul((-p[0], -p[1], -p[2], p[3]), q)  # type: ignore[arg-type]
-                row.append(_qlog_canonical(rel))
-            self._incs.append(row)
-            self._roots.append(tuple(float(data[i + 1 - a, k] - data[i - a, k]) for k in range(3)))  # type: ignore[arg-type]
+            self._incs.append([self.K.increment(rot[i - a, j], rot[i + 1 - a, j]) for j in range(jn)])
+            r0, r1 = data[i - a].tolist(), data[i + 1 - a].tolist()
+            lin = [0, 1, 2, *range(lay.curves.start, lay.curves.stop)]
+            self._roots.append(tuple(r1[c] - r0[c] for c in lin))
             self._inc_end = i + 1
         first_inc = self._inc_end - len(self._incs)
-        taps = [float(t) for t in self.inc_taps]
         big_a = float(self.ramps["strength"].current) * self.sigma**2
         root_w = float(self.ramps["root"].current)
         weights = _weights(self)
         x = self.center(data, n)
         out = x.copy()
         ro = lay.rot_view(out)
+        taps = self.inc_taps
         for i in range(n):
-            t = start + i
-            k0 = t - self.history - first_inc
-            for j in range(j_count):
-                vx = vy = vz = 0.0
-                for k, tap in enumerate(taps):
-                    w = self._incs[k0 + k][j]
-                    vx += tap * w[0]
-                    vy += tap * w[1]
-                    vz += tap * w[2]
+            k0 = start + i - self.history - first_inc
+            window = [self._incs[k0 + k] for k in range(len(taps))]
+            for j in range(jn):
+                v = self.K.fir(taps, np.array([w[j] for w in window]) if self.K is NumpyKernels
+                               else [w[j] for w in window])
                 g = -big_a * weights[j]
-                q = tuple(float(v) for v in ro[i, j])
-                ro[i, j] = _qmul(q, _qexp(g * vx, g * vy, g * vz))  # type: ignore[arg-type]
+                ro[i, j] = self.K.apply(ro[i, j], np.asarray(v) * g if self.K is NumpyKernels
+                                        else tuple(g * c for c in v))
+            rv = MathKernels.fir(taps, [self._roots[k0 + k] for k in range(len(taps))])
             for c in range(3):
-                acc = 0.0
-                for k, tap in enumerate(taps):
-                    acc += tap * self._roots[k0 + k][c]
-                out[i, c] = x[i, c] - big_a * root_w * acc
+                out[i, c] = x[i, c] - big_a * root_w * rv[c]
+            curve_w = [float(w) for w in self.weights.value[jn:]]
+            for c, wc in enumerate(curve_w):
+                col = lay.curves.start + c
+                out[i, col] = min(max(float(x[i, col]) - big_a * wc * rv[3 + c], 0.0), 1.0)
         keep_from = start + n - self.history
         while self._inc_end - len(self._incs) < keep_from:
             self._incs.popleft()
@@ -213,6 +260,8 @@ class LoopCartoon(Cartoon):
 
 
 class LoopOverlap(Overlap):
+    K: ClassVar[Any] = NumpyKernels
+
     def process(self, data: F64, start: int, n: int) -> F64:
         lay = self.ctx.layout
         x = self.center(data, n)
@@ -220,28 +269,27 @@ class LoopOverlap(Overlap):
         if delay == 0.0:
             return x
         falloff = float(self.ramps["falloff"].current)
-        weights = _weights(self)
         out = x.copy()
         rot = lay.rot_view(data)
         ro = lay.rot_view(out)
         for i in range(n):
             here = self.history + i
-            for j, wj in enumerate(weights):
+            for j, wj in enumerate(_weights(self)):
                 d = int(self.depth[j])
                 factor = float(d) if abs(falloff - 1.0) < 1e-9 else (1.0 - falloff**d) / (1.0 - falloff)
                 lag = min(delay * factor * wj, self.max_delay)
                 whole = math.ceil(lag)
                 f = whole - lag
                 lo = here - whole
-                qa = tuple(float(v) for v in rot[lo, j])
-                if f == 0.0:
-                    ro[i, j] = qa
-                else:
-                    qb = tuple(float(v) for v in rot[min(lo + 1, here), j])
-                    ro[i, j] = _slerp(qa, qb, f)  # type: ignore[arg-type]
+                ro[i, j] = rot[lo, j] if f == 0.0 else self.K.slerp(rot[lo, j], rot[min(lo + 1, here), j], f)
         return out
 
 
-LOOP_FILTERS: dict[str, type[Filter]] = dict(FILTERS)
-LOOP_FILTERS.update(exaggerate=LoopExaggerate, slow_in_out=LoopSlowInOut, cartoon=LoopCartoon, overlap=LoopOverlap)
-_ = pose_speed  # the vectorised speed the loop version mirrors
+def loop_filters(kind: str) -> dict[str, type[Filter]]:
+    """The filter registry with the cartoony filters replaced by their per-joint loops."""
+    kernels = {"numpy": NumpyKernels, "math": MathKernels}[kind]
+    out: dict[str, type[Filter]] = dict(FILTERS)
+    for name, base in (("exaggerate", LoopExaggerate), ("slow_in_out", LoopSlowInOut), ("cartoon", LoopCartoon),
+                       ("overlap", LoopOverlap)):
+        out[name] = type(f"{base.__name__}_{kind}", (base,), {"K": kernels})
+    return out

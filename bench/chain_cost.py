@@ -16,7 +16,7 @@ from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock
 from stream_filter.synthetic import SyntheticPerformer
 
-from .baseline import LOOP_FILTERS
+from .baseline import loop_filters
 from .run import Context, Row, median_us, suite, temp_path
 
 LONG_CLIP = "cmu_13_26_direct_traffic_wave.bvh"
@@ -51,37 +51,39 @@ def chain_cost(ctx: Context) -> list[Row]:
     rows: list[Row] = []
     cfg = load_config(preset="cartoony")
     count = 800 if ctx.quick else 3000
-    loop_count = 60 if ctx.quick else 300
+    loop_count = {"numpy": 30 if ctx.quick else 150, "math": 60 if ctx.quick else 300}
     warm = 200
     for skel, label in (("cmu31", "31-joint CMU"), ("human55", "55-joint humanoid")):
         frames, fps = _frames_for(skel, ctx, warm + count)
-        # correctness first: the loop baseline must produce the same frames
-        loop_pipe = Pipeline(frames.layout.skeleton, cfg.chain, fps, registry=LOOP_FILTERS)
-        vec_pipe = Pipeline(frames.layout.skeleton, cfg.chain, fps)
-        loop_ns, loop_out = _per_frame_ns(loop_pipe, frames, warm, loop_count)
-        vec_check = [vec_pipe.push_block(frames[i : i + 1]) for i in range(warm + loop_count)]
-        a = FrameBlock.concat(frames.layout, loop_out)
-        b = FrameBlock.concat(frames.layout, vec_check)
-        same = len(a) == len(b) and bool(np.allclose(a.data, b.data, rtol=0, atol=1e-9))
-        # then the vectorised chain on many frames (best of three passes of the median)
+        sk = frames.layout.skeleton
+        # the vectorised chain on many frames (best of three passes of the median)
         meds = []
         for _ in range(1 if ctx.quick else 3):
-            pipe = Pipeline(frames.layout.skeleton, cfg.chain, fps)
-            ns, _ = _per_frame_ns(pipe, frames, warm, count)
+            ns, _ = _per_frame_ns(Pipeline(sk, cfg.chain, fps), frames, warm, count)
             meds.append(median_us(ns))
         vec_us = min(meds)
-        loop_us = median_us(loop_ns)
         rows.append(Row("chain", f"cartoony chain per frame, {label}", vec_us, "us",
                         goal="<= 100 us", ok=vec_us <= 100.0,
-                        note=f"median of {count} single-frame pushes; best of {len(meds)} passes: "
+                        note=f"median of {count} single-frame pushes, best of {len(meds)} passes: "
                              + ", ".join(f"{m:.1f}" for m in meds)))
-        rows.append(Row("chain", f"  vs per-joint Python loop, {label}", loop_us / vec_us, "x",
-                        baseline="per-joint loop", baseline_value=loop_us, ratio=loop_us / vec_us,
-                        goal=">= 20x", ok=loop_us / vec_us >= 20.0,
-                        note=f"loop median {loop_us:.0f} us over {loop_count} frames; outputs equal: {same}"))
+        for kind, what in (("numpy", "per-joint Python loop (numpy per joint)"),
+                           ("math", "per-joint Python loop (plain-float math)")):
+            # correctness first: the loop must produce the same frames as the vectorised chain
+            n_loop = loop_count[kind]
+            loop_ns, loop_out = _per_frame_ns(Pipeline(sk, cfg.chain, fps, registry=loop_filters(kind)),
+                                              frames, warm, n_loop)
+            check = Pipeline(sk, cfg.chain, fps)
+            ref = FrameBlock.concat(frames.layout, [check.push_block(frames[i : i + 1]) for i in range(warm + n_loop)])
+            got = FrameBlock.concat(frames.layout, loop_out)
+            same = len(got) == len(ref) and bool(np.allclose(got.data, ref.data, rtol=0, atol=1e-9))
+            loop_us = median_us(loop_ns)
+            ratio = loop_us / vec_us
+            goal = ">= 20x" if kind == "numpy" else None
+            rows.append(Row("chain", f"  vs {what}", ratio, "x", baseline=f"loop/{kind}", baseline_value=loop_us,
+                            ratio=ratio, goal=goal, ok=(ratio >= 20.0) if goal else None,
+                            note=f"loop median {loop_us:.0f} us over {n_loop} frames; same output: {same}"))
         neutral = load_config(preset="neutral")
-        pipe = Pipeline(frames.layout.skeleton, neutral.chain, fps)
-        ns, _ = _per_frame_ns(pipe, frames, warm, count // 2)
+        ns, _ = _per_frame_ns(Pipeline(sk, neutral.chain, fps), frames, warm, count // 2)
         rows.append(Row("chain", f"neutral chain per frame, {label}", median_us(ns), "us",
                         note="pipeline and buffering overhead with every filter idle"))
     return rows

@@ -7,6 +7,7 @@ many frames and same-run ratios are what to compare, never an absolute number fr
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -101,10 +102,8 @@ def main(quick: bool = False, json_path: str | None = None, only: list[str] | No
     from . import chain_cost  # noqa: F401
 
     for extra in ("codec", "relay", "mqtt_relay"):
-        try:
+        with contextlib.suppress(ImportError):
             __import__(f"bench.{extra}")
-        except ImportError:
-            pass
     pinned = pin_one_core()
     ctx = Context(quick=quick, data_dir=Path(os.environ.get("STREAM_FILTER_MOCAP", DATA)))
     info = {

@@ -47,7 +47,7 @@ class StageRunner:
     A filter with neither look-ahead nor history needs no buffer: it is called on the incoming rows
     directly."""
 
-    __slots__ = ("filter", "buf", "next_out", "started", "_hist", "_ahead", "_direct")
+    __slots__ = ("_ahead", "_direct", "_hist", "buf", "filter", "next_out", "started")
 
     def __init__(self, flt: Filter, width: int) -> None:
         self.filter = flt
@@ -171,7 +171,9 @@ class Pipeline:
         if lay.width != self.layout.width or lay.meta_width != self.layout.meta_width:
             raise FrameError("frame layout does not match this performer's skeleton")
         data = block.data
-        if not (math.isfinite(float(data.sum())) and math.isfinite(float(block.meta.sum()))):
+        meta = block.meta
+        finite_meta = math.isfinite(float(meta[0, 0])) if meta.size == 1 else math.isfinite(float(meta.sum()))
+        if not (finite_meta and math.isfinite(float(data.sum()))):
             raise FrameError("frame holds NaN or infinite values")
         rot = lay.rot_view(data)
         norms = np.vecdot(rot, rot)

@@ -66,23 +66,39 @@ def _product_table() -> NDArray[np.float64]:
 
 _MUL: Final = _product_table()
 _MUL3: Final = _MUL.reshape(4, 4, 4)
-_MUL_CONJ: Final = _MUL * np.repeat(_CONJ, 4)[:, None]  # rows of a's vector part negated
+
+
+def _left_table(conj_a: bool) -> NDArray[np.float64]:
+    """The 4x16 matrix T with ``(a @ T).reshape(4, 4) = L(a)``, the left-multiplication matrix of ``a``
+    (of ``conj(a)`` when asked), so ``a ⊗ b = L(a) b``."""
+    t = np.zeros((4, 16))
+    for i in range(4):
+        sign = -1.0 if conj_a and i < 3 else 1.0
+        for j in range(4):
+            for o in range(4):
+                t[i, o * 4 + j] = sign * _MUL[i * 4 + j, o]
+    return t
+
+
+_LEFT: Final = _left_table(False)
+_LEFT_CONJ: Final = _left_table(True)
 
 
 def mul(a: F64, b: F64) -> F64:
     """Hamilton product ``a ⊗ b``, broadcast over leading axes.
 
-    Written as one outer product and one matmul against a constant table: two numpy calls instead of
-    the sixteen a component-wise formula needs, which is what dominates for ~50 joints.
+    Built as ``L(a) b`` with ``L(a) = a @ T`` (one matmul against a constant table) and one batched dot:
+    three numpy calls instead of the sixteen products a component-wise formula needs, which is what
+    dominates for ~50 joints.
     """
-    outer = a[..., :, None] * b[..., None, :]
-    return outer.reshape((*outer.shape[:-2], 16)) @ _MUL
+    left = (a @ _LEFT).reshape((*a.shape[:-1], 4, 4))
+    return np.vecdot(left, b[..., None, :])
 
 
 def mul_conj(a: F64, b: F64) -> F64:
     """``conj(a) ⊗ b`` — the rotation from ``a`` to ``b`` — in one product (no separate conjugate)."""
-    outer = a[..., :, None] * b[..., None, :]
-    return outer.reshape((*outer.shape[:-2], 16)) @ _MUL_CONJ
+    left = (a @ _LEFT_CONJ).reshape((*a.shape[:-1], 4, 4))
+    return np.vecdot(left, b[..., None, :])
 
 
 def left_matrix(a: F64) -> F64:
@@ -149,7 +165,10 @@ def power(q: F64, t: ArrayLike, max_half: float | F64 | None = None) -> F64:
     if max_half is not None:
         half = np.minimum(half, max_half)
     out = np.empty(q.shape)
-    if max_half is not None and np.all(np.asarray(max_half) <= np.pi):
+    capped = max_half is not None and (
+        max_half <= np.pi if isinstance(max_half, float) else bool(np.all(max_half <= np.pi))
+    )
+    if capped:
         # sin(half) >= 0 for half in [0, pi], so the sign of w can be copied onto the ratio
         out[..., :3] = v * np.copysign(np.sin(half) / (n + 1e-300), w)[..., None]
     else:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import numpy as np
@@ -53,6 +54,6 @@ def run(frames: FrameBlock, cfg: ChainConfig, fps: float) -> FrameBlock:
 def run_chunked(frames: FrameBlock, cfg: ChainConfig, fps: float, cuts: Sequence[int]) -> FrameBlock:
     pipe = Pipeline(frames.layout.skeleton, cfg, fps)
     edges = [0, *sorted(set(c for c in cuts if 0 < c < len(frames))), len(frames)]
-    outs = [pipe.push_block(frames[a:b]) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    outs = [pipe.push_block(frames[a:b]) for a, b in itertools.pairwise(edges)]
     outs.append(pipe.flush())
     return FrameBlock.concat(frames.layout, outs)

@@ -49,7 +49,7 @@ def test_output_is_exactly_lookahead_frames_behind() -> None:
     cfg = chain(preset="cartoony")
     pipe = Pipeline(frames.layout.skeleton, cfg, fps)
     L = pipe.lookahead
-    assert L == round(300 * fps / 1000)  # cartoony: slow_in_out 200 ms + cartoon 100 ms
+    assert round(300 * fps / 1000) == L  # cartoony: slow_in_out 200 ms + cartoon 100 ms
     assert pipe.lookahead_ms == pytest.approx(L * 1000 / fps)
     emitted = []
     for i in range(len(frames)):
@@ -165,7 +165,7 @@ def test_live_update_is_all_or_nothing() -> None:
     frames, fps = _synthetic(60)
     pipe = Pipeline(frames.layout.skeleton, chain(preset="cartoony"), fps)
     before = pipe.filter("exaggerate").params["amount"]
-    with pytest.raises(ConfigError, match="cartoon.strength"):
+    with pytest.raises(ConfigError, match=r"cartoon\.strength"):
         pipe.update({"exaggerate": {"amount": 2.0}, "cartoon": {"strength": -1}})
     assert pipe.filter("exaggerate").params["amount"] == before
     with pytest.raises(ConfigError, match="structural"):

@@ -108,3 +108,17 @@ def test_output_stays_on_the_input_path_on_real_capture() -> None:
             assert found, t
             checked += 1
     assert checked > 100
+
+
+def test_switching_on_mid_stream_eases_what_follows() -> None:
+    """Idle (amount 0) costs no key detection; turned up live, it starts easing the next segments."""
+    x = _moves_and_holds()
+    frames = frames_from_angles(x, FPS)
+    pipe = Pipeline(frames.layout.skeleton, chain("chain=['slow_in_out']", "slow_in_out.max_segment_ms=500",
+                                                  "ramp_ms=0"), FPS)
+    first = pipe.push_block(frames[:100])
+    assert np.array_equal(first.data, frames.data[: len(first)])
+    pipe.update({"slow_in_out": {"amount": 0.8}})
+    rest = FrameBlock.concat(frames.layout, [pipe.push_block(frames[100:]), pipe.flush()])
+    assert not np.array_equal(rest.data, frames.data[len(first):])
+    assert len(pipe.filter("slow_in_out").tracker.recent) >= 2  # type: ignore[attr-defined]

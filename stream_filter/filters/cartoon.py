@@ -78,8 +78,32 @@ class Cartoon(Filter):
         self.mask = cartoon_mask(self.sigma, self.history, self.lookahead)
         self.inc_taps = increment_taps(self.mask, self.history)
         self._inc: Increments | None = None
+        self._gain_cache: F64 | None = None
         lay = ctx.layout
         self._lin = np.concatenate([np.arange(0, 3), np.arange(lay.curves.start, lay.curves.stop)])
+
+    def _gains(self, n: int) -> F64:
+        """Gain on each FIR output column (``−A`` times the joint, root or curve weight): ``(W,)`` while
+        nothing ramps (cached), ``(n, W)`` during a ramp."""
+        if self._gain_cache is not None and not self.ramping():
+            return self._gain_cache
+        lay = self.ctx.layout
+        j = lay.n_joints
+        big_a = column(self.ramps["strength"].take(n)) * -(self.sigma**2)  # float or (n, 1)
+        root_w = column(self.ramps["root"].take(n))
+        wj, wc = self.take_weights(n)
+        ramping = not isinstance(big_a, float) or not isinstance(root_w, float) or (
+            not isinstance(wj, float) and wj.ndim == 2)
+        g = np.empty((n, 3 * j + 3 + lay.n_curves) if ramping else (3 * j + 3 + lay.n_curves,))
+        g[..., : 3 * j] = np.repeat(np.broadcast_to(big_a * wj, (n, j) if ramping else (j,)), 3, axis=-1)
+        g[..., 3 * j : 3 * j + 3] = big_a * root_w
+        g[..., 3 * j + 3 :] = big_a * wc
+        self._gain_cache = None if ramping else g
+        return g
+
+    def update(self, changes: Mapping[str, Any]) -> None:
+        super().update(changes)
+        self._gain_cache = None
 
     def process(self, data: F64, start: int, n: int) -> F64:
         lay = self.ctx.layout
@@ -90,22 +114,15 @@ class Cartoon(Filter):
             self._inc = Increments(lay.n_joints, self.history + self.lookahead + 256, lay, self._lin)
         self._inc.update(data, start - self.history)
         j = lay.n_joints
-        s = self.ramps["strength"].take(n)
-        root_w = self.ramps["root"].take(n)
-        wj, wc = self.take_weights(n)
-        big_a = column(s) * self.sigma**2  # A = s·σ² in frames²; float or (n, 1)
-
         x = self.center(data, n)
         out = x.copy()
         # one FIR over the cached increments gives rotations and linear channels alike
-        v = fir(self._inc.window(start - self.history, start + n + self.lookahead - 1), self.inc_taps)
+        d = fir(self._inc.window(start - self.history, start + n + self.lookahead - 1), self.inc_taps)
+        d *= self._gains(n)
         self._inc.trim(start + n - self.history)
-        aj = big_a * wj
-        d = v[:, : 3 * j].reshape(n, j, 3) * (-aj if isinstance(aj, float) else -aj[..., None])
-        out[:, lay.rot] = Q.mul(lay.rot_view(x), Q.exp(d)).reshape(n, 4 * j)
-        gain_root = big_a * column(root_w)
-        out[:, 0:3] = x[:, 0:3] - gain_root * v[:, 3 * j : 3 * j + 3]
+        out[:, lay.rot] = Q.mul(lay.rot_view(x), Q.exp(d[:, : 3 * j].reshape(n, j, 3))).reshape(n, 4 * j)
+        out[:, 0:3] += d[:, 3 * j : 3 * j + 3]
         if lay.n_curves:
             curves = lay.curves
-            out[:, curves] = np.minimum(np.maximum(x[:, curves] - (big_a * wc) * v[:, 3 * j + 3 :], 0.0), 1.0)
+            out[:, curves] = np.minimum(np.maximum(x[:, curves] + d[:, 3 * j + 3 :], 0.0), 1.0)
         return out

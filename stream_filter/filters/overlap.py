@@ -46,7 +46,7 @@ class Overlap(Filter):
         self.history = math.ceil(self.max_delay) + 1
         self.depth = ctx.skeleton.depth.astype(np.float64)
         self._cols = np.arange(ctx.layout.n_joints)
-        self._plan: tuple[int, tuple[NDArray[np.intp], NDArray[np.intp], F64, NDArray[np.bool_]]] | None = None
+        self._plan: tuple[int, tuple[NDArray[np.intp], NDArray[np.intp], F64, NDArray[np.intp]]] | None = None
 
     def update(self, changes: Mapping[str, Any]) -> None:
         super().update(changes)
@@ -60,8 +60,9 @@ class Overlap(Filter):
         geometric = (1.0 - f**d) / np.where(near_one, 1.0, 1.0 - f)
         return np.where(near_one, d, geometric)
 
-    def _gather_plan(self, n: int) -> tuple[NDArray[np.intp], NDArray[np.intp], F64, NDArray[np.bool_]]:
-        """Window rows (below, above) and fractions of each output joint's source time: ``(n, J)`` each."""
+    def _gather_plan(self, n: int) -> tuple[NDArray[np.intp], NDArray[np.intp], F64, NDArray[np.intp]]:
+        """Window rows below and above each output joint's source time, the fractions ``(n, J)``, and the
+        flat indices of the (frame, joint) pairs that need a slerp (a fraction above zero)."""
         if self._plan is not None and self._plan[0] == n:
             return self._plan[1]
         ramping = self.ramping()
@@ -76,7 +77,7 @@ class Overlap(Filter):
         here = self.history + np.arange(n)[:, None]
         lo_i = (here - whole).astype(np.intp)
         hi_i = np.minimum(lo_i + 1, here)
-        plan = (lo_i, hi_i, frac, frac == 0.0)
+        plan = (lo_i, hi_i, frac, np.flatnonzero(frac > 0.0))
         self._plan = None if ramping else (n, plan)
         return plan
 
@@ -85,12 +86,14 @@ class Overlap(Filter):
         if not self.ramping() and self.ramps["delay_ms"].current == 0.0:
             return x
         lay = self.ctx.layout
-        lo_i, hi_i, frac, exact = self._gather_plan(n)
+        j = lay.n_joints
+        lo_i, hi_i, frac, inter = self._gather_plan(n)
         rot = lay.rot_view(data)
-        q = rot[lo_i, self._cols]
-        if np.count_nonzero(exact) != exact.size:
-            b = rot[hi_i, self._cols]
-            q = np.where(exact[..., None], q, Q.slerp(q, b, frac))
+        q = rot[lo_i, self._cols]  # (n, J, 4): each joint's older neighbour
+        if len(inter):
+            flat = q.reshape(n * j, 4)
+            later = rot[hi_i.ravel()[inter], inter % j]
+            flat[inter] = Q.slerp(flat[inter], later, frac.ravel()[inter])
         out = x.copy()
-        out[:, lay.rot] = q.reshape(n, 4 * lay.n_joints)
+        out[:, lay.rot] = q.reshape(n, 4 * j)
         return out

@@ -57,11 +57,15 @@ class SlowInOut(Filter):
     def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
         super().__init__(ctx, params)
         self.lookahead = self.history = self.lookahead_for(params, ctx.fps)
+        self.tracker = self._new_tracker(0)
+        self._idle = False
+
+    def _new_tracker(self, first_key: int) -> SegmentTracker:
         detector = KeyPoseDetector(
-            float(params["hysteresis"]), frames_for_ms(params["min_segment_ms"], ctx.fps),
-            floor=0.02 * ctx.layout.n_joints,
+            float(self.params["hysteresis"]), frames_for_ms(self.params["min_segment_ms"], self.ctx.fps),
+            floor=0.02 * self.ctx.layout.n_joints, first_key=first_key,
         )
-        self.tracker = SegmentTracker(detector, self.lookahead, max(frames_for_ms(25.0, ctx.fps), 1))
+        return SegmentTracker(detector, self.lookahead, max(frames_for_ms(25.0, self.ctx.fps), 1))
 
     def update(self, changes: Mapping[str, Any]) -> None:
         super().update(changes)
@@ -73,6 +77,14 @@ class SlowInOut(Filter):
 
     def process(self, data: F64, start: int, n: int) -> F64:
         lay = self.ctx.layout
+        if not self.ramping() and self.ramps["amount"].current == 0.0:
+            # idle: no key detection; switching on starts a fresh detector on the buffered window
+            self._idle = True
+            return self.center(data, n)
+        if self._idle:
+            self._idle = False
+            self.tracker = self._new_tracker(start)
+            self.tracker._fed = start - self.history + self.tracker.baseline
         wj, _ = self.take_weights(n)
         weights = wj if isinstance(wj, float) or wj.ndim == 1 else wj[-1]
         self.tracker.feed_window(data, start - self.history, lay, weights, self.ctx.fps, 1.0,
