@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from .data import mocap_dir
+
 __all__ = ["Row", "Context", "suite", "main", "SUITES"]
 
-DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "mocap"
 
 
 @dataclass
@@ -105,7 +106,7 @@ def main(quick: bool = False, json_path: str | None = None, only: list[str] | No
         with contextlib.suppress(ImportError):
             __import__(f"bench.{extra}")
     pinned = pin_one_core()
-    ctx = Context(quick=quick, data_dir=Path(os.environ.get("STREAM_FILTER_MOCAP", DATA)))
+    ctx = Context(quick=quick, data_dir=mocap_dir())
     info = {
         "python": sys.version.split()[0],
         "numpy": np.__version__,

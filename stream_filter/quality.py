@@ -76,7 +76,12 @@ def main(argv: list[str] | None = None) -> int:
     write = None
     if args[:1] == ["--write"]:
         write, args = Path(args[1]), args[2:]
-    root = Path(args[0]) if args else Path(__file__).resolve().parent.parent.parent / "shared" / "data" / "mocap"
+    if args:
+        root = Path(args[0])
+    else:
+        from bench.data import mocap_dir  # the checkout's helper that finds the shared clips
+
+        root = mocap_dir()
     table = markdown_table(quality_rows(sorted(root.glob("*.bvh"))))
     if write is not None:
         replace_block(write, "quality-table", table)

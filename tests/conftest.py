@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-import os
 from functools import cache
 from pathlib import Path
 
 import pytest
 
+from bench.data import mocap_dir
 from stream_filter.bvh import BvhClip, read_bvh
 
 ROOT = Path(__file__).resolve().parent.parent
-MOCAP = Path(os.environ.get("STREAM_FILTER_MOCAP", ROOT.parent / "shared" / "data" / "mocap"))
+MOCAP = mocap_dir()
 CLIP_FILES = sorted(MOCAP.glob("*.bvh"))
 PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos")
 
