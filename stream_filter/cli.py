@@ -57,13 +57,51 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     bp.add_argument("--only", metavar="SUITE", action="append", default=[], help="run only this suite")
 
-    dp = sub.add_parser("demo", help="the built-in synthetic performer through the cartoony chain")
-    dp.add_argument("--bvh", metavar="FILE", help="use this take instead of the synthetic performer")
-    dp.add_argument("--seconds", type=float, default=10.0, help="length of the synthetic take (offline demo)")
+    rp = sub.add_parser("run", help="the live service: VMC/OSC, WebSocket (and MQTT) in and out")
+    _add_config_args(rp)
+    _add_service_args(rp)
+
+    dp = sub.add_parser("demo", help="the built-in synthetic performer through the cartoony chain, live")
+    dp.add_argument("--bvh", metavar="FILE", help="replay this take (looped) instead of the synthetic performer")
+    dp.add_argument("--http", metavar="[HOST:]PORT", help="HTTP/WebSocket port (default 127.0.0.1:8765)")
+    dp.add_argument("--vmc-out", metavar="HOST:PORT", action="append", help="VMC target (default 127.0.0.1:39539)")
     dp.add_argument("--offline", action="store_true",
                     help="process a take offline and print the quality report instead of serving it live")
+    dp.add_argument("--seconds", type=float, default=10.0, help="length of the synthetic take (--offline)")
+    dp.add_argument("--fps", type=float, default=60.0, help="rate of the synthetic performer")
     _add_config_args(dp)
+
+    pp = sub.add_parser("replay", help="play a BVH take as a live performer, paced in real time")
+    pp.add_argument("input", metavar="IN.bvh")
+    pp.add_argument("--to", required=True, metavar="URL", help="vmc://HOST:PORT or ws://HOST:PORT/ws/ingest")
+    pp.add_argument("--loop", action="store_true", help="start again at the end (time keeps running)")
+    pp.add_argument("--speed", type=float, default=1.0, help="playback speed (2 = twice as fast)")
+    pp.add_argument("--performer", default="replay", help="performer id for WebSocket ingest")
+    pp.add_argument("--format", choices=("json", "binary"), default="json", help="WebSocket frame format")
+    pp.add_argument("--map", default="cmu-humanoid", help="joint name map in configs/maps/ (or a .toml path)")
+    pp.add_argument("--bundling", choices=("chunked", "single", "unbundled"), default="chunked",
+                    help="how VMC datagrams are packed")
     return parser
+
+
+def _add_service_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vmc-in", metavar="[HOST:]PORT", action="append", help="VMC listen port (default 39541)")
+    p.add_argument("--vmc-out", metavar="HOST:PORT", action="append", help="VMC target (default 127.0.0.1:39539)")
+    p.add_argument("--http", metavar="[HOST:]PORT", help="HTTP/WebSocket port (default 127.0.0.1:8765; 'off')")
+    p.add_argument("--mqtt", metavar="HOST:PORT", help="MQTT broker")
+
+
+def _service_overrides(args: argparse.Namespace) -> dict[str, object]:
+    extra: dict[str, dict[str, object]] = {}
+    if getattr(args, "vmc_in", None):
+        extra.setdefault("vmc", {})["listen"] = list(args.vmc_in)
+    if getattr(args, "vmc_out", None):
+        extra.setdefault("vmc", {})["targets"] = list(args.vmc_out)
+    if getattr(args, "http", None):
+        extra.setdefault("http", {})["listen"] = "" if args.http == "off" else args.http
+    if getattr(args, "mqtt", None):
+        extra.setdefault("mqtt", {})["broker"] = args.mqtt
+    return dict(extra)
 
 
 def _describe(cfg: Config) -> str:
@@ -132,7 +170,76 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return int(bench_main(quick=args.quick, json_path=args.json, only=args.only))
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .service import Service, run_service
+
+    cfg = load_config(args.config, args.preset, args.sets, extra=_service_overrides(args))
+    return run_service(lambda: Service(cfg))
+
+
+def _demo_banner(service: object) -> str:
+    from .service import Service
+
+    assert isinstance(service, Service)
+    ep = service.endpoints
+    lines = ["", "demo: a synthetic performer (55 bones, walking and waving) through the cartoony chain."]
+    if "http" in ep:
+        h, p = ep["http"]
+        lines.append(f"  stylised frames over WebSocket:  ws://{h}:{p}/ws/subscribe?format=json")
+    for h, p in ep["vmc_out"]:
+        lines.append(f"  stylised frames over VMC/OSC to: {h}:{p} (point a VMC receiver such as EVMC4U here)")
+    lines.append("  Ctrl-C to stop.")
+    return "\n".join(lines)
+
+
+def _cmd_demo_live(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from .service import Service, SyntheticSource, run_service
+
+    cfg = load_config(args.config, args.preset or "cartoony", args.sets, extra=_service_overrides(args))
+
+    def make() -> Service:
+        svc = Service(cfg, synthetic=None if args.bvh else SyntheticSource(fps=args.fps))
+        if args.bvh:
+            from .replay import replay
+
+            vmc_in = svc.config.section("vmc")["listen"][0]
+
+            def add(tg: asyncio.TaskGroup) -> None:
+                async def play() -> None:
+                    await svc.ready.wait()
+                    host, port = svc.endpoints["vmc_in"][0]
+                    await replay(args.bvh, f"vmc://{host}:{port}", loop=True)
+
+                tg.create_task(play(), name="demo-replay")
+
+            del vmc_in
+            svc.extra_tasks.append(add)
+        return svc
+
+    return run_service(make, _demo_banner)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from .replay import replay
+
+    try:
+        n = asyncio.run(replay(args.input, args.to, loop=args.loop, speed=args.speed, performer=args.performer,
+                               fmt=args.format, map_name=args.map, bundling=args.bundling))
+    except KeyboardInterrupt:
+        return 130
+    except OSError as e:
+        raise UsageError(f"cannot reach {args.to}: {e}") from None
+    print(f"replay: sent {n} frames to {args.to}")
+    return 0
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
+    if not args.offline:
+        return _cmd_demo_live(args)
     from .bvh import read_bvh
     from .metrics import quality_report
     from .offline import apply_frames, looks_like_tpose
@@ -144,7 +251,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         frames, fps = clip.frames, clip.fps
         what = args.bvh
     else:
-        perf = SyntheticPerformer(fps=60.0)
+        perf = SyntheticPerformer(fps=args.fps)
         frames, fps = perf.clip(args.seconds), perf.fps
         what = f"synthetic performer ({args.seconds:g} s, 55 bones, {fps:g} fps)"
     t0 = time.perf_counter()
@@ -160,7 +267,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    handlers = {"apply": _cmd_apply, "check-config": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo}
+    handlers = {"apply": _cmd_apply, "check-config": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo,
+                "run": _cmd_run, "replay": _cmd_replay}
     try:
         return handlers[args.command](args)
     except ConfigError as e:

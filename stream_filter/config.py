@@ -315,3 +315,8 @@ def load_config(
     if sets:
         source = f"{source} + --set"
     return _validate(merged, source, preset_name)
+
+
+from . import settings as _settings  # noqa: E402  the service tables register themselves
+
+_ = _settings

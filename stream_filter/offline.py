@@ -66,7 +66,7 @@ def apply_frames(
     ``pass_first`` keeps frame 0 as it is and filters the rest (for a glued-on T-pose, which would
     otherwise ring through every filter with a look-ahead).
     """
-    pipe = Pipeline(frames.layout.skeleton, chain, fps)
+    pipe = Pipeline(frames.layout.skeleton, chain, fps, frames.layout.aux_size)
     body = frames[1:] if pass_first else frames
     outs = []
     for at in range(0, len(body), block):

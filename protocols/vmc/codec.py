@@ -1,0 +1,668 @@
+"""VMC (Virtual Motion Capture protocol, protocol.vmc.info, V3.1) over OSC — pure codec, no sockets.
+
+Theory of operation
+-------------------
+**Decoding.** A datagram becomes a :class:`Datagram`: its VMC content as a short list of *ops* in order
+— runs of bone poses (names plus one ``(k, 7)`` float array), the root pose, blend values,
+``Blend/Apply``, ``/VMC/Ext/T``, ``OK``, ``Set/Period``, ``Set/Req``, and pass-through messages (raw bytes,
+for anything the filters do not own: camera, devices, ``/VMC/Thru/*``, MIDI, keys…). The general path
+decodes with :mod:`protocols.vmc.osc`. Senders repeat one byte layout frame after frame (same addresses,
+type tags, bone names, sizes; only floats and the bundle timetag change), so :class:`VmcDecoder` keeps a
+:class:`LayoutCache`: a template of the datagram's fixed bytes and the word offsets of its floats. A
+datagram that matches the template (one masked compare) has all its floats read with one numpy
+``frombuffer``/``take``; any mismatch falls back to the general decoder (and learns the new layout).
+
+**Assembly.** VMC has no end-of-bones marker (PROTOCOLS.md §1): :class:`FrameAssembler` keeps a
+latest-state table per performer and closes a frame on ``Blend/Apply``, on a second ``/VMC/Ext/T``, on
+a repeated bone, or after a short quiet timeout. Bones that were not sent hold their last value. Time is
+the arrival time handed in by the adapter, refined by ``/VMC/Ext/T`` deltas when the sender has them;
+a ``T`` that does not advance marks a late or duplicate frame, which is dropped and counted.
+
+**Encoding.** :class:`VmcEncoder` writes a frame as datagrams of chunked bundles (≤ 1,200 bytes by
+default; one bundle or unbundled messages on request) whose pose arguments are all float32 — EVMC4U
+drops a message with any other numeric type — with one relative ``/VMC/Ext/T`` per frame, a periodic
+``/VMC/Ext/OK``, and ``/VMC/Ext/Blend/Apply`` closing every frame. The byte layout is a template too:
+per frame, one numpy assignment writes every float into a preallocated buffer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from stream_filter.errors import DecodeError
+from stream_filter.humanoid import HUMAN_BONES, humanoid_skeleton
+from stream_filter.pose import Frame, FrameBlock, Layout, Skeleton
+
+from . import osc
+
+__all__ = [
+    "ROOT", "BONE", "BLEND_VAL", "BLEND_APPLY", "OK", "TIME", "SET_PERIOD", "SET_REQ",
+    "Op", "Datagram", "VmcDecoder", "LayoutCache", "FrameAssembler", "AssembledFrame", "VmcEncoder",
+    "EncoderOptions", "vmc_skeleton", "ROOT_AUX", "canonical_bone",
+]
+
+F64 = NDArray[np.float64]
+
+ROOT: Final = "/VMC/Ext/Root/Pos"
+BONE: Final = "/VMC/Ext/Bone/Pos"
+BLEND_VAL: Final = "/VMC/Ext/Blend/Val"
+BLEND_APPLY: Final = "/VMC/Ext/Blend/Apply"
+OK: Final = "/VMC/Ext/OK"
+TIME: Final = "/VMC/Ext/T"
+SET_PERIOD: Final = "/VMC/Ext/Set/Period"
+SET_REQ: Final = "/VMC/Ext/Set/Req"
+
+#: aux columns carried with each frame for the VMC root transform: pos 3, rot 4, scale 3, offset 3, flag
+ROOT_AUX: Final = 14
+
+# op kinds
+BONES, ROOT_POSE, BLENDS, APPLY, T, STATUS, PERIOD, REQUEST, PASS = range(9)
+
+
+class Op:
+    """One VMC item of a datagram. ``values``: BONES ``(k, 7)`` px py pz qx qy qz qw; ROOT ``(7,)`` or
+    ``(13,)``; BLENDS ``(m,)``. ``args``: OK / Set/Period arguments, the T value. ``raw``: the message
+    bytes (PASS, STATUS), forwarded unchanged. A plain slotted class: the fast path makes a few per
+    datagram."""
+
+    __slots__ = ("args", "kind", "names", "raw", "values")
+
+    def __init__(self, kind: int, names: tuple[str, ...] = (), values: F64 | None = None,
+                 args: tuple[Any, ...] = (), raw: bytes = b"") -> None:
+        self.kind = kind
+        self.names = names
+        self.values = values
+        self.args = args
+        self.raw = raw
+
+
+class Datagram:
+    """A datagram's VMC content. ``fast``: decoded by the layout cache. ``rejected`` lists messages
+    dropped for wrong argument types (offset, reason): the rest of the datagram still counts, as a
+    strict receiver would do."""
+
+    __slots__ = ("fast", "ops", "rejected")
+
+    def __init__(self, ops: tuple[Op, ...], fast: bool = False, rejected: tuple[tuple[int, str], ...] = ()) -> None:
+        self.ops = ops
+        self.fast = fast
+        self.rejected = rejected
+
+
+def canonical_bone(name: str) -> str | None:
+    """A HumanBodyBones name for a bone name as senders spell it, or ``None`` for unknown bones.
+
+    Accepts Unity's names as they are, VRM 1.0's lowerCamelCase, and VRM 1.0's thumb names
+    (Metacarpal/Proximal/Distal for Unity's Proximal/Intermediate/Distal)."""
+    if name in _BONE_INDEX:
+        return name
+    key = name[:1].upper() + name[1:]
+    for old, new in (("ThumbMetacarpal", "ThumbProximal"), ("ThumbProximal", "ThumbIntermediate")):
+        if key.endswith(old) and "Thumb" in key and not name[:1].isupper():
+            key = key[: -len(old)] + new
+            break
+    return key if key in _BONE_INDEX else None
+
+
+_BONE_INDEX: Final = {n: i for i, n in enumerate(HUMAN_BONES)}
+
+
+def vmc_skeleton(curves: Sequence[str] = ()) -> Skeleton:
+    """The performer skeleton of a VMC stream: the 55 HumanBodyBones with local positions (VMC sends
+    them) and the blend shapes seen so far. Joint 0 (Hips) carries the moving root translation; the VMC
+    root transform travels as pass-through ``aux`` values."""
+    return humanoid_skeleton(tuple(curves), has_positions=True)
+
+
+# --- decoding ---------------------------------------------------------------------------------------------
+def _ops_from_messages(msgs: Iterable[osc.Message], data: bytes, rejected: list[tuple[int, str]]) -> list[Op]:
+    ops: list[Op] = []
+    run_names: list[str] = []
+    run_vals: list[tuple[float, ...]] = []
+    blend_names: list[str] = []
+    blend_vals: list[float] = []
+
+    def flush() -> None:
+        if run_names:
+            ops.append(Op(BONES, tuple(run_names), np.array(run_vals, dtype=np.float64).reshape(-1, 7)))
+            run_names.clear()
+            run_vals.clear()
+        if blend_names:
+            ops.append(Op(BLENDS, tuple(blend_names), np.array(blend_vals, dtype=np.float64)))
+            blend_names.clear()
+            blend_vals.clear()
+
+    for m in msgs:
+        a = m.address
+        reason = _check(m)
+        if reason is not None:
+            rejected.append((m.start, reason))
+            continue
+        if a == BONE:
+            if blend_names:
+                flush()
+            run_names.append(m.args[0])
+            run_vals.append(m.args[1:])
+        elif a == BLEND_VAL:
+            if run_names:
+                flush()
+            blend_names.append(m.args[0])
+            blend_vals.append(m.args[1])
+        else:
+            flush()
+            if a == ROOT:
+                ops.append(Op(ROOT_POSE, (m.args[0],), np.array(m.args[1:], dtype=np.float64)))
+            elif a == BLEND_APPLY:
+                ops.append(Op(APPLY))
+            elif a == TIME:
+                ops.append(Op(T, args=(m.args[0],)))
+            elif a == OK:
+                ops.append(Op(STATUS, args=m.args, raw=data[m.start : m.end]))
+            elif a == SET_PERIOD:
+                ops.append(Op(PERIOD, args=m.args))
+            elif a == SET_REQ:
+                ops.append(Op(REQUEST))
+            else:
+                ops.append(Op(PASS, (a,), raw=data[m.start : m.end]))
+    flush()
+    return ops
+
+
+#: the argument types each VMC address takes (PROTOCOLS.md §1); pose values must be float32
+_SIGNATURES: Final = {
+    BONE: ("sfffffff",),
+    ROOT: ("sfffffff", "sfffffffffffff"),
+    BLEND_VAL: ("sf",),
+    TIME: ("f",),
+    SET_PERIOD: ("iiiiii",),
+    BLEND_APPLY: ("",),
+    SET_REQ: ("",),
+}
+
+
+def _check(m: osc.Message) -> str | None:
+    allowed = _SIGNATURES.get(m.address)
+    if allowed is not None and m.tags not in allowed:
+        return f"{m.address} needs ," + " or ,".join(allowed) + f", got ,{m.tags}"
+    if m.address == OK and (not m.tags or set(m.tags) != {"i"}):
+        return f"{OK} needs int arguments, got ,{m.tags}"
+    return None
+
+
+def decode_general(data: bytes) -> Datagram:
+    packet = osc.decode(data)
+    rejected: list[tuple[int, str]] = list(packet.skipped)
+    ops = _ops_from_messages(osc.iter_messages(packet.root), data, rejected)
+    return Datagram(tuple(ops), rejected=tuple(rejected))
+
+
+@dataclass
+class LayoutCache:
+    """The fixed bytes of one recurring datagram layout and where its float32 words are.
+
+    ``static`` holds the datagram with every float word (and the bundle timetags) zeroed; ``mask`` is 0xFF
+    on fixed bytes and 0 elsewhere, so ``(datagram & mask) == static`` checks the layout in one pass. The
+    float words come out with one ``take`` over a big-endian float32 view, and ``shape`` rebuilds the ops
+    around them.
+    """
+
+    size: int
+    mask: NDArray[np.uint32]
+    static: bytes
+    words: NDArray[np.intp]
+    shape: tuple[tuple[int, tuple[str, ...], int, Op | None], ...]  # kind, names, n floats, constant op
+    hits: int = 0
+    _scratch: NDArray[np.uint32] = field(default_factory=lambda: np.zeros(0, dtype=np.uint32))
+
+    @classmethod
+    def learn(cls, data: bytes, datagram: Datagram) -> LayoutCache | None:
+        """Build the template of ``data`` (already decoded as ``datagram``), or ``None`` when its layout
+        is not one the fast path handles (anything but a flat sequence of pose messages in bundles)."""
+        packet = osc.decode(data)
+        msgs = list(osc.iter_messages(packet.root))
+        if datagram.rejected or packet.skipped or any(
+                m.address not in (BONE, ROOT, BLEND_VAL, BLEND_APPLY, TIME, OK) for m in msgs):
+            return None
+        mask = np.full(len(data), 0xFF, dtype=np.uint8)
+        words: list[int] = []
+        for m in msgs:
+            # float arguments sit after the address, the type tags and (for named ones) the name
+            at = m.start
+            at = (data.index(b"\x00", at) + 4) & ~3
+            at = (data.index(b"\x00", at) + 4) & ~3
+            if m.tags.startswith("s"):
+                at = (data.index(b"\x00", at) + 4) & ~3
+            n_f = m.tags.count("f")
+            if m.address == OK:
+                continue  # ints: part of the fixed bytes (status changes are rare and relearned)
+            words.extend(range(at // 4, at // 4 + n_f))
+            mask[at : at + 4 * n_f] = 0
+        for b in _bundle_starts(packet.root):
+            mask[b + 8 : b + 16] = 0  # timetags vary
+        shape = []
+        for op in datagram.ops:
+            n = 1 if op.kind == T else (0 if op.values is None else op.values.size)
+            const = op if op.kind in (APPLY, STATUS) else None  # no floats: the same op every time
+            shape.append((op.kind, op.names, n, const))
+        mask32 = mask.view(np.uint32)
+        static = (np.frombuffer(data, dtype=np.uint32) & mask32).tobytes()
+        return cls(len(data), mask32, static, np.asarray(words, dtype=np.intp), tuple(shape),
+                   _scratch=np.empty(len(data) // 4, dtype=np.uint32))
+
+    def match(self, data: bytes) -> Datagram | None:
+        if len(data) != self.size:
+            return None
+        words = np.frombuffer(data, dtype=np.uint32)
+        np.bitwise_and(words, self.mask, out=self._scratch)
+        if self._scratch.tobytes() != self.static:
+            return None
+        # the same words read as big-endian float32, all at once (float32 values: the assembler widens them)
+        floats = words.view(">f4")[self.words]
+        ops = []
+        at = 0
+        for kind, names, n, const in self.shape:
+            if const is not None:
+                ops.append(const)
+                continue
+            vals = floats[at : at + n]
+            at += n
+            if kind == BONES:
+                ops.append(Op(BONES, names, vals.reshape(-1, 7)))
+            elif kind == T:
+                ops.append(Op(T, args=(float(vals[0]),)))
+            else:
+                ops.append(Op(kind, names, vals))
+        self.hits += 1
+        return Datagram(tuple(ops), True)
+
+
+def _bundle_starts(el: osc.Message | osc.Bundle) -> list[int]:
+    if isinstance(el, osc.Message):
+        return []
+    out = [el.start]
+    for e in el.elements:
+        out += _bundle_starts(e)
+    return out
+
+
+class VmcDecoder:
+    """Decode datagrams from one source, with a small cache of recurring layouts, found by datagram
+    length (chunked senders repeat a few layouts in turn; each has its own length almost always)."""
+
+    def __init__(self, cache_size: int = 16) -> None:
+        self._by_size: dict[int, list[LayoutCache]] = {}
+        self._count = 0
+        self._cache_size = cache_size
+        self.fast_hits = 0
+        self.general = 0
+
+    def decode(self, data: bytes) -> Datagram:
+        """Raises :class:`DecodeError` for malformed datagrams."""
+        for layout in self._by_size.get(len(data), ()):
+            got = layout.match(data)
+            if got is not None:
+                self.fast_hits += 1
+                return got
+        out = decode_general(data)
+        self.general += 1
+        try:
+            learned = LayoutCache.learn(data, out)
+        except (ValueError, DecodeError):  # pragma: no cover - decode_general already validated it
+            learned = None
+        if learned is not None:
+            if self._count >= self._cache_size:
+                self._by_size.clear()  # a sender that keeps changing layout: start over
+                self._count = 0
+            same = self._by_size.setdefault(len(data), [])
+            same.insert(0, learned)
+            self._count += 1
+        return out
+
+
+# --- assembly ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class AssembledFrame:
+    """A closed frame: packed pose plus what the encoder needs to write it back out."""
+
+    frame: Frame
+    sent: NDArray[np.bool_]  # which bones the sender has sent so far
+    sender_time: float | None
+    new_layout: bool  # the set of blend shapes changed: the performer's pipeline must be rebuilt
+
+
+class FrameAssembler:
+    """Latest-state table of one VMC performer; closes frames (see the module docstring).
+
+    The state is kept as the packed row of the frame being built, so closing a frame is one copy."""
+
+    def __init__(self, timeout_s: float = 0.05) -> None:
+        self.timeout_s = timeout_s
+        self.curve_names: list[str] = []
+        self._curve_index: dict[str, int] = {}
+        sk = vmc_skeleton()
+        self.wire_names: list[str] = list(sk.names)
+        j = sk.n_joints
+        self.sent = np.zeros(j, dtype=bool)
+        self._touched = np.zeros(j, dtype=bool)
+        self._meta = np.zeros(1 + ROOT_AUX)
+        self._meta[7] = 1.0  # identity root rotation
+        self._layout: Layout = Layout(sk, ROOT_AUX)
+        self._set_layout(self._layout, None)
+        self._open = False
+        self._frame_t: float | None = None
+        self._last_arrival = 0.0
+        self._t0: tuple[float, float] | None = None  # (arrival, sender T) of the first timed frame
+        self._last_out_time: float | None = None
+        self._last_sender_t: float | None = None
+        self._layout_changed = False
+        self._applies = False  # the sender ends its frames with Blend/Apply
+        # names tuple -> (joint indices, positions in the run kept, index of Hips in the run or -1, unique)
+        self._name_cache: dict[tuple[str, ...], tuple[NDArray[np.intp], NDArray[np.intp] | None, int, bool]] = {}
+        self.late = 0
+        self.unknown_bones = 0
+        self.status: tuple[Any, ...] = ()
+        self.status_raw = b""
+
+    def _set_layout(self, layout: Layout, old: F64 | None) -> None:
+        row = layout.identity_row()
+        if old is not None:
+            n = min(len(old), layout.curves.start)  # bones keep their state; curves are re-laid
+            row[:n] = old[:n]
+            prev: Layout = self._layout
+            row[layout.curves.start : layout.curves.start + len(self.curve_names) - 1] = old[prev.curves]
+        else:
+            row[0:3] = 0.0
+            assert layout.pos is not None
+            pos = row[layout.pos].reshape(layout.n_joints, 3)
+            pos[0] = 0.0
+        self._layout = layout
+        self._row = row
+        self._rot = row[layout.rot].reshape(layout.n_joints, 4)
+        assert layout.pos is not None
+        self._pos = row[layout.pos].reshape(layout.n_joints, 3)
+        self._curves = row[layout.curves]
+
+    @property
+    def layout(self) -> Layout:
+        return self._layout
+
+    @property
+    def rot(self) -> F64:
+        return self._rot
+
+    def _indices(self, names: tuple[str, ...]) -> tuple[NDArray[np.intp], NDArray[np.intp] | None, int, bool]:
+        got = self._name_cache.get(names)
+        if got is None:
+            idx, keep = [], []
+            for k, n in enumerate(names):
+                c = canonical_bone(n)
+                if c is None:
+                    self.unknown_bones += 1
+                    continue
+                i = _BONE_INDEX[c]
+                self.wire_names[i] = n
+                idx.append(i)
+                keep.append(k)
+            hips = idx.index(0) if 0 in idx else -1
+            got = (np.asarray(idx, dtype=np.intp), None if len(keep) == len(names) else np.asarray(keep, dtype=np.intp),
+                   hips, len(set(idx)) == len(idx))
+            self._name_cache[names] = got
+        return got
+
+    def _curve_indices(self, names: tuple[str, ...]) -> NDArray[np.intp]:
+        out = []
+        for n in names:
+            i = self._curve_index.get(n)
+            if i is None:
+                i = len(self.curve_names)
+                self.curve_names.append(n)
+                self._curve_index[n] = i
+                old = self._row
+                self._set_layout(Layout(vmc_skeleton(self.curve_names), ROOT_AUX), old)
+                self._layout_changed = True
+            out.append(i)
+        return np.asarray(out, dtype=np.intp)
+
+    def feed(self, dgram: Datagram, now: float) -> list[AssembledFrame]:
+        """Apply one datagram received at ``now`` (seconds); return the frames it closed."""
+        out: list[AssembledFrame] = []
+        self._last_arrival = now
+        for op in dgram.ops:
+            k = op.kind
+            if k == BONES:
+                assert op.values is not None
+                idx, keep, hips, unique = self._indices(op.names)
+                if not len(idx):
+                    continue
+                vals = op.values if keep is None else op.values[keep]
+                if not unique or np.count_nonzero(self._touched[idx]):
+                    # a repeated bone starts the next frame: apply the run one bone at a time
+                    for i, v in zip(idx.tolist(), vals, strict=True):
+                        if self._touched[i]:
+                            self._close(out, now)
+                        self._set_bones(np.array([i]), v[None], 0 if i == 0 else -1)
+                else:
+                    self._set_bones(idx, vals, hips)
+            elif k == BLENDS:
+                assert op.values is not None
+                ci = self._curve_indices(op.names)
+                self._curves[ci] = op.values
+                self._open = True
+            elif k == ROOT_POSE:
+                assert op.values is not None
+                n = len(op.values)
+                self._meta[1 : 1 + n] = op.values
+                self._meta[14] = 1.0 if n == 13 else 0.0
+                self._open = True
+            elif k == T:
+                if self._frame_t is not None and self._open:
+                    self._close(out, now)
+                self._frame_t = float(op.args[0])
+            elif k == APPLY:
+                self._applies = True
+                self._close(out, now)
+            elif k == STATUS:
+                self.status, self.status_raw = op.args, op.raw
+        return out
+
+    def _set_bones(self, idx: NDArray[np.intp], vals: F64, hips: int) -> None:
+        self._pos[idx] = vals[:, 0:3]
+        self._rot[idx] = vals[:, 3:7]
+        if hips >= 0:
+            self._row[0:3] = vals[hips, 0:3]  # Hips' local position is the moving root translation
+        self._touched[idx] = True
+        self._open = True
+
+    def poll(self, now: float) -> list[AssembledFrame]:
+        """Close an open frame after ``timeout_s`` without new data — for senders with no end marker.
+        Once a sender has shown it ends frames (``Blend/Apply``), a late chunk is waited for instead of
+        splitting its frame in two (a host stall between a frame's datagrams is not the end of it)."""
+        out: list[AssembledFrame] = []
+        limit = self.timeout_s * (20.0 if self._applies else 1.0)
+        if self._open and now - self._last_arrival >= limit:
+            self._close(out, now)
+        return out
+
+    def _frame_time(self, now: float) -> float | None:
+        """Capture time: arrival, refined by the sender's T deltas; ``None`` marks a late frame."""
+        st = self._frame_t
+        if st is None:
+            t = now
+        else:
+            if self._last_sender_t is not None and st <= self._last_sender_t:
+                return None
+            if self._t0 is None:
+                self._t0 = (now, st)
+            t = self._t0[0] + (st - self._t0[1])
+            # keep the sender clock from drifting away from arrival by more than a second
+            if abs(t - now) > 1.0:
+                self._t0 = (now, st)
+                t = now
+            self._last_sender_t = st
+        if self._last_out_time is not None and t <= self._last_out_time:
+            t = self._last_out_time + 1e-6
+        self._last_out_time = t
+        return t
+
+    def _close(self, out: list[AssembledFrame], now: float) -> None:
+        if not self._open:
+            self._frame_t = None
+            return
+        sender_t = self._frame_t
+        t = self._frame_time(now)
+        self._open = False
+        self.sent |= self._touched
+        self._touched[:] = False
+        self._frame_t = None
+        if t is None:
+            self.late += 1
+            return
+        self._meta[0] = t
+        block = FrameBlock(self._layout, self._meta[None].copy(), self._row[None].copy())
+        out.append(AssembledFrame(block.frame(0), self.sent.copy(), sender_t, self._layout_changed))
+        self._layout_changed = False
+
+
+# --- encoding ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EncoderOptions:
+    """``bundling``: ``"chunked"`` (bundles of at most ``max_datagram`` bytes), ``"single"`` (one bundle
+    per frame, however large) or ``"unbundled"`` (one message per datagram). ``ok_every`` frames an
+    ``/VMC/Ext/OK`` goes out (0: never)."""
+
+    bundling: str = "chunked"
+    max_datagram: int = 1200
+    ok_every: int = 60
+    send_root: bool = True
+
+
+_S = osc.encode_string
+
+
+def _pose_message(address: str, name: str, n_floats: int) -> tuple[bytes, int]:
+    head = _S(address) + _S("," + "s" + "f" * n_floats) + _S(name)
+    return head + b"\x00" * (4 * n_floats), len(head)
+
+
+@dataclass
+class _Template:
+    key: tuple[Any, ...]
+    datagrams: list[tuple[int, int]]  # (start, end) in buf
+    buf: bytearray
+    words: NDArray[np.intp]  # float32 word index in buf for each value
+    time_word: int
+    ok_slots: list[int] = field(default_factory=list)
+
+
+class VmcEncoder:
+    """Frames to datagrams (see the module docstring). Stateless across frames but for the template
+    cache and the OK cadence; ``Set/Period`` divisors are applied by :meth:`encode`'s flags."""
+
+    def __init__(self, options: EncoderOptions | None = None) -> None:
+        self.options = options or EncoderOptions()
+        if self.options.bundling not in ("chunked", "single", "unbundled"):
+            raise ValueError("bundling is chunked, single or unbundled")
+        self._template: _Template | None = None
+        self._frames = 0
+
+    def _build(self, key: tuple[Any, ...], names: Sequence[str], curve_names: Sequence[str], root: bool,
+               root_len: int, ok: bool, status: tuple[int, ...]) -> _Template:
+        msgs: list[tuple[bytes, int, int]] = []  # bytes, offset of first float, float count
+        if ok:
+            msgs.append((osc.encode_message(OK, list(status), "i" * len(status)), -1, 0))
+        if root:
+            b, off = _pose_message(ROOT, "root", root_len)
+            msgs.append((b, off, root_len))
+        for n in names:
+            b, off = _pose_message(BONE, n, 7)
+            msgs.append((b, off, 7))
+        for c in curve_names:
+            b, off = _pose_message(BLEND_VAL, c, 1)
+            msgs.append((b, off, 1))
+        t_msg = _S(TIME) + _S(",f")
+        msgs.append((t_msg + b"\x00" * 4, len(t_msg), 1))
+        msgs.append((osc.encode_message(BLEND_APPLY), -1, 0))
+        # group into datagrams
+        groups: list[list[int]] = []
+        mode = self.options.bundling
+        if mode == "unbundled":
+            groups = [[i] for i in range(len(msgs))]
+        elif mode == "single":
+            groups = [list(range(len(msgs)))]
+        else:
+            cur: list[int] = []
+            size = 16
+            for i, (b, _, _) in enumerate(msgs):
+                if cur and size + 4 + len(b) > self.options.max_datagram:
+                    groups.append(cur)
+                    cur, size = [], 16
+                cur.append(i)
+                size += 4 + len(b)
+            groups.append(cur)
+        buf = bytearray()
+        datagrams: list[tuple[int, int]] = []
+        float_offsets: list[int] = []
+        for g in groups:
+            start = len(buf)
+            if mode != "unbundled":
+                buf += osc.BUNDLE_TAG + (osc.IMMEDIATELY).to_bytes(8, "big")
+            for i in g:
+                b, off, nf = msgs[i]
+                if mode != "unbundled":
+                    buf += len(b).to_bytes(4, "big", signed=True)
+                at = len(buf)
+                buf += b
+                if nf:
+                    float_offsets.extend(range((at + off) // 4, (at + off) // 4 + nf))
+            datagrams.append((start, len(buf)))
+        words = np.asarray(float_offsets, dtype=np.intp)
+        return _Template(key, datagrams, buf, words[:-1], int(words[-1]))
+
+    def encode(self, frame: Frame, sent: NDArray[np.bool_], wire_names: Sequence[str], sender_t: float,
+               *, curve_names: Sequence[str] | None = None, status: tuple[int, ...] = (1, 3, 0, 1),
+               bones: bool = True, blends: bool = True, root: bool = True, force_ok: bool = False,
+               ) -> list[memoryview]:
+        """Datagrams for one frame. ``sent`` picks the bones to write (those the source sent);
+        ``wire_names`` are their names as the source spelt them. Views into an internal buffer: send them
+        before the next call."""
+        lay = frame.layout
+        sk = lay.skeleton
+        curve_names = tuple(sk.curve_names if curve_names is None else curve_names) if blends else ()
+        root_on = root and self.options.send_root
+        root_len = 13 if frame.meta[-1] == 1.0 and lay.aux_size >= ROOT_AUX else 7
+        every = self.options.ok_every
+        ok = force_ok or (every > 0 and self._frames % every == 0)
+        self._frames += 1
+        idx = np.flatnonzero(sent) if bones else np.zeros(0, dtype=np.intp)
+        names = tuple(wire_names[i] for i in idx.tolist())
+        key = (names, curve_names, root_on, root_len, ok, status if ok else ())
+        tpl = self._template
+        if tpl is None or tpl.key != key:
+            tpl = self._template = self._build(key, names, curve_names, root_on, root_len, ok, status)
+        values: list[F64] = []
+        if root_on:
+            if lay.aux_size >= ROOT_AUX:
+                values.append(frame.meta[1 : 1 + root_len])
+            else:
+                values.append(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+        if len(idx):
+            pose = np.empty((len(idx), 7))
+            pos = frame.pos
+            pose[:, 0:3] = pos[idx] if pos is not None else sk.offsets[idx]
+            if idx[0] == 0:
+                pose[0, 0:3] = frame.root  # Hips: the root translation
+            pose[:, 3:7] = frame.rot[idx]
+            values.append(pose.ravel())
+        if curve_names:
+            values.append(frame.curves if len(frame.curves) == len(curve_names) else np.zeros(len(curve_names)))
+        view = np.frombuffer(tpl.buf, dtype=">f4")
+        if len(tpl.words):
+            view[tpl.words] = np.concatenate(values) if len(values) > 1 else values[0]
+        view[tpl.time_word] = sender_t
+        mv = memoryview(tpl.buf)
+        return [mv[a:b] for a, b in tpl.datagrams]

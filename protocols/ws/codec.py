@@ -1,0 +1,246 @@
+"""The WebSocket pose schema, version 1 — pure codec (documented in ``docs/WEBSOCKET.md``, JSON Schema
+in ``docs/schema/ws-v1.schema.json``).
+
+A stream starts with a ``hello`` carrying the skeleton, then ``frame`` messages. Frames come as JSON or
+in a compact binary form (little-endian float32; about a third of the JSON size)::
+
+    offset  size  field
+    0       2     magic b"SF"
+    2       1     version (1)
+    3       1     kind (1 = frame)
+    4       1     flags: bit 0 local positions present, bit 1 curves present
+    5       3     reserved (0)
+    8       4     seq (uint32)
+    12      8     capture time t (float64, seconds)
+    20      2     joint count J (uint16)
+    22      2     curve count C (uint16)
+    24      1     performer id length N (uint8), then N bytes UTF-8, then zero padding to a multiple of 4
+    ...           root xyz (3 float32), rotations xyzw (4·J float32), [positions 3·J float32], [curves C float32]
+
+Decoders raise only :class:`~stream_filter.errors.DecodeError`.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from typing import Any, Final
+
+import numpy as np
+import orjson
+from numpy.typing import NDArray
+
+from stream_filter.errors import DecodeError, FrameError
+from stream_filter.pose import Frame, FrameBlock, Layout, Skeleton
+
+__all__ = [
+    "VERSION",
+    "Hello",
+    "FrameMessage",
+    "encode_hello",
+    "encode_frame_json",
+    "encode_frame_binary",
+    "decode_message",
+    "frame_from_message",
+    "skeleton_from_hello",
+]
+
+VERSION: Final = 1
+MAGIC: Final = b"SF"
+_HEAD = struct.Struct("<2sBBB3xIdHHB")
+MAX_JOINTS: Final = 1024
+MAX_CURVES: Final = 1024
+DECIMALS: Final = 6  # JSON frames: 6 decimals is ~1e-6 rad, far below capture noise
+
+
+@dataclass(frozen=True)
+class Hello:
+    performer: str
+    skeleton: Skeleton
+    fps: float | None
+
+
+@dataclass(frozen=True)
+class FrameMessage:
+    performer: str
+    seq: int
+    t: float
+    root: NDArray[np.float64]
+    rot: NDArray[np.float64]
+    pos: NDArray[np.float64] | None
+    curves: NDArray[np.float64] | None
+
+
+def encode_hello(performer: str, skeleton: Skeleton, fps: float | None, lookahead_ms: float | None = None,
+                 extra: dict[str, Any] | None = None) -> bytes:
+    body: dict[str, Any] = {
+        "v": VERSION,
+        "type": "hello",
+        "performer": performer,
+        "fps": fps,
+        "skeleton": {
+            "joints": list(skeleton.names),
+            "parents": list(skeleton.parents),
+            "offsets": np.round(skeleton.offsets, DECIMALS).tolist(),
+            "curves": list(skeleton.curve_names),
+            "positions": skeleton.has_positions,
+            "convention": skeleton.convention,
+            "unit_m": skeleton.unit_m,
+        },
+    }
+    if lookahead_ms is not None:
+        body["lookahead_ms"] = round(lookahead_ms, 3)
+    if extra:
+        body.update(extra)
+    return orjson.dumps(body)
+
+
+def encode_frame_json(performer: str, seq: int, frame: Frame) -> bytes:
+    body: dict[str, Any] = {
+        "v": VERSION,
+        "type": "frame",
+        "performer": performer,
+        "seq": seq,
+        "t": frame.time,
+        "root": np.round(frame.root, DECIMALS),
+        "rot": np.round(frame.rot, DECIMALS),
+    }
+    pos = frame.pos
+    if pos is not None:
+        body["pos"] = np.round(pos, DECIMALS)
+    if frame.layout.n_curves:
+        body["curves"] = np.round(frame.curves, DECIMALS)
+    return orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def encode_frame_binary(performer: str, seq: int, frame: Frame) -> bytes:
+    pid = performer.encode("utf-8")
+    if len(pid) > 255:
+        raise ValueError("performer id longer than 255 bytes")
+    lay = frame.layout
+    flags = (1 if lay.pos is not None else 0) | (2 if lay.n_curves else 0)
+    head = _HEAD.pack(MAGIC, VERSION, 1, flags, seq & 0xFFFFFFFF, frame.time, lay.n_joints, lay.n_curves, len(pid))
+    pad = b"\x00" * (-(len(head) + len(pid)) % 4)
+    return head + pid + pad + frame.data.astype("<f4").tobytes()
+
+
+def _decode_binary(data: bytes) -> FrameMessage:
+    if len(data) < _HEAD.size:
+        raise DecodeError("binary frame shorter than its header", len(data))
+    magic, version, kind, flags, seq, t, j, c, n = _HEAD.unpack_from(data)
+    if magic != MAGIC:
+        raise DecodeError("binary frame does not start with b'SF'", 0)
+    if version != VERSION or kind != 1:
+        raise DecodeError(f"binary version {version} kind {kind} not supported (version 1, kind 1)", 2)
+    at = _HEAD.size + n
+    if at > len(data):
+        raise DecodeError("performer id runs past the end", _HEAD.size)
+    try:
+        pid = data[_HEAD.size : at].decode("utf-8")
+    except UnicodeDecodeError:
+        raise DecodeError("performer id is not UTF-8", _HEAD.size) from None
+    at += -at % 4
+    width = 3 + 4 * j + (3 * j if flags & 1 else 0) + (c if flags & 2 else 0)
+    if len(data) - at != 4 * width:
+        raise DecodeError(f"binary frame body is {len(data) - at} bytes, expected {4 * width}", at)
+    vals = np.frombuffer(data, dtype="<f4", offset=at).astype(np.float64)
+    rot = vals[3 : 3 + 4 * j].reshape(j, 4)
+    pos = vals[3 + 4 * j : 3 + 7 * j].reshape(j, 3) if flags & 1 else None
+    curves = vals[width - c :] if flags & 2 else None
+    return FrameMessage(pid, seq, t, vals[0:3], rot, pos, curves)
+
+
+def _array(obj: Any, shape: tuple[int, ...], what: str) -> NDArray[np.float64]:
+    try:
+        arr = np.asarray(obj, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DecodeError(f"{what} must be numbers", 0) from None
+    if arr.shape != shape:
+        raise DecodeError(f"{what} has shape {arr.shape}, expected {shape}", 0)
+    return arr
+
+
+def decode_message(data: bytes | str, joints: int | None = None, curves: int | None = None) -> Hello | FrameMessage:
+    """A ``hello`` or a ``frame`` (JSON text or binary). ``joints``/``curves`` check a JSON frame's shape
+    against the stream's hello."""
+    if isinstance(data, bytes) and data[:2] == MAGIC:
+        return _decode_binary(data)
+    try:
+        msg = orjson.loads(data)
+    except orjson.JSONDecodeError as e:
+        raise DecodeError(f"not JSON: {e}", 0) from None
+    if not isinstance(msg, dict):
+        raise DecodeError("a message is a JSON object", 0)
+    if msg.get("v") != VERSION:
+        raise DecodeError(f"unsupported schema version {msg.get('v')!r} (this service speaks v1)", 0)
+    kind = msg.get("type")
+    pid = msg.get("performer")
+    if not isinstance(pid, str) or not pid or len(pid) > 128:
+        raise DecodeError("performer must be a non-empty string of at most 128 characters", 0)
+    if kind == "hello":
+        return _hello(msg, pid)
+    if kind == "frame":
+        seq, t = msg.get("seq"), msg.get("t")
+        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+            raise DecodeError("seq must be a non-negative integer", 0)
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+            raise DecodeError("t must be a finite number of seconds", 0)
+        rot_raw = msg.get("rot")
+        j = joints if joints is not None else (len(rot_raw) if isinstance(rot_raw, list) else -1)
+        rot = _array(rot_raw, (j, 4), "rot")
+        root = _array(msg.get("root", [0.0, 0.0, 0.0]), (3,), "root")
+        pos = _array(msg["pos"], (j, 3), "pos") if "pos" in msg else None
+        cur = None
+        if "curves" in msg:
+            c = curves if curves is not None else (len(msg["curves"]) if isinstance(msg["curves"], list) else -1)
+            cur = _array(msg["curves"], (c,), "curves")
+        return FrameMessage(pid, seq, float(t), root, rot, pos, cur)
+    raise DecodeError(f"unknown message type {kind!r} (hello or frame)", 0)
+
+
+def _hello(msg: dict[str, Any], pid: str) -> Hello:
+    sk = msg.get("skeleton")
+    if not isinstance(sk, dict):
+        raise DecodeError("hello needs a skeleton object", 0)
+    names = sk.get("joints")
+    parents = sk.get("parents")
+    if (not isinstance(names, list) or not names or len(names) > MAX_JOINTS
+            or not all(isinstance(n, str) for n in names)):
+        raise DecodeError(f"skeleton.joints must be 1..{MAX_JOINTS} names", 0)
+    if not isinstance(parents, list) or len(parents) != len(names) or not all(
+            isinstance(p, int) and not isinstance(p, bool) for p in parents):
+        raise DecodeError("skeleton.parents must be one integer per joint", 0)
+    offsets = _array(sk.get("offsets", [[0.0, 0.0, 0.0]] * len(names)), (len(names), 3), "skeleton.offsets")
+    curves = sk.get("curves", [])
+    if not isinstance(curves, list) or len(curves) > MAX_CURVES or not all(isinstance(c, str) for c in curves):
+        raise DecodeError(f"skeleton.curves must be at most {MAX_CURVES} names", 0)
+    fps = msg.get("fps")
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 1 <= fps <= 1000):
+        raise DecodeError("fps must be a number in [1, 1000] or null", 0)
+    try:
+        skeleton = Skeleton(tuple(names), tuple(parents), offsets, tuple(curves), bool(sk.get("positions", False)),
+                            float(sk.get("unit_m", 1.0)), 1, str(sk.get("convention", "unity")))
+    except (FrameError, TypeError, ValueError) as e:
+        raise DecodeError(f"bad skeleton: {e}", 0) from None
+    return Hello(pid, skeleton, None if fps is None else float(fps))
+
+
+def skeleton_from_hello(hello: Hello) -> Skeleton:
+    return hello.skeleton
+
+
+def frame_from_message(msg: FrameMessage, layout: Layout) -> Frame:
+    """A packed frame for ``layout`` (from the stream's hello). Raises :class:`DecodeError` on a
+    shape mismatch."""
+    j, c = layout.n_joints, layout.n_curves
+    if msg.rot.shape != (j, 4):
+        raise DecodeError(f"frame has {len(msg.rot)} joints, the hello said {j}", 0)
+    if c and (msg.curves is None or len(msg.curves) != c):
+        raise DecodeError(f"frame needs {c} curves", 0)
+    if layout.pos is not None and msg.pos is None:
+        pos = None
+    else:
+        pos = msg.pos
+    block = FrameBlock.from_arrays(layout, [msg.t], msg.root, msg.rot, pos, msg.curves if c else None)
+    return block.frame(0)

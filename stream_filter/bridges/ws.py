@@ -1,0 +1,283 @@
+"""WebSocket ingest (performers pushing frames) and subscribers (engines receiving stylised frames).
+
+Backpressure policy for subscribers: every client has a latest-frame slot per performer. The hub drops
+the newest encoded frame into the slot and returns; the client's own task sends what the slots hold
+when its socket can take it. A slow client therefore skips frames (counted) and never delays the
+pipeline or another client, and its memory is one frame per performer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import orjson
+from websockets.asyncio.server import ServerConnection
+from websockets.exceptions import ConnectionClosed
+
+from protocols.ws.codec import (
+    FrameMessage,
+    Hello,
+    decode_message,
+    encode_frame_binary,
+    encode_frame_json,
+    encode_hello,
+    frame_from_message,
+)
+
+from ..errors import DecodeError
+from ..hub import Hub
+from ..logs import RateLimitedLog
+from ..performer import Performer
+from ..pose import Frame, Layout
+
+__all__ = ["WsIngest", "Subscribers", "Client"]
+
+
+class WsIngest:
+    """``/ws/ingest``: a ``hello`` with the skeleton, then frames (JSON or binary)."""
+
+    def __init__(self, hub: Hub, log: RateLimitedLog, clock: Callable[[], float] = time.monotonic,
+                 hello_timeout: float = 10.0) -> None:
+        self.hub = hub
+        self.log = log
+        self.clock = clock
+        self.hello_timeout = hello_timeout
+        self.malformed = 0
+        self.connections = 0
+
+    async def _error(self, conn: ServerConnection, reason: str) -> None:
+        with contextlib.suppress(ConnectionClosed):
+            await conn.send(orjson.dumps({"v": 1, "type": "error", "reason": reason}).decode())
+
+    async def handle(self, conn: ServerConnection, query: dict[str, list[str]]) -> None:
+        src = f"ws {conn.remote_address[0]}:{conn.remote_address[1]}" if conn.remote_address else "ws"
+        self.connections += 1
+        try:
+            try:
+                first = await asyncio.wait_for(conn.recv(), self.hello_timeout)
+            except TimeoutError:
+                await conn.close(1008, "no hello")
+                return
+            try:
+                hello = decode_message(first)
+            except DecodeError as e:
+                self.malformed += 1
+                self.log.warn(src, "bad hello", str(e))
+                await conn.close(1007, f"bad hello: {e.reason}"[:120])
+                return
+            if not isinstance(hello, Hello):
+                await conn.close(1008, "the first message must be a hello")
+                return
+            await self._stream(conn, src, hello)
+        except ConnectionClosed:
+            pass
+
+    async def _stream(self, conn: ServerConnection, src: str, hello: Hello) -> None:
+        pid = hello.performer
+        layout = Layout(hello.skeleton)
+        new_layout = True
+        last_seq = -1
+        p = self.hub.performer(pid, "ws", hello.fps)
+        p.extras.pop("sent", None)
+        p.extras["wire_names"] = list(hello.skeleton.names)
+        async for raw in conn:
+            now = self.clock()
+            try:
+                msg = decode_message(raw, layout.n_joints, layout.n_curves)
+                if isinstance(msg, Hello):
+                    if msg.performer != pid:
+                        raise DecodeError("a connection carries one performer", 0)
+                    layout, new_layout, hello = Layout(msg.skeleton), True, msg
+                    p.extras["wire_names"] = list(msg.skeleton.names)
+                    continue
+                assert isinstance(msg, FrameMessage)
+                if msg.performer != pid:
+                    raise DecodeError(f"frame for {msg.performer!r} on {pid!r}'s connection", 0)
+                if msg.seq <= last_seq:
+                    p.counters.late += 1
+                    self.log.warn(src, "late frame", f"seq {msg.seq} after {last_seq}; dropped")
+                    continue
+                last_seq = msg.seq
+                frame = frame_from_message(msg, layout)
+            except DecodeError as e:
+                self.malformed += 1
+                p.counters.malformed += 1
+                if self.log.warn(src, "malformed message", str(e)):
+                    await self._error(conn, str(e))
+                continue
+            if not all(math.isfinite(v) for v in (frame.time,)):
+                continue
+            if self.hub.ingest(pid, "ws", frame, now, new_layout=new_layout, fps=hello.fps) >= 0:
+                new_layout = False
+
+
+@dataclass(eq=False)
+class Client:
+    conn: ServerConnection
+    performers: set[str] | None
+    binary: bool
+    min_interval: float
+    hellos: dict[str, bytes] = field(default_factory=dict)
+    slots: dict[str, bytes] = field(default_factory=dict)
+    event: asyncio.Event = field(default_factory=asyncio.Event)
+    sent: int = 0
+    skipped: int = 0
+    last_send: float = 0.0
+
+    def wants(self, pid: str) -> bool:
+        return self.performers is None or pid in self.performers
+
+    def offer(self, pid: str, msg: bytes) -> None:
+        if pid in self.slots:
+            self.skipped += 1
+        self.slots[pid] = msg
+        self.event.set()
+
+    def offer_hello(self, pid: str, msg: bytes) -> None:
+        self.hellos[pid] = msg
+        self.slots.pop(pid, None)  # a frame of the old layout must not follow the new hello
+        self.event.set()
+
+
+class Subscribers:
+    """``/ws/subscribe?performers=a,b&format=json|binary&rate=HZ`` and the sink that feeds it."""
+
+    name = "ws"
+
+    def __init__(self, hub: Hub, settings: dict[str, Any], log: RateLimitedLog,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.hub = hub
+        self.settings = settings
+        self.log = log
+        self.clock = clock
+        self.clients: set[Client] = set()
+        self.refused = 0
+
+    # -- the sink ----------------------------------------------------------------------------------------
+    def _hello(self, p: Performer) -> bytes | None:
+        if p.layout is None:
+            return None
+        return encode_hello(p.pid, p.layout.skeleton, p.fps, p.lookahead_ms)
+
+    def hello(self, performer: Performer) -> None:
+        msg = self._hello(performer)
+        if msg is None:
+            return
+        for c in self.clients:
+            if c.wants(performer.pid):
+                c.offer_hello(performer.pid, msg)
+
+    def frames(self, performer: Performer, frames: list[Frame]) -> None:
+        if not self.clients or not frames:
+            return
+        f = frames[-1]  # latest wins: only the newest frame of a batch can matter to a subscriber
+        seq = performer.counters.frames_out - 1
+        js: bytes | None = None
+        bn: bytes | None = None
+        for c in self.clients:
+            if not c.wants(performer.pid):
+                continue
+            if c.binary:
+                if bn is None:
+                    bn = encode_frame_binary(performer.pid, seq, f)
+                c.offer(performer.pid, bn)
+            else:
+                if js is None:
+                    js = encode_frame_json(performer.pid, seq, f)
+                c.offer(performer.pid, js)
+
+    def gone(self, performer: Performer) -> None:
+        msg = orjson.dumps({"v": 1, "type": "gone", "performer": performer.pid})
+        for c in self.clients:
+            if c.wants(performer.pid):
+                c.offer_hello(performer.pid, msg)
+
+    # -- the endpoint ------------------------------------------------------------------------------------
+    async def handle(self, conn: ServerConnection, query: dict[str, list[str]]) -> None:
+        if len(self.clients) >= self.settings["max_subscribers"]:
+            self.refused += 1
+            await conn.close(1013, "too many subscribers")
+            return
+        fmt = (query.get("format") or ["json"])[0]
+        names = (query.get("performers") or [""])[0]
+        try:
+            rate = float((query.get("rate") or [self.settings["subscribe_rate"]])[0])
+        except ValueError:
+            rate = -1.0
+        if fmt not in ("json", "binary") or not (rate == 0 or 0 < rate <= 1000) or not math.isfinite(rate):
+            await conn.close(1008, "format is json or binary; rate is 0 (every frame) or 0 < Hz <= 1000")
+            return
+        client = Client(conn, set(n for n in names.split(",") if n) or None, fmt == "binary",
+                        1.0 / rate if rate else 0.0)
+        sock = conn.transport.get_extra_info("socket")
+        if sock is not None and self.settings["send_buffer"]:
+            # a small kernel buffer keeps a slow client's backlog short: past it, latest-wins takes over
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.settings["send_buffer"])
+        for p in self.hub.performers.values():
+            if client.wants(p.pid):
+                msg = self._hello(p)
+                if msg is not None:
+                    client.hellos[p.pid] = msg
+        self.clients.add(client)
+        client.event.set()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._send_loop(client))
+                tg.create_task(self._read_loop(client))
+        except* ConnectionClosed:
+            pass
+        finally:
+            self.clients.discard(client)
+
+    async def _read_loop(self, c: Client) -> None:
+        """Subscribers may narrow or widen their selection: ``{"type":"subscribe","performers":[...],
+        "format":"json|binary","rate":HZ}``."""
+        async for raw in c.conn:
+            try:
+                msg = orjson.loads(raw)
+                if not isinstance(msg, dict) or msg.get("type") != "subscribe":
+                    raise ValueError("expected a subscribe message")
+                if "performers" in msg:
+                    ps = msg["performers"]
+                    c.performers = None if ps in (None, "*") else set(map(str, ps))
+                if "format" in msg:
+                    if msg["format"] not in ("json", "binary"):
+                        raise ValueError("format is json or binary")
+                    c.binary = msg["format"] == "binary"
+                if "rate" in msg:
+                    r = float(msg["rate"])
+                    if not (r == 0 or 0 < r <= 1000):
+                        raise ValueError("rate is 0 or in (0, 1000]")
+                    c.min_interval = 1.0 / r if r else 0.0
+            except (ValueError, TypeError, orjson.JSONDecodeError) as e:
+                await c.conn.send(orjson.dumps({"v": 1, "type": "error", "reason": str(e)}).decode())
+        raise ConnectionClosed(None, None)
+
+    async def _send_loop(self, c: Client) -> None:
+        while True:
+            await c.event.wait()
+            c.event.clear()
+            if c.min_interval:
+                wait = c.last_send + c.min_interval - self.clock()
+                if wait > 0:
+                    await asyncio.sleep(wait)
+            hellos, c.hellos = c.hellos, {}
+            slots, c.slots = c.slots, {}
+            for m in hellos.values():
+                await c.conn.send(m, text=m[:1] == b"{")  # JSON as text frames, without a decode copy
+            for m in slots.values():
+                await c.conn.send(m, text=m[:1] == b"{")
+            c.sent += len(slots)
+            c.last_send = self.clock()
+
+    def stats(self) -> dict[str, int]:
+        return {"subscribers": len(self.clients), "sent": sum(c.sent for c in self.clients),
+                "skipped": sum(c.skipped for c in self.clients), "refused": self.refused}

@@ -1,0 +1,139 @@
+"""The hub: performers by id, frames in from any source, stylised frames out to every sink. No I/O.
+
+Sources call :meth:`Hub.ingest` with a frame and its arrival time; the hub runs the performer's pipeline
+and hands what comes out to each sink's ``frames`` method. Sinks are non-blocking by contract — they
+copy what they need into a bounded place of their own (a UDP send, a subscriber's latest-frame slot, a
+bounded publish queue) and return — so one slow consumer can never hold the pipeline up.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from .config import Config
+from .errors import FrameError
+from .performer import Performer, State
+from .pose import Frame
+
+__all__ = ["Hub", "Sink", "LatencyStats"]
+
+
+class Sink(Protocol):
+    name: str
+
+    def hello(self, performer: Performer) -> None:
+        """The performer's skeleton or frame layout is known or changed."""
+
+    def frames(self, performer: Performer, frames: list[Frame]) -> None:
+        """Stylised frames, in order. Must not block."""
+
+    def gone(self, performer: Performer) -> None:
+        """The performer was dropped."""
+
+
+@dataclass
+class LatencyStats:
+    """Processing latency (input arrival to hand-off to the sinks), on top of the look-ahead."""
+
+    window: deque[float]
+
+    @classmethod
+    def create(cls, size: int = 4096) -> LatencyStats:
+        return cls(deque(maxlen=size))
+
+    def add(self, seconds: float) -> None:
+        self.window.append(seconds)
+
+    def percentile(self, p: float) -> float:
+        if not self.window:
+            return 0.0
+        data = sorted(self.window)
+        return data[min(len(data) - 1, int(p / 100.0 * len(data)))]
+
+
+class Hub:
+    def __init__(self, config: Config, clock: Callable[[], float]) -> None:
+        self.config = config
+        self.clock = clock
+        self.performers: dict[str, Performer] = {}
+        self.sinks: list[Sink] = []
+        self.latency = LatencyStats.create()
+        self.latency_by_performer: dict[str, LatencyStats] = {}
+        self.on_output: list[Callable[[Performer, list[Frame]], None]] = []
+        self.global_bypass = False
+        svc = config.section("service")
+        self.stale_s = float(svc["stale_ms"]) / 1000.0
+        self.gone_s = float(svc["gone_ms"]) / 1000.0
+
+    # -- performers ------------------------------------------------------------------------------------
+    def performer(self, pid: str, source: str, fps: float | None = None) -> Performer:
+        p = self.performers.get(pid)
+        if p is None or p.state is State.GONE:
+            p = Performer(pid, source, self.config.chain_for(pid), fps, self.stale_s, self.gone_s)
+            p.on_rebuild = self._announce
+            if self.global_bypass:
+                p.set_bypass(True)
+            self.performers[pid] = p
+        elif fps is not None and p.fps is None:
+            p.fps = fps
+        return p
+
+    def _announce(self, p: Performer) -> None:
+        for s in self.sinks:
+            s.hello(p)
+
+    # -- frames ----------------------------------------------------------------------------------------
+    def ingest(self, pid: str, source: str, frame: Frame, arrival: float, *, new_layout: bool = False,
+               fps: float | None = None, extras: dict[str, Any] | None = None) -> int:
+        """One frame from a source; returns how many stylised frames went out."""
+        p = self.performer(pid, source, fps)
+        if extras:
+            p.extras.update(extras)
+        try:
+            out = p.ingest(frame, arrival, new_layout)
+        except FrameError:
+            return 0
+        if out:
+            self._deliver(p, out)
+            lat = self.clock() - arrival
+            self.latency.add(lat)
+            self.latency_by_performer.setdefault(pid, LatencyStats.create(1024)).add(lat)
+        return len(out)
+
+    def _deliver(self, p: Performer, frames: list[Frame]) -> None:
+        for s in self.sinks:
+            s.frames(p, frames)
+        for cb in self.on_output:
+            cb(p, frames)
+
+    def tick(self) -> None:
+        """Lifecycle on the clock: stale performers flush, gone ones are removed."""
+        now = self.clock()
+        for pid, p in list(self.performers.items()):
+            out = p.tick(now)
+            if out:
+                self._deliver(p, out)
+            if p.state is State.GONE:
+                for s in self.sinks:
+                    s.gone(p)
+                del self.performers[pid]
+                self.latency_by_performer.pop(pid, None)
+
+    def set_bypass(self, on: bool, pids: Iterable[str] | None = None) -> None:
+        if pids is None:
+            self.global_bypass = on
+            targets: Iterable[Performer] = self.performers.values()
+        else:
+            targets = [self.performers[p] for p in pids if p in self.performers]
+        for p in targets:
+            p.set_bypass(on)
+
+    def totals(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for p in self.performers.values():
+            for k, v in p.counters.as_dict().items():
+                out[k] = out.get(k, 0) + v
+        return out

@@ -1,0 +1,95 @@
+"""Turn a BVH take into the VMC humanoid stream a capture app would send (pure; used by ``replay``).
+
+Each mapped joint's local rotation becomes the rotation of its HumanBodyBones bone; joints mapped to
+``""`` are folded into their children (``child' = folded ⊗ child``), which keeps every mapped bone's
+world orientation. BVH is right-handed and Unity left-handed, both Y up and facing +Z, so X is mirrored:
+positions ``(x, y, z) → (−x, y, z)``, quaternions ``(x, y, z, w) → (x, −y, −z, w)``. The root
+translation is scaled to metres. Rest-pose geometry is not retargeted: an avatar whose T-pose differs
+from the take's rest pose (CMU's legs are splayed) shows that difference.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import quat as Q
+from .bvh import BvhClip
+from .config import preset_dir
+from .errors import ConfigError
+from .humanoid import HUMAN_BONES
+from .pose import FrameBlock, Layout, Skeleton
+
+__all__ = ["Retarget", "load_map", "to_humanoid", "CMU_MAP"]
+
+CMU_MAP = "cmu-humanoid"
+ROOT_AUX = 14  # the VMC codec's root-transform aux columns
+
+
+@dataclass(frozen=True)
+class Retarget:
+    mapping: Mapping[str, str]
+    mirror_x: bool = True
+
+
+def load_map(name: str = CMU_MAP) -> Retarget:
+    path = Path(name) if name.endswith(".toml") else preset_dir() / "maps" / f"{name}.toml"
+    try:
+        with path.open("rb") as f:
+            raw = tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError("map", name, "a name map in configs/maps/ (e.g. cmu-humanoid) or a .toml path") from None
+    mapping = raw.get("map", {})
+    for src, dst in mapping.items():
+        if dst and dst not in HUMAN_BONES:
+            raise ConfigError(f"map.{src}", dst, "a Unity HumanBodyBones name or \"\" to fold")
+    return Retarget(mapping, bool(raw.get("convert", {}).get("mirror_x", True)))
+
+
+def to_humanoid(clip: BvhClip, target: Skeleton, rt: Retarget | None = None) -> tuple[FrameBlock, NDArray[np.bool_]]:
+    """The take as frames of ``target`` (a VMC humanoid skeleton with positions) and which bones it sends."""
+    rt = rt or load_map()
+    src = clip.skeleton
+    frames = clip.frames
+    t = len(frames)
+    j_out = {n: i for i, n in enumerate(target.names)}
+    rot_in = frames.rot
+    lay = Layout(target, ROOT_AUX)
+    out = FrameBlock.empty(lay, t)
+    out.meta[:, 0] = frames.time
+    out.meta[:, 7] = 1.0  # the VMC root transform: identity, at the origin
+    rot = np.zeros((t, target.n_joints, 4))
+    rot[..., 3] = 1.0
+    pos = np.broadcast_to(target.offsets, (t, target.n_joints, 3)).copy()
+    sent = np.zeros(target.n_joints, dtype=bool)
+    pending: dict[int, NDArray[np.float64]] = {}  # folded rotation to apply to a joint's children
+    for i, name in enumerate(src.names):
+        parent = src.parents[i]
+        if name not in rt.mapping or (parent >= 0 and parent not in pending and src.names[parent] not in rt.mapping):
+            continue  # not mapped, or under a dropped joint
+        q = rot_in[:, i]
+        if parent >= 0 and parent in pending:
+            q = Q.mul(pending[parent], q)
+        dst = rt.mapping[name]
+        if not dst:
+            pending[i] = q
+            continue
+        k = j_out[dst]
+        rot[:, k] = q
+        sent[k] = True
+        pending[i] = np.broadcast_to(Q.IDENTITY, q.shape)
+    root = frames.root * src.unit_m
+    if rt.mirror_x:
+        rot = rot * np.array([1.0, -1.0, -1.0, 1.0])
+        root = root * np.array([-1.0, 1.0, 1.0])
+    out.data[:, lay.rot] = rot.reshape(t, -1)
+    out.data[:, 0:3] = root
+    assert lay.pos is not None
+    pos[:, 0] = root
+    out.data[:, lay.pos] = pos.reshape(t, -1)
+    return out, sent

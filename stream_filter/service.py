@@ -1,0 +1,215 @@
+"""The composition root: sources → per-performer pipelines → sinks, under one asyncio TaskGroup.
+
+Everything the service runs is a named task in one group — UDP listeners, the HTTP/WebSocket server,
+the tick that closes timed-out VMC frames and ages performers, the stats logger, the built-in synthetic
+performer — so an unexpected failure in any of them stops the service cleanly instead of leaving a
+half-running relay, and SIGINT/SIGTERM end it the same way.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import orjson
+
+from protocols.ws.adapter import HttpWsServer
+
+from .bridges.vmc import VmcSink, VmcSource
+from .bridges.ws import Subscribers, WsIngest
+from .config import Config
+from .hub import Hub
+from .logs import RateLimitedLog, get_logger
+from .synthetic import SyntheticPerformer
+
+__all__ = ["Service", "SyntheticSource", "run_service"]
+
+log = get_logger("service")
+
+
+class _Stop(Exception):
+    """Raised inside the task group to end it."""
+
+
+@dataclass
+class SyntheticSource:
+    """The built-in performer, paced in real time (absolute schedule, so it does not drift)."""
+
+    pid: str = "synthetic"
+    fps: float = 60.0
+
+    async def run(self, hub: Hub, clock: Callable[[], float]) -> None:
+        perf = SyntheticPerformer(fps=self.fps)
+        start = clock()
+        i = 0
+        while True:
+            frame = perf.frames(i, 1).frame(0)
+            hub.ingest(self.pid, "synthetic", frame, clock(), fps=self.fps)
+            i += 1
+            delay = start + i / self.fps - clock()
+            if delay < -1.0:  # the host stalled: skip ahead rather than burst
+                start = clock() - i / self.fps
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+
+class Service:
+    """Build with a :class:`Config`; ``await run()`` until :meth:`stop`. ``ready`` is set once every
+    socket is bound (tests wait on it; the bound ports are then in :attr:`endpoints`)."""
+
+    def __init__(self, config: Config, *, synthetic: SyntheticSource | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config
+        self.clock = clock
+        self.hub = Hub(config, clock)
+        self.log = RateLimitedLog(get_logger("input"))
+        self.synthetic = synthetic
+        vmc = dict(config.section("vmc"))
+        self.vmc_sink = VmcSink(vmc, self.log)
+        self.vmc_source = VmcSource(self.hub, vmc, self.log, self.vmc_sink)
+        self.hub.sinks.append(self.vmc_sink)
+        http_cfg = config.section("http")
+        self.subscribers = Subscribers(self.hub, dict(http_cfg), self.log, clock)
+        self.ingest = WsIngest(self.hub, self.log, clock)
+        self.hub.sinks.append(self.subscribers)
+        self.http: HttpWsServer | None = None
+        self.ready = asyncio.Event()
+        self._stop = asyncio.Event()
+        self.started_at = clock()
+        self.extra_tasks: list[Callable[[asyncio.TaskGroup], None]] = []
+        self.extra_http: dict[str, Any] = {}
+        self.extra_routes: dict[str, Any] = {}
+
+    # -- endpoints ------------------------------------------------------------------------------------
+    @property
+    def endpoints(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "vmc_in": [(lst.host, lst.port) for lst in self.vmc_source.listeners],
+            "vmc_out": list(self.vmc_sink.default_targets),
+        }
+        if self.http is not None:
+            out["http"] = (self.http.host, self.http.port)
+        return out
+
+    def health(self) -> dict[str, Any]:
+        performers = [p.describe() for p in self.hub.performers.values()]
+        streaming = [p for p in performers if p["state"] == "streaming"]
+        reasons = [] if streaming else ["no performer is streaming"]
+        return {"ready": not reasons, "reasons": reasons, "performers": performers,
+                "uptime_s": round(self.clock() - self.started_at, 1)}
+
+    def _healthz(self, request: Any, query: Any) -> tuple[int, str, bytes]:
+        h = self.health()
+        return (200 if h["ready"] else 503), "application/json", orjson.dumps(h)
+
+    # -- running --------------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop.set()
+
+    async def _wait_stop(self) -> None:
+        await self._stop.wait()
+        raise _Stop
+
+    async def _ticker(self, period: float = 0.005) -> None:
+        while True:
+            now = self.clock()
+            self.vmc_source.tick(now)
+            self.hub.tick()
+            await asyncio.sleep(period)
+
+    async def _stats(self, every: float) -> None:
+        while True:
+            await asyncio.sleep(every)
+            for p in self.hub.performers.values():
+                d = p.describe()
+                log.info("performer %s: %s, in %d out %d dropped %d malformed %d late %d", d["id"], d["state"],
+                         d["frames_in"], d["frames_out"], d["dropped"], d["malformed"], d["late"])
+
+    def startup_line(self) -> str:
+        chain = self.config.chain
+        ep = self.endpoints
+        parts = [f"vmc in udp://{h}:{p}" for h, p in ep["vmc_in"]]
+        parts += [f"vmc out {h}:{p}" for h, p in ep["vmc_out"]]
+        if "http" in ep:
+            h, p = ep["http"]
+            parts.append(f"http/ws http://{h}:{p} (/ws/subscribe, /ws/ingest, /healthz)")
+        return ("stream-filter: " + ", ".join(parts) + f"; chain {' -> '.join(chain.order) or '(empty)'}, "
+                f"look-ahead {chain.total_lookahead_ms()} ms")
+
+    async def run(self) -> None:
+        http_cfg = self.config.section("http")
+        await self.vmc_sink.start()
+        await self.vmc_source.start()
+        if http_cfg["listen"] is not None:
+            host, port = http_cfg["listen"]
+            routes = {"/ws/subscribe": self.subscribers.handle, "/ws/ingest": self.ingest.handle, **self.extra_routes}
+            http_routes = {"/healthz": self._healthz, **self.extra_http}
+            self.http = await HttpWsServer(host, port, routes, http_routes, max_size=http_cfg["max_message"]).start()
+        try:
+            async with asyncio.TaskGroup() as tg:
+                for lst in self.vmc_source.listeners:
+                    tg.create_task(self.vmc_source.run(lst), name=f"vmc-listen-{lst.port}")
+                tg.create_task(self._ticker(), name="tick")
+                every = float(self.config.section("service")["stats_s"])
+                if every:
+                    tg.create_task(self._stats(every), name="stats")
+                if self.synthetic is not None:
+                    tg.create_task(self.synthetic.run(self.hub, self.clock), name="synthetic")
+                for add in self.extra_tasks:
+                    add(tg)
+                tg.create_task(self._wait_stop(), name="stop")
+                self.ready.set()
+        except* _Stop:
+            pass
+        finally:
+            self.vmc_source.close()
+            self.vmc_sink.close()
+            if self.http is not None:
+                self.http.close()
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(self.http.wait_closed(), 2.0)
+
+
+def _install_uvloop() -> str:
+    try:
+        import uvloop
+    except ImportError:  # pragma: no cover - uvloop is a dependency on Linux
+        return "asyncio"
+    asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
+    return "uvloop"
+
+
+def run_service(service_factory: Callable[[], Service], banner: Callable[[Service], str] | None = None) -> int:
+    """Run until SIGINT/SIGTERM; print the startup line. Returns the exit status."""
+    loop_kind = _install_uvloop()
+
+    async def main() -> None:
+        service = service_factory()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError):
+                loop.add_signal_handler(sig, service.stop)
+        task = asyncio.create_task(service.run())
+        ready = asyncio.create_task(service.ready.wait())
+        await asyncio.wait({task, ready}, return_when=asyncio.FIRST_COMPLETED)
+        if service.ready.is_set():
+            print(service.startup_line() + f" [{loop_kind}]", flush=True)
+            if banner is not None:
+                print(banner(service), flush=True)
+        await task
+        ready.cancel()
+        print("stream-filter: stopped", flush=True)
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+    try:
+        asyncio.run(main())
+    except KeyboardInterrupt:
+        return 130
+    return 0

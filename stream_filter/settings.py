@@ -1,0 +1,169 @@
+"""The service's own configuration tables — ``[service]``, ``[vmc]``, ``[http]`` — with defaults and
+validation that names the key, the value and what is allowed (the filter tables live in config.py)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from .config import register_section
+from .errors import ConfigError, ConfigErrors
+
+__all__ = ["parse_endpoint", "SECTIONS", "is_loopback"]
+
+
+def parse_endpoint(text: str, default_host: str, key: str) -> tuple[str, int]:
+    """``"[HOST:]PORT"`` → ``(host, port)``; IPv6 hosts in brackets (``[::1]:9000``)."""
+    text = str(text).strip()
+    host, port_s = default_host, text
+    if text.startswith("["):
+        end = text.find("]")
+        if end < 0:
+            raise ConfigError(key, text, "[HOST:]PORT, e.g. 127.0.0.1:39541 or 39541")
+        host, port_s = text[1:end], text[end + 2 :]
+    elif text.count(":") == 1:
+        host, port_s = text.split(":")
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise ConfigError(key, text, "[HOST:]PORT, e.g. 127.0.0.1:39541 or 39541") from None
+    if not 0 <= port <= 65535 or not host:
+        raise ConfigError(key, text, "a host and a port in 0..65535")
+    return host, port
+
+
+def is_loopback(host: str) -> bool:
+    return host in ("localhost", "::1") or host.startswith("127.")
+
+
+Spec = tuple[Any, Callable[[Any, str], Any]]
+
+
+def _number(lo: float, hi: float, integer: bool = False) -> Callable[[Any, str], Any]:
+    def check(v: Any, key: str) -> Any:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float)) and lo <= v <= hi
+        if integer:
+            ok = ok and float(v).is_integer()
+        if not ok:
+            raise ConfigError(key, v, f"{'an integer' if integer else 'a number'} in [{lo:g}, {hi:g}]")
+        return int(v) if integer else float(v)
+
+    return check
+
+
+def _choice(*choices: str) -> Callable[[Any, str], Any]:
+    def check(v: Any, key: str) -> Any:
+        if v not in choices:
+            raise ConfigError(key, v, "one of " + ", ".join(repr(c) for c in choices))
+        return v
+
+    return check
+
+
+def _string(v: Any, key: str) -> Any:
+    if not isinstance(v, str):
+        raise ConfigError(key, v, "a string")
+    return v
+
+
+def _endpoints(default_host: str) -> Callable[[Any, str], Any]:
+    def check(v: Any, key: str) -> Any:
+        items = [v] if isinstance(v, (str, int)) else v
+        if not isinstance(items, list):
+            raise ConfigError(key, v, "a list of [HOST:]PORT strings")
+        return [parse_endpoint(str(x), default_host, key) for x in items]
+
+    return check
+
+
+def _endpoint(default_host: str) -> Callable[[Any, str], Any]:
+    def check(v: Any, key: str) -> Any:
+        return parse_endpoint(str(v), default_host, key)
+
+    return check
+
+
+def _table(value_check: Callable[[Any, str], Any]) -> Callable[[Any, str], Any]:
+    def check(v: Any, key: str) -> Any:
+        if not isinstance(v, Mapping):
+            raise ConfigError(key, v, "a table")
+        return {str(k): value_check(x, f"{key}.{k}") for k, x in v.items()}
+
+    return check
+
+
+def _optional_endpoint(default_host: str) -> Callable[[Any, str], Any]:
+    def check(v: Any, key: str) -> Any:
+        if v in ("", None, False):
+            return None
+        return parse_endpoint(str(v), default_host, key)
+
+    return check
+
+
+SECTIONS: dict[str, dict[str, Spec]] = {
+    "service": {
+        "stale_ms": (1000.0, _number(50, 600_000)),
+        "gone_ms": (10_000.0, _number(100, 3_600_000)),
+        "log_level": ("info", _choice("debug", "info", "warning", "error")),
+        "stats_s": (10.0, _number(0, 3600)),
+    },
+    "vmc": {
+        # our listen port must not be a marionette's 39539 or a performer's 39540 (PROTOCOLS.md §1)
+        "listen": (["127.0.0.1:39541"], _endpoints("127.0.0.1")),
+        "performer_by": ("port", _choice("port", "address")),
+        "names": ({}, _table(_string)),
+        "targets": (["127.0.0.1:39539"], _endpoints("127.0.0.1")),
+        "routes": ({}, _table(_endpoints("127.0.0.1"))),
+        "bundling": ("chunked", _choice("chunked", "single", "unbundled")),
+        "max_datagram": (1200, _number(64, 65000, integer=True)),
+        "ok_every": (60, _number(0, 100000, integer=True)),
+        "frame_timeout_ms": (50.0, _number(1, 5000)),
+        "max_packet": (65536, _number(64, 65536, integer=True)),
+        "rate_limit": (4000, _number(0, 1_000_000, integer=True)),
+        # loss under host stalls is set by receive-buffer depth (PROTOCOLS.md §6): 16 MB holds ~0.2 s of
+        # 48 chunked performers
+        "rcvbuf": (16 * 1024 * 1024, _number(0, 256 * 1024 * 1024, integer=True)),
+    },
+    "http": {
+        "listen": ("127.0.0.1:8765", _optional_endpoint("127.0.0.1")),
+        "max_message": (1024 * 1024, _number(1024, 64 * 1024 * 1024, integer=True)),
+        "max_subscribers": (64, _number(1, 10000, integer=True)),
+        "subscribe_rate": (0.0, _number(0, 1000)),
+        # per-subscriber kernel send buffer: bounds how stale a slow client's frames can get
+        "send_buffer": (65536, _number(0, 64 * 1024 * 1024, integer=True)),
+        "token": ("", _string),
+    },
+}
+
+
+def _defaults(name: str) -> Callable[[], dict[str, Any]]:
+    def make() -> dict[str, Any]:
+        spec = SECTIONS[name]
+        return {k: spec[k][1](d, f"{name}.{k}") for k, (d, _) in spec.items()}
+
+    return make
+
+
+def _validator(name: str) -> Callable[[Mapping[str, Any], str], dict[str, Any]]:
+    def validate(table: Mapping[str, Any], where: str) -> dict[str, Any]:
+        spec = SECTIONS[name]
+        out = _defaults(name)()
+        errors: list[ConfigError] = []
+        for k, v in table.items():
+            if k not in spec:
+                errors.append(ConfigError(f"{name}.{k}", v, f"[{name}] has " + ", ".join(spec)))
+                continue
+            try:
+                out[k] = spec[k][1](v, f"{name}.{k}")
+            except ConfigError as e:
+                errors.append(e)
+        if errors:
+            raise ConfigErrors(errors) if len(errors) > 1 else errors[0]
+        return out
+
+    return validate
+
+
+for _name in SECTIONS:
+    register_section(_name, _validator(_name), _defaults(_name))

@@ -1,0 +1,117 @@
+"""Helpers for tests over real loopback sockets: a running service, a UDP receiver, a strict VMC
+receiver double. Everything binds 127.0.0.1 with ephemeral ports and is bounded in time."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import socket
+import struct
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from stream_filter.config import load_config
+from stream_filter.service import Service
+
+
+@contextlib.asynccontextmanager
+async def running_service(preset: str = "neutral", *, targets: list[str] | None = None, sets: tuple[str, ...] = (),
+                          vmc: dict[str, Any] | None = None, http: bool = True,
+                          extra: dict[str, Any] | None = None) -> AsyncIterator[Service]:
+    over: dict[str, Any] = {"vmc": {"listen": ["127.0.0.1:0"], "targets": targets or [], **(vmc or {})},
+                            "http": {"listen": "127.0.0.1:0" if http else ""},
+                            "service": {"stats_s": 0}}
+    for k, v in (extra or {}).items():
+        over.setdefault(k, {}).update(v)
+    svc = Service(load_config(preset=preset, sets=list(sets), extra=over))
+    task = asyncio.create_task(svc.run())
+    try:
+        await asyncio.wait_for(svc.ready.wait(), 10)
+        yield svc
+    finally:
+        svc.stop()
+        await asyncio.wait_for(task, 10)
+
+
+class UdpReceiver:
+    """Collects datagrams on 127.0.0.1 (large receive buffer, so bursts are not lost)."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.port = self.sock.getsockname()[1]
+        self.datagrams: list[tuple[bytes, tuple[str, int]]] = []
+        self._task: asyncio.Task[None] | None = None
+
+    @property
+    def addr(self) -> str:
+        return f"127.0.0.1:{self.port}"
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            data, src = await loop.sock_recvfrom(self.sock, 65536)
+            self.datagrams.append((data, src))
+
+    def start(self) -> UdpReceiver:
+        self._task = asyncio.create_task(self._run())
+        return self
+
+    def reply(self, data: bytes, to: tuple[str, int]) -> None:
+        self.sock.sendto(data, to)
+
+    async def wait_for(self, count: int, timeout: float = 10.0) -> None:
+        async def poll() -> None:
+            while len(self.datagrams) < count:
+                await asyncio.sleep(0.01)
+
+        await asyncio.wait_for(poll(), timeout)
+
+    def close(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+        self.sock.close()
+
+
+def _osc_string(data: bytes, at: int) -> tuple[str, int]:
+    end = data.index(b"\x00", at)
+    return data[at:end].decode(), (end + 4) & ~3
+
+
+@dataclass
+class StrictReceiver:
+    """A receiver that behaves like EVMC4U: a pose message is dropped unless every numeric argument is
+    float32; a frame is complete on /VMC/Ext/Blend/Apply. Parses OSC itself (not our codec)."""
+
+    frames: list[dict[str, tuple[float, ...]]] = field(default_factory=list)
+    dropped: int = 0
+    t_messages: int = 0
+    largest: int = 0
+    _bones: dict[str, tuple[float, ...]] = field(default_factory=dict)
+
+    def feed(self, data: bytes) -> None:
+        self.largest = max(self.largest, len(data))
+        if data.startswith(b"#bundle\x00"):
+            at = 16
+            while at < len(data):
+                (size,) = struct.unpack_from(">i", data, at)
+                self.feed(data[at + 4 : at + 4 + size])
+                at += 4 + size
+            return
+        address, at = _osc_string(data, 0)
+        tags, at = _osc_string(data, at)
+        tags = tags[1:]
+        if address in ("/VMC/Ext/Bone/Pos", "/VMC/Ext/Root/Pos"):
+            if tags[0] != "s" or set(tags[1:]) != {"f"}:
+                self.dropped += 1
+                return
+            name, at = _osc_string(data, at)
+            self._bones[name] = struct.unpack_from(">" + "f" * (len(tags) - 1), data, at)
+        elif address == "/VMC/Ext/T":
+            self.t_messages += 1
+        elif address == "/VMC/Ext/Blend/Apply":
+            self.frames.append(dict(self._bones))
+            self._bones.clear()
