@@ -131,7 +131,8 @@ class Performer:
             self.started = frame.time
         self.last_input = now
         self.counters.frames_in += 1
-        if new_layout or (self.layout is not None and frame.layout.width != self.layout.width):
+        changed = new_layout or (self.layout is not None and frame.layout.width != self.layout.width)
+        if changed and self.layout is not None:
             out += self._flush()
             if self.state is not State.WARMING:
                 self._go("rebuild")
