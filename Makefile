@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean docs
+.PHONY: demo test bench lint clean docs deps
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python 3.11+ is needed (set PYTHON=...)")'
@@ -21,8 +21,14 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check stream_filter protocols tests bench
 	$(BIN)/mypy
+	@if [ -x $(BIN)/hadolint ]; then $(BIN)/hadolint Dockerfile; fi
 
-test: lint
+# what the tests need from the system: a Mosquitto binary (the tests start private brokers)
+deps:
+	@command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ] || \
+	    { echo "installing mosquitto"; (apt-get update -qq && apt-get install -y -qq mosquitto) >/dev/null; }
+
+test: lint deps
 	$(BIN)/pytest
 
 bench: $(STAMP)

@@ -102,7 +102,7 @@ def main(quick: bool = False, json_path: str | None = None, only: list[str] | No
     # the suites register themselves on import
     from . import chain_cost  # noqa: F401
 
-    for extra in ("codec", "relay", "mqtt_relay"):
+    for extra in ("codec", "relay", "mqtt_relay"):  # suites of the later issues
         with contextlib.suppress(ImportError):
             __import__(f"bench.{extra}")
     pinned = pin_one_core()

@@ -2,7 +2,8 @@
 
 Layers, later wins::
 
-    every filter at its neutral default  <  preset (configs/NAME.toml)  <  --config FILE  <  --set K=V
+    every filter at its neutral default  <  preset (configs/NAME.toml)  <  --config FILE
+        <  $STREAM_FILTER_SET ("k=v;k=v", for deployments)  <  --set K=V
 
 A file may name its preset with ``preset = "cartoony"``; ``--preset`` on the command line replaces it. The
 top level holds the chain keys (``chain``, ``lookahead_ms``, ``ramp_ms``, ``fps``), one table per filter,
@@ -307,12 +308,15 @@ def load_config(
         preset_raw.pop("preset", None)
         merged = _deep_merge(merged, preset_raw)
     merged = _deep_merge(merged, {k: v for k, v in file_raw.items() if k != "preset"})
+    sets = list(sets)
     if extra:
         merged = _deep_merge(merged, extra)
-    for item in sets:
+    env = os.environ.get("STREAM_FILTER_SET", "")
+    env_sets = [x for x in env.split(";") if x.strip()]  # deployment overrides (the Dockerfile's binds)
+    for item in [*env_sets, *sets]:
         key_path, value = parse_set(item)
         merged = _deep_merge(merged, _nest(key_path, value))
-    if sets:
+    if sets or env_sets:
         source = f"{source} + --set"
     return _validate(merged, source, preset_name)
 

@@ -64,6 +64,7 @@ class Hub:
         self.latency_by_performer: dict[str, LatencyStats] = {}
         self.on_output: list[Callable[[Performer, list[Frame]], None]] = []
         self.global_bypass = False
+        self.pending_updates: dict[str, dict[str, dict[str, Any]]] = {}  # live changes for performers to come
         svc = config.section("service")
         self.stale_s = float(svc["stale_ms"]) / 1000.0
         self.gone_s = float(svc["gone_ms"]) / 1000.0
@@ -76,6 +77,8 @@ class Hub:
             p.on_rebuild = self._announce
             if self.global_bypass:
                 p.set_bypass(True)
+            if pid in self.pending_updates:
+                p.update(self.pending_updates.pop(pid))
             self.performers[pid] = p
         elif fps is not None and p.fps is None:
             p.fps = fps
@@ -87,13 +90,13 @@ class Hub:
 
     # -- frames ----------------------------------------------------------------------------------------
     def ingest(self, pid: str, source: str, frame: Frame, arrival: float, *, new_layout: bool = False,
-               fps: float | None = None, extras: dict[str, Any] | None = None) -> int:
+               fps: float | None = None, extras: dict[str, Any] | None = None, seq: int | None = None) -> int:
         """One frame from a source; returns how many stylised frames went out."""
         p = self.performer(pid, source, fps)
         if extras:
             p.extras.update(extras)
         try:
-            out = p.ingest(frame, arrival, new_layout)
+            out = p.ingest(frame, arrival, new_layout, seq)
         except FrameError:
             return 0
         if out:

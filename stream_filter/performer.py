@@ -22,6 +22,7 @@ nearest common capture rate when within 10%.
 from __future__ import annotations
 
 import enum
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Final
@@ -108,6 +109,10 @@ class Performer:
     on_rebuild: Callable[[Performer], None] | None = None
     _held: list[Frame] = field(default_factory=list)
     _pending_updates: dict[str, dict[str, Any]] = field(default_factory=dict)
+    _seqs: deque[int] = field(default_factory=deque)  # source sequence numbers of frames in the pipeline
+    _next_seq: int = 0
+    #: source sequence numbers of the frames handed out by the last ingest/tick (sinks label frames with them)
+    out_seqs: list[int] = field(default_factory=list)
 
     # -- lifecycle -------------------------------------------------------------------------------------
     def _go(self, event: str) -> None:
@@ -121,10 +126,12 @@ class Performer:
         return self.pipeline.lookahead_ms if self.pipeline is not None else float(self.chain.total_lookahead_ms())
 
     # -- frames ----------------------------------------------------------------------------------------
-    def ingest(self, frame: Frame, now: float, new_layout: bool = False) -> list[Frame]:
-        """One frame in (arrived at ``now``); the frames that come out. Raises :class:`FrameError` for a
-        frame the pipeline refuses (counted by the caller)."""
+    def ingest(self, frame: Frame, now: float, new_layout: bool = False, seq: int | None = None) -> list[Frame]:
+        """One frame in (arrived at ``now``, the source's ``seq`` if it numbers its frames); the frames
+        that come out, whose source numbers are then in :attr:`out_seqs`. Raises :class:`FrameError` for
+        a frame the pipeline refuses (counted by the caller)."""
         out: list[Frame] = []
+        self.out_seqs = []
         if self.state is State.STALE:
             self._go("input")
         if self.started is None:
@@ -138,6 +145,8 @@ class Performer:
                 self._go("rebuild")
             self.counters.rebuilds += 1
         self.layout = frame.layout
+        self._seqs.append(self._next_seq if seq is None else seq)
+        self._next_seq = (self._next_seq if seq is None else seq) + 1
         if self.pipeline is None:
             self._held.append(frame)
             if self.fps is None and len(self._held) < RATE_FRAMES:
@@ -167,10 +176,13 @@ class Performer:
             got = self.pipeline.push_block(block)
         except FrameError:
             self.counters.dropped += len(block)
+            for _ in range(len(block)):
+                self._seqs.pop()
             raise
         if len(got) and self.state is State.WARMING:
             self._go("output")
         self.counters.frames_out += len(got)
+        self.out_seqs += [self._seqs.popleft() for _ in range(len(got))]
         return got.frames()
 
     def _flush(self) -> list[Frame]:
@@ -178,15 +190,18 @@ class Performer:
         if self.pipeline is not None:
             got = self.pipeline.flush()
             self.counters.frames_out += len(got)
+            self.out_seqs += [self._seqs.popleft() for _ in range(len(got))]
             out = got.frames()
         self.pipeline = None
         self._held = []
+        self._seqs.clear()
         return out
 
     def tick(self, now: float) -> list[Frame]:
         """Advance the lifecycle on the clock: stale after ``stale_s`` of silence (flushing what the
         look-ahead still holds), gone after ``gone_s``."""
         idle = now - self.last_input
+        self.out_seqs = []
         if self.state in (State.WARMING, State.STREAMING) and idle >= self.stale_s and self.counters.frames_in:
             out = self._flush()
             self._go("silence")
@@ -207,6 +222,34 @@ class Performer:
             self.pipeline.update(changes)
         for f, params in changes.items():
             self._pending_updates.setdefault(f, {}).update(params)
+
+    def replace_chain(self, chain: ChainConfig, live: dict[str, dict[str, Any]] | None = None) -> None:
+        """Switch to another chain (a preset). With ``live`` — the new chain has the same structure — its
+        live values ramp in; otherwise the pipeline is rebuilt from the next frame (its look-ahead is
+        dropped: a visible hitch of that length, the price of a new structure)."""
+        self.chain = chain
+        self._pending_updates.clear()
+        if live is not None and self.pipeline is not None:
+            self.pipeline.update(live)
+            return
+        if self.pipeline is not None:
+            self.pipeline = None
+            self._seqs.clear()
+            if self.state is not State.WARMING:
+                self._go("rebuild")
+            self.counters.rebuilds += 1
+
+    def recalibrate(self) -> bool:
+        """Use the latest input pose as the ``rest`` base of exaggeration."""
+        if self.pipeline is None or self.pipeline._last is None:
+            return False
+        last = self.pipeline._last.frame(len(self.pipeline._last) - 1)
+        done = False
+        for f in self.pipeline.filters:
+            if f.name == "exaggerate" and hasattr(f, "calibrate"):
+                f.calibrate(last.rot, last.root)
+                done = True
+        return done
 
     def describe(self) -> dict[str, Any]:
         return {

@@ -21,6 +21,7 @@ import orjson
 
 from protocols.ws.adapter import HttpWsServer
 
+from .bridges.mqtt import MqttBridge
 from .bridges.vmc import VmcSink, VmcSource
 from .bridges.ws import Subscribers, WsIngest
 from .config import Config
@@ -79,6 +80,11 @@ class Service:
         self.ingest = WsIngest(self.hub, self.log, clock)
         self.hub.sinks.append(self.subscribers)
         self.http: HttpWsServer | None = None
+        self.mqtt: MqttBridge | None = None
+        mqtt_cfg = config.section("mqtt")
+        if mqtt_cfg["broker"] is not None:
+            self.mqtt = MqttBridge(self.hub, dict(mqtt_cfg), self.log, clock)
+            self.hub.sinks.append(self.mqtt)
         self.ready = asyncio.Event()
         self._stop = asyncio.Event()
         self.started_at = clock()
@@ -101,12 +107,18 @@ class Service:
         performers = [p.describe() for p in self.hub.performers.values()]
         streaming = [p for p in performers if p["state"] == "streaming"]
         reasons = [] if streaming else ["no performer is streaming"]
-        return {"ready": not reasons, "reasons": reasons, "performers": performers,
-                "uptime_s": round(self.clock() - self.started_at, 1)}
+        out: dict[str, Any] = {"ready": not reasons, "reasons": reasons, "performers": performers,
+                               "uptime_s": round(self.clock() - self.started_at, 1)}
+        if self.mqtt is not None:
+            out["mqtt"] = "online" if self.mqtt.link.connected else "offline"
+        return out
 
     def _healthz(self, request: Any, query: Any) -> tuple[int, str, bytes]:
+        """Readiness: 200 when a performer is streaming, 503 with the reasons when not.
+        ``?probe=live`` is liveness (the container healthcheck): 200 while the service runs."""
         h = self.health()
-        return (200 if h["ready"] else 503), "application/json", orjson.dumps(h)
+        live = (query.get("probe") or [""])[0] == "live"
+        return (200 if h["ready"] or live else 503), "application/json", orjson.dumps(h)
 
     # -- running --------------------------------------------------------------------------------------
     def stop(self) -> None:
@@ -114,6 +126,8 @@ class Service:
 
     async def _wait_stop(self) -> None:
         await self._stop.wait()
+        if self.mqtt is not None:
+            await self.mqtt.goodbye()  # while still connected: a clean stop says offline itself
         raise _Stop
 
     async def _ticker(self, period: float = 0.005) -> None:
@@ -139,6 +153,9 @@ class Service:
         if "http" in ep:
             h, p = ep["http"]
             parts.append(f"http/ws http://{h}:{p} (/ws/subscribe, /ws/ingest, /healthz)")
+        if self.mqtt is not None:
+            h, p = self.config.section("mqtt")["broker"]
+            parts.append(f"mqtt {h}:{p} prefix {self.mqtt.topics.prefix} node {self.mqtt.node}")
         return ("stream-filter: " + ", ".join(parts) + f"; chain {' -> '.join(chain.order) or '(empty)'}, "
                 f"look-ahead {chain.total_lookahead_ms()} ms")
 
@@ -161,6 +178,8 @@ class Service:
                     tg.create_task(self._stats(every), name="stats")
                 if self.synthetic is not None:
                     tg.create_task(self.synthetic.run(self.hub, self.clock), name="synthetic")
+                if self.mqtt is not None:
+                    tg.create_task(self.mqtt.run(), name="mqtt")
                 for add in self.extra_tasks:
                     add(tg)
                 tg.create_task(self._wait_stop(), name="stop")

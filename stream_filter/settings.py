@@ -66,6 +66,12 @@ def _string(v: Any, key: str) -> Any:
     return v
 
 
+def _bool(v: Any, key: str) -> Any:
+    if not isinstance(v, bool):
+        raise ConfigError(key, v, "true or false")
+    return v
+
+
 def _endpoints(default_host: str) -> Callable[[Any, str], Any]:
     def check(v: Any, key: str) -> Any:
         items = [v] if isinstance(v, (str, int)) else v
@@ -124,6 +130,19 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         # loss under host stalls is set by receive-buffer depth (PROTOCOLS.md §6): 16 MB holds ~0.2 s of
         # 48 chunked performers
         "rcvbuf": (16 * 1024 * 1024, _number(0, 256 * 1024 * 1024, integer=True)),
+    },
+    "mqtt": {
+        "broker": ("", _optional_endpoint("127.0.0.1")),  # HOST:PORT; empty: MQTT off
+        "prefix": ("stream-filter", _string),
+        "node_id": ("", _string),  # empty: hostname-pid
+        "format": ("binary", _choice("binary", "json")),
+        "expiry_s": (1, _number(0, 3600, integer=True)),
+        "qos": (0, _number(0, 1, integer=True)),
+        "input": (True, _bool),
+        "output": (True, _bool),
+        "keepalive": (5, _number(1, 3600, integer=True)),
+        "max_queue": (1024, _number(1, 1_000_000, integer=True)),
+        "settle_s": (0.5, _number(0, 60)),
     },
     "http": {
         "listen": ("127.0.0.1:8765", _optional_endpoint("127.0.0.1")),

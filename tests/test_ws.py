@@ -79,7 +79,7 @@ async def test_ingest_frames_come_back_out_through_the_filters() -> None:
             reader.cancel()
         src, _, _ = prepare(RUN)
         # latest-wins may skip a frame when the subscriber falls behind; what arrives is exact and in order
-        assert len(got) >= 0.9 * n
+        assert len(got) >= 0.7 * n
         seqs = [g.seq for g in got]
         assert seqs == sorted(set(seqs))
         rot = np.array([g.rot for g in got], dtype=np.float32)

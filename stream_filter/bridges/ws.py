@@ -114,8 +114,8 @@ class WsIngest:
                 continue
             if not all(math.isfinite(v) for v in (frame.time,)):
                 continue
-            if self.hub.ingest(pid, "ws", frame, now, new_layout=new_layout, fps=hello.fps) >= 0:
-                new_layout = False
+            self.hub.ingest(pid, "ws", frame, now, new_layout=new_layout, fps=hello.fps, seq=msg.seq)
+            new_layout = False
 
 
 @dataclass(eq=False)
@@ -178,7 +178,7 @@ class Subscribers:
         if not self.clients or not frames:
             return
         f = frames[-1]  # latest wins: only the newest frame of a batch can matter to a subscriber
-        seq = performer.counters.frames_out - 1
+        seq = performer.out_seqs[-1] if len(performer.out_seqs) == len(frames) else performer.counters.frames_out - 1
         js: bytes | None = None
         bn: bytes | None = None
         for c in self.clients:

@@ -1,0 +1,31 @@
+# stream-filter: the live service. Build: docker build -t stream-filter .
+# Run:   docker run --rm -e STREAM_FILTER_TOKEN=change-me -p 8765:8765 -p 39541:39541/udp stream-filter
+# The config binds loopback (the safe default); inside a container the service must listen on all
+# interfaces, which STREAM_FILTER_SET does below — and any non-loopback bind needs a token.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin streamfilter
+WORKDIR /app
+
+COPY pyproject.toml README.md ./
+COPY stream_filter ./stream_filter
+COPY protocols ./protocols
+COPY configs ./configs
+
+# the README's install without make, verbatim
+RUN python3 -m venv /app/.venv && /app/.venv/bin/pip install .
+ENV PATH="/app/.venv/bin:${PATH}" \
+    STREAM_FILTER_SET="http.listen='0.0.0.0:8765';vmc.listen=['0.0.0.0:39541']"
+
+USER 10001
+EXPOSE 8765/tcp 39541/udp
+
+HEALTHCHECK --interval=10s --timeout=3s --start-period=10s --retries=3 \
+    CMD ["python3", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8765/healthz?probe=live', timeout=2).status == 200 else 1)"]
+
+CMD ["stream-filter", "run", "--config", "/app/configs/default.toml"]

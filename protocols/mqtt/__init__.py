@@ -1,0 +1,1 @@
+"""MQTT 5 (aiomqtt 2.x): the topic layout and payloads (pure), and a reconnecting asyncio link."""

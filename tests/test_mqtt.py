@@ -1,0 +1,274 @@
+"""MQTT against a real Mosquitto (a private broker per test): relay, retained topics, live config,
+broker restart, and scale-out with failover across instances."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import paho.mqtt.client as paho
+import pytest
+from brokers import Broker
+from conftest import CLIP_FILES, MOCAP
+from netutil import running_service
+
+from protocols.ws.codec import decode_message, encode_frame_binary, encode_hello
+from stream_filter.config import load_config
+from stream_filter.offline import apply_frames
+from stream_filter.replay import prepare
+
+pytestmark = pytest.mark.timeout(120)
+RUN = str(MOCAP / "cmu_09_01_run.bvh")
+EXE = str(Path(sys.executable).parent / "stream-filter")
+
+
+class Peer:
+    """An independent MQTT client (paho), recording everything under the prefix."""
+
+    def __init__(self, port: int, topic: str = "stream-filter/#") -> None:
+        self.messages: list[tuple[str, bytes, bool, dict[str, str]]] = []
+        self.c = paho.Client(paho.CallbackAPIVersion.VERSION2, protocol=paho.MQTTv5)
+        self.c.on_message = self._on
+        self.port = port
+        self.topic = topic
+
+    def _on(self, c: Any, u: Any, m: Any) -> None:
+        props = dict(getattr(m.properties, "UserProperty", []) or [])
+        self.messages.append((m.topic, bytes(m.payload), bool(m.retain), props))
+
+    def start(self) -> Peer:
+        self.c.connect("127.0.0.1", self.port)
+        self.c.subscribe(self.topic, qos=1)
+        self.c.loop_start()
+        return self
+
+    def publish(self, topic: str, payload: bytes, retain: bool = False, qos: int = 0) -> None:
+        self.c.publish(topic, payload, qos=qos, retain=retain)
+
+    def on(self, suffix: str) -> list[tuple[str, bytes, bool, dict[str, str]]]:
+        return [m for m in self.messages if m[0].endswith(suffix)]
+
+    def stop(self) -> None:
+        self.c.loop_stop()
+        self.c.disconnect()
+
+
+def _mqtt(port: int, node: str = "n1", **kw: Any) -> dict[str, Any]:
+    return {"mqtt": {"broker": f"127.0.0.1:{port}", "node_id": node, "settle_s": 0.1, **kw}}
+
+
+async def _wait(cond: Any, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        await asyncio.sleep(0.05)
+
+
+async def _publish_take(peer: Peer, pid: str, frames: Any, fps: float, first: int = 0, count: int | None = None,
+                        start: float | None = None) -> None:
+    t0 = time.monotonic() if start is None else start
+    end = len(frames) if count is None else min(len(frames), first + count)
+    for i in range(first, end):
+        peer.publish(f"stream-filter/{pid}/raw", encode_frame_binary(pid, i, frames.frame(i)))
+        await asyncio.sleep(max(0.0, t0 + (i - first + 1) / fps - time.monotonic()))
+
+
+async def test_raw_frames_come_back_styled_equal_to_offline_with_retained_topics() -> None:
+    frames, _, fps = prepare(RUN)
+    with Broker() as broker:
+        peer = Peer(broker.port).start()
+        try:
+            async with running_service("cartoony", extra=_mqtt(broker.port)) as svc:
+                await _wait(lambda: peer.on("/nodes/n1/status"), 5, "the node status")
+                peer.publish("stream-filter/alice/skeleton", encode_hello("alice", frames.layout.skeleton, fps),
+                             retain=True, qos=1)
+                await _wait(lambda: "alice" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
+                await _publish_take(peer, "alice", frames, fps)
+                await _wait(lambda: len(peer.on("/alice/styled")) >= len(frames), 10, "every styled frame")
+            styled = [decode_message(p) for _, p, _, props in peer.on("/alice/styled")]
+            assert [m.seq for m in styled] == list(range(len(frames)))  # type: ignore[union-attr]
+            assert all(props.get("node") == "n1" for *_, props in peer.on("/alice/styled"))
+            offline = apply_frames(frames, load_config(preset="cartoony").chain, fps).frames
+            got = np.array([m.rot for m in styled], dtype=np.float32)  # type: ignore[union-attr]
+            assert np.max(np.abs(got - offline.rot.astype(np.float32))) <= 2 * np.finfo(np.float32).eps
+            status = json.loads(peer.on("/nodes/n1/status")[0][1])
+            assert status["state"] == "online" and status["performers"] in ([], ["alice"])
+        finally:
+            peer.stop()
+        # a late subscriber sees the retained skeleton and the node's last word
+        late = Peer(broker.port).start()
+        await asyncio.sleep(0.5)
+        late.stop()
+        skel = late.on("/alice/skeleton")
+        assert skel and skel[0][2] and decode_message(skel[0][1]).performer == "alice"  # type: ignore[union-attr]
+        last_word = late.on("/nodes/n1/status")[-1]
+        assert last_word[2] and json.loads(last_word[1])["state"] == "offline"  # retained, said on a clean stop
+
+
+async def test_service_performers_are_published_with_their_skeleton() -> None:
+    with Broker() as broker:
+        peer = Peer(broker.port).start()
+        try:
+            async with running_service("neutral", extra=_mqtt(broker.port, format="json")) as svc:
+                from stream_filter.service import SyntheticSource
+
+                task = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
+                await _wait(lambda: len(peer.on("/synthetic/styled")) >= 30, 10, "styled frames")
+                task.cancel()
+            hello = json.loads(peer.on("/synthetic/skeleton")[0][1])
+            assert hello["type"] == "hello" and len(hello["skeleton"]["joints"]) == 55
+            frame = json.loads(peer.on("/synthetic/styled")[-1][1])
+            assert frame["type"] == "frame" and len(frame["rot"]) == 55
+        finally:
+            peer.stop()
+
+
+async def test_retained_config_changes_a_parameter_live_and_rejects_invalid_ones() -> None:
+    frames, _, fps = prepare(RUN)
+    with Broker() as broker:
+        peer = Peer(broker.port).start()
+        try:
+            async with running_service("cartoony", extra=_mqtt(broker.port)) as svc:
+                peer.publish("stream-filter/alice/skeleton", encode_hello("alice", frames.layout.skeleton, fps),
+                             retain=True, qos=1)
+                await _wait(lambda: "alice" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
+                await _publish_take(peer, "alice", frames, fps, count=60)
+                peer.publish("stream-filter/alice/config", json.dumps({"exaggerate": {"amount": 2.0}}).encode(),
+                             retain=True, qos=1)
+                await _wait(lambda: peer.on("/alice/config/status"), 5, "the config answer")
+                ok = json.loads(peer.on("/alice/config/status")[-1][1])
+                assert ok["ok"] and ok["applied"] == {"exaggerate": {"amount": 2.0}}
+                p = svc.hub.performers["alice"]
+                assert p.pipeline is not None and p.pipeline.filter("exaggerate").params["amount"] == 2.0
+                n = len(peer.on("/alice/config/status"))
+                peer.publish("stream-filter/alice/config", json.dumps({"exaggerate": {"amount": 99}}).encode(),
+                             retain=True, qos=1)
+                await _wait(lambda: len(peer.on("/alice/config/status")) > n, 5, "the rejection")
+                bad = json.loads(peer.on("/alice/config/status")[-1][1])
+                assert not bad["ok"] and "exaggerate.amount = 99" in bad["reason"] and "[0, 5]" in bad["reason"]
+                assert p.pipeline.filter("exaggerate").params["amount"] == 2.0  # unchanged
+                peer.publish("stream-filter/alice/config", b"{oops", retain=True, qos=1)
+                await _wait(lambda: len(peer.on("/alice/config/status")) > n + 1, 5, "the JSON rejection")
+                assert "not JSON" in json.loads(peer.on("/alice/config/status")[-1][1])["reason"]
+        finally:
+            peer.stop()
+
+
+async def test_broker_restart_reconnects_and_resumes() -> None:
+    frames, _, fps = prepare(str(MOCAP / "cmu_02_04_jump_balance.bvh"))
+    with Broker() as broker:
+        async with running_service("neutral", sets=("chain=[]",), extra=_mqtt(broker.port)) as svc:
+            assert svc.mqtt is not None
+            peer = Peer(broker.port).start()
+            peer.publish("stream-filter/bob/skeleton", encode_hello("bob", frames.layout.skeleton, fps),
+                         retain=True, qos=1)
+            await _wait(lambda: "bob" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
+            await _publish_take(peer, "bob", frames, fps, count=120)
+            out_before = svc.hub.performers["bob"].counters.frames_out
+            peer.stop()
+            broker.stop()  # killed mid-stream
+            await _wait(lambda: not svc.mqtt.link.connected, 5, "the outage to be noticed")  # type: ignore[union-attr]
+            assert svc.health()["mqtt"] == "offline"
+            await asyncio.sleep(1.0)  # the service carries on without it (frames for MQTT are dropped)
+            broker.start()
+            t_up = time.monotonic()
+            await _wait(lambda: svc.mqtt.link.connected, 8, "reconnection")  # type: ignore[union-attr]
+            assert time.monotonic() - t_up < 5.0
+            assert svc.health()["mqtt"] == "online"
+            peer = Peer(broker.port).start()
+            await _wait(lambda: peer.on("/nodes/n1/status"), 5, "the status again")
+            assert json.loads(peer.on("/nodes/n1/status")[-1][1])["state"] == "online"
+            # the retained skeleton died with the broker (no persistence): announce again, stream again
+            peer.publish("stream-filter/bob/skeleton", encode_hello("bob", frames.layout.skeleton, fps),
+                         retain=True, qos=1)
+            await asyncio.sleep(0.5)
+            await _publish_take(peer, "bob", frames, fps, first=120, count=120)
+            await _wait(lambda: svc.hub.performers["bob"].counters.frames_out > out_before + 100, 5, "resumed output")
+            assert svc.mqtt.link.stats.disconnects >= 1  # type: ignore[union-attr]
+            peer.stop()
+
+
+def _start_node(port: int, node: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [EXE, "run", "--preset", "subtle", "--mqtt", f"127.0.0.1:{port}", "--http", "off", "--vmc-in", "127.0.0.1:0",
+         "--set", f"mqtt.node_id='{node}'", "--set", "mqtt.settle_s=0.2", "--set", "vmc.targets=[]"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+async def test_scale_out_three_instances_eight_performers_and_failover() -> None:
+    """Each performer's styled stream comes from exactly one instance, complete and in order; kill one
+    instance and its performers resume on the others within 5 s."""
+    takes = {f"p{i}": prepare(str(path)) for i, path in enumerate(CLIP_FILES[:8])}
+    with Broker() as broker:
+        peer = Peer(broker.port).start()
+        nodes = {n: _start_node(broker.port, n) for n in ("a", "b", "c")}
+        try:
+            await _wait(lambda: {json.loads(p)["node"] for t, p, *_ in peer.on("/status")
+                                 if json.loads(p)["state"] == "online"} >= set(nodes), 20, "three nodes online")
+            for pid, (frames, _, fps) in takes.items():
+                peer.publish(f"stream-filter/{pid}/skeleton", encode_hello(pid, frames.layout.skeleton, fps),
+                             retain=True, qos=1)
+            await asyncio.sleep(1.5)  # ownership settles
+            start = time.monotonic()
+            phase1 = 360  # 3 s at 120 Hz
+            await asyncio.gather(*(_publish_take(peer, pid, f, fps, count=phase1, start=start)
+                                   for pid, (f, _, fps) in takes.items()))
+            await asyncio.sleep(1.5)  # the look-ahead of the last frames drains once inputs pause (stale)
+            owners: dict[str, set[str]] = defaultdict(set)
+            seqs: dict[str, list[int]] = defaultdict(list)
+            for topic, payload, _, props in peer.on("/styled"):
+                pid = topic.split("/")[1]
+                owners[pid].add(props["node"])
+                seqs[pid].append(decode_message(payload).seq)  # type: ignore[union-attr]
+            assert set(owners) == set(takes)
+            assert all(len(o) == 1 for o in owners.values()), owners  # exactly one instance per performer
+            for pid, (f, _, _) in takes.items():
+                assert seqs[pid] == list(range(min(phase1, len(f)))), pid  # complete and in order
+            counts = defaultdict(int)
+            for o in owners.values():
+                counts[next(iter(o))] += 1
+            victim = max(counts, key=counts.__getitem__)
+            moved = [pid for pid, o in owners.items() if victim in o and len(takes[pid][0]) > phase1 + 600]
+            nodes[victim].send_signal(signal.SIGKILL)  # no goodbye: the broker sends its Last Will
+            t_kill = time.monotonic()
+            mark = len(peer.messages)
+            start = time.monotonic()
+            await asyncio.gather(*(_publish_take(peer, pid, f, fps, first=phase1, count=720, start=start)
+                                   for pid, (f, _, fps) in takes.items() if len(f) > phase1))
+            await asyncio.sleep(1.5)
+            after = [m for m in peer.messages[mark:] if m[0].endswith("/styled")]
+            lost = {}
+            for pid in moved:
+                got = [decode_message(p).seq for t, p, _, props in after if t.split("/")[1] == pid]  # type: ignore[union-attr]
+                new_owner = {props["node"] for t, _, _, props in after if t.split("/")[1] == pid}
+                assert got, f"{pid} never resumed"
+                assert victim not in new_owner and len(new_owner) == 1
+                assert got == sorted(got)  # in order on the new owner
+                first_seq = got[0]
+                resumed_after = (first_seq - phase1) / takes[pid][2]
+                assert resumed_after < 5.0, (pid, resumed_after)
+                lost[pid] = first_seq - phase1
+            print(f"\nhandover: killed {victim}, {len(moved)} performers moved, frames lost per performer: {lost}, "
+                  f"detected after {time.monotonic() - t_kill:.1f} s")
+        finally:
+            for p in nodes.values():
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            for p in nodes.values():
+                try:
+                    out, _ = p.communicate(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    out = ""
+                assert "Traceback" not in (out or ""), out
+            peer.stop()
