@@ -23,10 +23,15 @@ lint: $(STAMP)
 	$(BIN)/mypy
 	@if [ -x $(BIN)/hadolint ]; then $(BIN)/hadolint Dockerfile; fi
 
-# what the tests need from the system: a Mosquitto binary (the tests start private brokers)
+# what the tests need from the system: a Mosquitto binary (the tests start private brokers) and Debian's
+# chromium (the operator-page tests drive it headless); apt-get as root, or through sudo
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 deps:
-	@command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ] || \
-	    { echo "installing mosquitto"; (apt-get update -qq && apt-get install -y -qq mosquitto) >/dev/null; }
+	@need=""; \
+	command -v mosquitto >/dev/null 2>&1 || [ -x /usr/sbin/mosquitto ] || need="$$need mosquitto"; \
+	command -v chromium >/dev/null 2>&1 || need="$$need chromium"; \
+	if [ -n "$$need" ]; then echo "installing$$need"; \
+	    ($(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$need) >/dev/null; fi
 
 test: lint deps
 	$(BIN)/pytest

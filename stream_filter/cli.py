@@ -185,9 +185,13 @@ def _demo_banner(service: object) -> str:
     lines = ["", "demo: a synthetic performer (55 bones, walking and waving) through the cartoony chain."]
     if "http" in ep:
         h, p = ep["http"]
+        lines.append(f"  operator page (sliders, A/B, live plot): http://{h}:{p}/")
         lines.append(f"  stylised frames over WebSocket:  ws://{h}:{p}/ws/subscribe?format=json")
     for h, p in ep["vmc_out"]:
         lines.append(f"  stylised frames over VMC/OSC to: {h}:{p} (point a VMC receiver such as EVMC4U here)")
+    if "osc_control" in ep:
+        h, p = ep["osc_control"]
+        lines.append(f"  OSC control from a console:      {h}:{p}, e.g. /stream_filter/*/bypass 1")
     lines.append("  Ctrl-C to stop.")
     return "\n".join(lines)
 

@@ -5,6 +5,8 @@ Layers, later wins::
     every filter at its neutral default  <  preset (configs/NAME.toml)  <  --config FILE
         <  $STREAM_FILTER_SET ("k=v;k=v", for deployments)  <  --set K=V
 
+and ``$STREAM_FILTER_TOKEN``, when set, is ``http.token``.
+
 A file may name its preset with ``preset = "cartoony"``; ``--preset`` on the command line replaces it. The
 top level holds the chain keys (``chain``, ``lookahead_ms``, ``ramp_ms``, ``fps``), one table per filter,
 ``[performers.<id>]`` tables that override any of those for one performer, and the service's own tables
@@ -34,6 +36,7 @@ __all__ = [
     "preset_dir",
     "preset_names",
     "register_section",
+    "register_check",
     "CHAIN_KEYS",
 ]
 
@@ -43,12 +46,20 @@ DEFAULT_FPS = 60.0
 
 SectionValidator = Callable[[Mapping[str, Any], str], dict[str, Any]]
 _SECTIONS: dict[str, tuple[SectionValidator, Callable[[], dict[str, Any]]]] = {}
+CrossCheck = Callable[[Mapping[str, Mapping[str, Any]]], list[ConfigError]]
+_CHECKS: list[CrossCheck] = []
 
 
 def register_section(name: str, validate: SectionValidator, defaults: Callable[[], dict[str, Any]]) -> None:
     """Let a service module own a top-level table: ``validate(table, source)`` returns the cleaned table
     (raising :class:`ConfigError`), ``defaults()`` what it is when absent."""
     _SECTIONS[name] = (validate, defaults)
+
+
+def register_check(check: CrossCheck) -> None:
+    """A rule across the service tables (run once every table is valid), e.g. "a non-loopback bind needs a
+    token"; returns the errors it finds."""
+    _CHECKS.append(check)
 
 
 def preset_dir() -> Path:
@@ -277,6 +288,9 @@ def _validate(raw: Mapping[str, Any], source: str, preset: str | None) -> Config
             errors.extend(e.errors)
         except ConfigError as e:
             errors.append(e)
+    if not errors:
+        for check in _CHECKS:
+            errors.extend(check(sections))
     if errors:
         for err in errors:
             err.source = err.source or source
@@ -316,6 +330,9 @@ def load_config(
     for item in [*env_sets, *sets]:
         key_path, value = parse_set(item)
         merged = _deep_merge(merged, _nest(key_path, value))
+    token = os.environ.get("STREAM_FILTER_TOKEN")
+    if token:  # secrets from the environment, never from a command line others can read in ps
+        merged = _deep_merge(merged, {"http": {"token": token}})
     if sets or env_sets:
         source = f"{source} + --set"
     return _validate(merged, source, preset_name)

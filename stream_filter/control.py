@@ -9,26 +9,33 @@ and never half-applied. Commands (JSON objects; ``performer`` omitted or ``"*"``
   ramp, a chain whose look-ahead or order differs rebuilds the performer's pipeline (it warms up again);
 * ``{"op": "bypass", "performer": P, "on": true}`` — A/B: output the raw input (stages keep running);
 * ``{"op": "recalibrate", "performer": P}`` — take the current pose as the ``rest`` base of exaggeration;
-* ``{"op": "list"}`` — performers, their state, chain, look-ahead and counters.
+* ``{"op": "list"}`` — performers, their state, chain, parameters, look-ahead, latency and counters;
+* ``{"op": "describe"}`` — every filter's parameter specs (range, unit, live or structural) and the presets.
 
-``{"exaggerate": {"amount": 1.4}}`` alone (an MQTT config message) is short for ``set``.
+``{"exaggerate": {"amount": 1.4}}`` alone (an MQTT config message) is short for ``set``. A command for
+every performer also holds for performers that connect later. :class:`Controller` is what the surfaces
+call: it parses, executes, counts and logs, and answers with a JSON-able reply.
 """
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
-from .config import ChainConfig, load_config
+from .config import ChainConfig, load_config, preset_names
 from .errors import ConfigError, StreamFilterError
 from .filters import FILTERS
 from .hub import Hub
+from .logs import RateLimitedLog, get_logger
 from .performer import Performer
 
-__all__ = ["Command", "CommandError", "parse_command", "validate_changes", "execute", "describe_params"]
+__all__ = ["Command", "CommandError", "Controller", "parse_command", "validate_changes", "execute",
+           "describe_params", "OPS"]
 
-OPS = ("set", "preset", "bypass", "recalibrate", "list")
+OPS = ("set", "preset", "bypass", "recalibrate", "list", "describe")
+log = get_logger("control")
 
 
 class CommandError(StreamFilterError):
@@ -124,12 +131,31 @@ def describe_params() -> dict[str, Any]:
     return {name: [p.describe() for p in cls.PARAMS] for name, cls in FILTERS.items()}
 
 
+def _performer_details(hub: Hub, p: Performer) -> dict[str, Any]:
+    d = p.describe()
+    lat = hub.latency_by_performer.get(p.pid)
+    d.update({
+        "preset": p.preset,
+        "chain": list(p.chain.order),
+        "ramp_ms": p.chain.ramp_ms,
+        "lookahead_by_filter_ms": p.lookahead_by_filter_ms(),
+        "params": {k: v for k, v in p.current_params().items() if k in p.chain.order},
+        "latency_ms": None if lat is None or not lat.window else {
+            "p50": round(lat.percentile(50) * 1000.0, 3), "p99": round(lat.percentile(99) * 1000.0, 3)},
+    })
+    return d
+
+
 def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
     """Carry out a validated command; returns a JSON-able result. Raises :class:`CommandError` or
     :class:`ConfigError` before changing anything."""
     if cmd.op == "list":
-        return {"performers": [p.describe() for p in hub.performers.values()],
-                "bypass": hub.global_bypass}
+        return {"performers": [_performer_details(hub, p) for p in hub.performers.values()],
+                "bypass": hub.global_bypass, "preset": hub.global_preset}
+    if cmd.op == "describe":
+        chain = hub.global_chain or hub.config.chain
+        return {"filters": describe_params(), "presets": preset_names(), "chain": list(chain.order),
+                "ramp_ms": chain.ramp_ms}
     if cmd.op == "bypass":
         assert cmd.on is not None
         if cmd.performer is None:
@@ -140,13 +166,19 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
     targets = _targets(hub, cmd.performer)
     if cmd.op == "set":
         assert cmd.params is not None
-        plans = [(p, validate_changes(p.chain, cmd.params, _current(p))) for p in targets]  # all first
+        plans = [(p, validate_changes(p.chain, cmd.params, p.current_params())) for p in targets]  # all first
+        applied = plans[0][1] if plans else validate_changes(
+            hub.global_chain or hub.config.chain, cmd.params, _global_current(hub))
         for p, clean in plans:
             p.update(clean)
-        return {"applied": plans[0][1] if plans else validate_changes(hub.config.chain, cmd.params),
-                "performers": [p.pid for p, _ in plans]}
+        if cmd.performer is None:
+            for f, params in applied.items():
+                hub.global_updates.setdefault(f, {}).update(params)
+        return {"applied": applied, "performers": [p.pid for p, _ in plans]}
     if cmd.op == "preset":
         assert cmd.name is not None
+        if cmd.name not in preset_names():
+            raise ConfigError("preset", cmd.name, "one of " + ", ".join(preset_names()))
         new = load_config(preset=cmd.name).chain
         rebuilt = []
         for p in targets:
@@ -155,6 +187,10 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
                 rebuilt.append(p.pid)
             else:
                 p.replace_chain(new, live=_live_part(new))
+            p.preset = cmd.name
+        if cmd.performer is None:
+            hub.global_chain, hub.global_preset = new, cmd.name
+            hub.global_updates.clear()
         return {"preset": cmd.name, "performers": [p.pid for p in targets], "rebuilt": rebuilt}
     if cmd.op == "recalibrate":
         done = []
@@ -165,11 +201,12 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
     raise CommandError(f"unknown op {cmd.op!r}")  # pragma: no cover - parse_command checks
 
 
-def _current(p: Performer) -> Mapping[str, Mapping[str, Any]]:
-    if p.pipeline is None:
-        return p.chain.filters
-    return {f.name: f.params for f in p.pipeline.filters} | {
-        k: v for k, v in p.chain.filters.items() if k not in p.chain.order}
+def _global_current(hub: Hub) -> dict[str, dict[str, Any]]:
+    chain = hub.global_chain or hub.config.chain
+    out = {k: dict(v) for k, v in chain.filters.items()}
+    for f, params in hub.global_updates.items():
+        out[f].update(params)
+    return out
 
 
 def _structural(old: ChainConfig, new: ChainConfig) -> bool:
@@ -185,3 +222,58 @@ def _structural(old: ChainConfig, new: ChainConfig) -> bool:
 def _live_part(chain: ChainConfig) -> dict[str, dict[str, Any]]:
     return {name: {s.name: chain.filters[name][s.name] for s in FILTERS[name].PARAMS if s.live and not s.offline_only}
             for name in chain.order}
+
+
+# -- the surfaces' entry point ---------------------------------------------------------------------------------
+@dataclass
+class ControlStats:
+    """Commands per (surface, outcome), for /metrics."""
+
+    counts: dict[tuple[str, str], int] = field(default_factory=dict)
+
+    def add(self, surface: str, outcome: str) -> None:
+        key = (surface, outcome)
+        self.counts[key] = self.counts.get(key, 0) + 1
+
+
+class Controller:
+    """Parse → validate → execute → count → log, the same for every surface. Rejections are logged at a
+    limited rate naming the source; accepted preset, bypass and recalibrate commands are logged (an
+    operator's trail), parameter moves only at debug level (a slider sends dozens a second)."""
+
+    def __init__(self, hub: Hub, logger: logging.Logger | None = None) -> None:
+        self.hub = hub
+        self.logger = logger or log
+        self.rejections = RateLimitedLog(self.logger)
+        self.stats = ControlStats()
+
+    def run(self, surface: str, source: str, cmd: Command) -> dict[str, Any]:
+        """Execute a parsed command; raises what :func:`execute` raises (after counting and logging)."""
+        try:
+            result = execute(self.hub, cmd)
+        except (ConfigError, CommandError) as e:
+            self.reject(surface, source, str(e))
+            raise
+        self.stats.add(surface, "ok")
+        if cmd.op in ("preset", "bypass", "recalibrate"):
+            self.logger.info("%s %s: %s %s -> %s", surface, source, cmd.op, cmd.performer or "*", result)
+        elif cmd.op == "set":
+            self.logger.debug("%s %s: set %s %s", surface, source, cmd.performer or "*", result["applied"])
+        return result
+
+    def reject(self, surface: str, source: str, reason: str) -> None:
+        self.stats.add(surface, "rejected")
+        self.rejections.warn(f"{surface} {source}", "command rejected", reason)
+
+    def handle(self, surface: str, source: str, msg: Any) -> dict[str, Any]:
+        """A JSON command in, a reply out: ``{"ok": true, "result": ...}`` or ``{"ok": false, "error": ...}``
+        (never raises for anything a peer can send)."""
+        try:
+            cmd = parse_command(msg)
+        except CommandError as e:
+            self.reject(surface, source, str(e))
+            return {"ok": False, "error": str(e)}
+        try:
+            return {"ok": True, "result": self.run(surface, source, cmd)}
+        except (ConfigError, CommandError) as e:
+            return {"ok": False, "error": str(e)}

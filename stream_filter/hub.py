@@ -8,13 +8,14 @@ bounded publish queue) and return — so one slow consumer can never hold the pi
 
 from __future__ import annotations
 
+import contextlib
 from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from .config import Config
-from .errors import FrameError
+from .config import ChainConfig, Config
+from .errors import ConfigError, FrameError
 from .performer import Performer, State
 from .pose import Frame
 
@@ -63,8 +64,17 @@ class Hub:
         self.latency = LatencyStats.create()
         self.latency_by_performer: dict[str, LatencyStats] = {}
         self.on_output: list[Callable[[Performer, list[Frame]], None]] = []
+        #: every accepted input frame, before the pipeline (the raw side of the operator page's A/B)
+        self.on_input: list[Callable[[Performer, Frame], None]] = []
+        self.on_gone: list[Callable[[Performer], None]] = []
+        #: processing latency per performer, for a metrics histogram (set by the service)
+        self.observe_latency: Callable[[str, float], None] | None = None
         self.global_bypass = False
         self.pending_updates: dict[str, dict[str, dict[str, Any]]] = {}  # live changes for performers to come
+        # what "every performer" commands set, so a performer that (re)connects later gets it too
+        self.global_updates: dict[str, dict[str, Any]] = {}
+        self.global_chain: ChainConfig | None = None
+        self.global_preset: str | None = config.preset
         svc = config.section("service")
         self.stale_s = float(svc["stale_ms"]) / 1000.0
         self.gone_s = float(svc["gone_ms"]) / 1000.0
@@ -73,12 +83,17 @@ class Hub:
     def performer(self, pid: str, source: str, fps: float | None = None) -> Performer:
         p = self.performers.get(pid)
         if p is None or p.state is State.GONE:
-            p = Performer(pid, source, self.config.chain_for(pid), fps, self.stale_s, self.gone_s)
+            chain = self.global_chain or self.config.chain_for(pid)
+            p = Performer(pid, source, chain, fps, self.stale_s, self.gone_s)
+            p.preset = self.global_preset if (self.global_chain or pid not in self.config.performers) else None
             p.on_rebuild = self._announce
             if self.global_bypass:
                 p.set_bypass(True)
-            if pid in self.pending_updates:
-                p.update(self.pending_updates.pop(pid))
+            for changes in (self.global_updates, self.pending_updates.pop(pid, None)):
+                if changes:
+                    # only what this performer's chain has: a per-performer chain may lack a filter
+                    with contextlib.suppress(ConfigError):
+                        p.update({f: v for f, v in changes.items() if f in chain.order})
             self.performers[pid] = p
         elif fps is not None and p.fps is None:
             p.fps = fps
@@ -99,11 +114,18 @@ class Hub:
             out = p.ingest(frame, arrival, new_layout, seq)
         except FrameError:
             return 0
+        for cb in self.on_input:
+            cb(p, frame)
         if out:
             self._deliver(p, out)
             lat = self.clock() - arrival
             self.latency.add(lat)
-            self.latency_by_performer.setdefault(pid, LatencyStats.create(1024)).add(lat)
+            stats = self.latency_by_performer.get(pid)
+            if stats is None:
+                stats = self.latency_by_performer[pid] = LatencyStats.create(1024)
+            stats.add(lat)
+            if self.observe_latency is not None:
+                self.observe_latency(pid, lat)
         return len(out)
 
     def _deliver(self, p: Performer, frames: list[Frame]) -> None:
@@ -122,6 +144,8 @@ class Hub:
             if p.state is State.GONE:
                 for s in self.sinks:
                     s.gone(p)
+                for cb in self.on_gone:
+                    cb(p)
                 del self.performers[pid]
                 self.latency_by_performer.pop(pid, None)
 

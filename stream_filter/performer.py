@@ -106,6 +106,7 @@ class Performer:
     last_input: float = 0.0
     started: float | None = None
     bypass: bool = False
+    preset: str | None = None  # the preset its chain came from, when one did
     on_rebuild: Callable[[Performer], None] | None = None
     _held: list[Frame] = field(default_factory=list)
     _pending_updates: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -120,6 +121,11 @@ class Performer:
         if nxt is None:
             raise IllegalTransition(f"performer {self.pid}: no '{event}' from state {self.state.value}")
         self.state = nxt
+
+    @property
+    def last_seq(self) -> int:
+        """Source sequence number of the latest frame in."""
+        return self._next_seq - 1
 
     @property
     def lookahead_ms(self) -> float:
@@ -250,6 +256,22 @@ class Performer:
                 f.calibrate(last.rot, last.root)
                 done = True
         return done
+
+    def current_params(self) -> dict[str, dict[str, Any]]:
+        """Every filter's parameters as they are now (live changes included; ramp targets for numbers)."""
+        out = {k: dict(v) for k, v in self.chain.filters.items()}
+        for f, params in self._pending_updates.items():
+            out[f].update(params)
+        if self.pipeline is not None:
+            for flt in self.pipeline.filters:
+                out[flt.name].update(flt.params)
+        return out
+
+    def lookahead_by_filter_ms(self) -> dict[str, float]:
+        if self.pipeline is not None:
+            fps = self.pipeline.fps
+            return {k: round(v * 1000.0 / fps, 1) for k, v in self.pipeline.lookahead_by_filter().items()}
+        return {k: float(v) for k, v in self.chain.needs_ms().items()}
 
     def describe(self) -> dict[str, Any]:
         return {

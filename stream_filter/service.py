@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import logging
+import re
 import signal
 import time
 from collections.abc import Callable
@@ -19,17 +21,23 @@ from typing import Any
 
 import orjson
 
-from protocols.ws.adapter import HttpWsServer
+from protocols.ws.adapter import HttpResult, HttpWsServer
 
 from .bridges.mqtt import MqttBridge
+from .bridges.osc_control import OscControl
 from .bridges.vmc import VmcSink, VmcSource
-from .bridges.ws import Subscribers, WsIngest
+from .bridges.ws import ControlEndpoint, Subscribers, WsIngest
 from .config import Config
+from .control import Controller
+from .errors import UsageError
 from .hub import Hub
 from .logs import RateLimitedLog, get_logger
+from .performer import State
 from .synthetic import SyntheticPerformer
+from .telemetry import CONTENT_TYPE, Telemetry
+from .webpage import SECURITY_HEADERS, StaticFiles
 
-__all__ = ["Service", "SyntheticSource", "run_service"]
+__all__ = ["Service", "SyntheticSource", "run_service", "RedactTokens"]
 
 log = get_logger("service")
 
@@ -79,12 +87,20 @@ class Service:
         self.subscribers = Subscribers(self.hub, dict(http_cfg), self.log, clock)
         self.ingest = WsIngest(self.hub, self.log, clock)
         self.hub.sinks.append(self.subscribers)
+        self.controller = Controller(self.hub)
+        self.control_ws = ControlEndpoint(self.controller)
+        control_cfg = config.section("control")
+        self.osc_control = OscControl(self.controller, dict(control_cfg)) if control_cfg["osc_listen"] else None
+        self.token: str = http_cfg["token"]
+        self.unauthorized = 0
         self.http: HttpWsServer | None = None
         self.mqtt: MqttBridge | None = None
         mqtt_cfg = config.section("mqtt")
         if mqtt_cfg["broker"] is not None:
-            self.mqtt = MqttBridge(self.hub, dict(mqtt_cfg), self.log, clock)
+            self.mqtt = MqttBridge(self.hub, dict(mqtt_cfg), self.log, clock, self.controller)
             self.hub.sinks.append(self.mqtt)
+        self.telemetry = Telemetry(self)
+        self.page = StaticFiles()
         self.ready = asyncio.Event()
         self._stop = asyncio.Event()
         self.started_at = clock()
@@ -101,16 +117,31 @@ class Service:
         }
         if self.http is not None:
             out["http"] = (self.http.host, self.http.port)
+        if self.osc_control is not None and self.osc_control.listener is not None:
+            out["osc_control"] = (self.osc_control.listener.host, self.osc_control.port)
         return out
 
     def health(self) -> dict[str, Any]:
+        """Ready when a performer streams (and the broker is reachable, if there is one); otherwise the
+        reasons, naming each performer that went quiet and for how long."""
+        now = self.clock()
         performers = [p.describe() for p in self.hub.performers.values()]
-        streaming = [p for p in performers if p["state"] == "streaming"]
-        reasons = [] if streaming else ["no performer is streaming"]
-        out: dict[str, Any] = {"ready": not reasons, "reasons": reasons, "performers": performers,
-                               "uptime_s": round(self.clock() - self.started_at, 1)}
+        reasons: list[str] = []
+        if not any(p.state is State.STREAMING for p in self.hub.performers.values()):
+            if not self.hub.performers:
+                reasons.append("no input: no performer has sent a frame")
+            for p in self.hub.performers.values():
+                if p.state is State.STALE:
+                    reasons.append(f"no input from performer {p.pid} for {now - p.last_input:.1f} s")
+                elif p.state is State.WARMING:
+                    reasons.append(f"performer {p.pid} is warming up (filling its look-ahead)")
+        out: dict[str, Any] = {"ready": False, "reasons": reasons, "performers": performers,
+                               "uptime_s": round(now - self.started_at, 1)}
         if self.mqtt is not None:
             out["mqtt"] = "online" if self.mqtt.link.connected else "offline"
+            if not self.mqtt.link.connected:
+                reasons.append("the MQTT broker is not connected")
+        out["ready"] = not reasons
         return out
 
     def _healthz(self, request: Any, query: Any) -> tuple[int, str, bytes]:
@@ -120,6 +151,44 @@ class Service:
         live = (query.get("probe") or [""])[0] == "live"
         return (200 if h["ready"] or live else 503), "application/json", orjson.dumps(h)
 
+    def _metrics(self, request: Any, query: Any) -> HttpResult:
+        return 200, CONTENT_TYPE, self.telemetry.exposition()
+
+    def _static(self, request: Any, query: Any) -> HttpResult:
+        path = request.path.split("?", 1)[0]
+        name = "index.html" if path == "/" else path.rsplit("/", 1)[-1]
+        found = self.page.get(name)
+        if found is None:
+            return 404, "text/plain; charset=utf-8", b"not found\n"
+        return 200, found[0], found[1], SECURITY_HEADERS
+
+    # -- access ---------------------------------------------------------------------------------------
+    def _given_token(self, request: Any, query: Any) -> str:
+        auth = request.headers.get("Authorization", "")
+        if auth[:7].lower() == "bearer ":
+            return str(auth[7:].strip())
+        return str((query.get("token") or [""])[0])
+
+    def token_ok(self, request: Any, query: Any) -> bool:
+        if not self.token:
+            return True
+        return hmac.compare_digest(self._given_token(request, query).encode(), self.token.encode())
+
+    def _authorize(self, connection: Any, request: Any, query: Any) -> bool:
+        """The WebSocket routes (control, ingest, subscribe) need the token when one is set. The log
+        line names the source and the path, never the query (where a browser's token travels)."""
+        if self.token_ok(request, query):
+            return True
+        self.unauthorized += 1
+        peer = connection.remote_address
+        src = f"http {peer[0]}:{peer[1]}" if peer else "http"
+        self.log.warn(src, "unauthorized", f"{request.path.split('?', 1)[0]} without a valid token; refused (401)")
+        return False
+
+    def _session(self, request: Any, query: Any) -> HttpResult:
+        """For the page: is a token needed, and is the one it holds (Authorization header) right?"""
+        body = {"token_required": bool(self.token), "ok": self.token_ok(request, query)}
+        return 200, "application/json", orjson.dumps(body)
     # -- running --------------------------------------------------------------------------------------
     def stop(self) -> None:
         self._stop.set()
@@ -152,22 +221,52 @@ class Service:
         parts += [f"vmc out {h}:{p}" for h, p in ep["vmc_out"]]
         if "http" in ep:
             h, p = ep["http"]
-            parts.append(f"http/ws http://{h}:{p} (/ws/subscribe, /ws/ingest, /healthz)")
+            parts.append(f"operator page http://{h}:{p}/ (/ws/subscribe, /ws/ingest, /ws/control, /healthz, /metrics)")
+        if "osc_control" in ep:
+            h, p = ep["osc_control"]
+            parts.append(f"osc control udp://{h}:{p}")
         if self.mqtt is not None:
             h, p = self.config.section("mqtt")["broker"]
             parts.append(f"mqtt {h}:{p} prefix {self.mqtt.topics.prefix} node {self.mqtt.node}")
         return ("stream-filter: " + ", ".join(parts) + f"; chain {' -> '.join(chain.order) or '(empty)'}, "
                 f"look-ahead {chain.total_lookahead_ms()} ms")
 
-    async def run(self) -> None:
+    async def _open(self) -> None:
+        """Bind everything; a port that cannot be had is an error naming the setting, not a traceback."""
         http_cfg = self.config.section("http")
         await self.vmc_sink.start()
-        await self.vmc_source.start()
+        for key, start, where in self._binds(http_cfg):
+            try:
+                await start()
+            except OSError as e:
+                raise UsageError(f"cannot listen on {where} ({key}): {e.strerror or e}") from None
+
+    def _binds(self, http_cfg: Any) -> list[tuple[str, Callable[[], Any], str]]:
+        binds: list[tuple[str, Callable[[], Any], str]] = [
+            ("vmc.listen", self.vmc_source.start, ", ".join(f"{h}:{p}" for h, p in self.vmc_source.settings["listen"]))]
+        if self.osc_control is not None:
+            h, p = self.osc_control.settings["osc_listen"]
+            binds.append(("control.osc_listen", self.osc_control.start, f"{h}:{p}"))
         if http_cfg["listen"] is not None:
             host, port = http_cfg["listen"]
-            routes = {"/ws/subscribe": self.subscribers.handle, "/ws/ingest": self.ingest.handle, **self.extra_routes}
-            http_routes = {"/healthz": self._healthz, **self.extra_http}
-            self.http = await HttpWsServer(host, port, routes, http_routes, max_size=http_cfg["max_message"]).start()
+
+            async def http() -> None:
+                routes = {"/ws/subscribe": self.subscribers.handle, "/ws/ingest": self.ingest.handle,
+                          "/ws/control": self.control_ws.handle, **self.extra_routes}
+                http_routes = {"/healthz": self._healthz, "/metrics": self._metrics, "/api/session": self._session,
+                               "/": self._static, "/static/": self._static, **self.extra_http}
+                self.http = await HttpWsServer(host, port, routes, http_routes, max_size=http_cfg["max_message"],
+                                               authorize=self._authorize).start()
+
+            binds.append(("http.listen", http, f"{host}:{port}"))
+        return binds
+
+    async def run(self) -> None:
+        try:
+            await self._open()
+        except BaseException:
+            await self._close()
+            raise
         try:
             async with asyncio.TaskGroup() as tg:
                 for lst in self.vmc_source.listeners:
@@ -180,6 +279,8 @@ class Service:
                     tg.create_task(self.synthetic.run(self.hub, self.clock), name="synthetic")
                 if self.mqtt is not None:
                     tg.create_task(self.mqtt.run(), name="mqtt")
+                if self.osc_control is not None:
+                    tg.create_task(self.osc_control.run(), name="osc-control")
                 for add in self.extra_tasks:
                     add(tg)
                 tg.create_task(self._wait_stop(), name="stop")
@@ -187,12 +288,30 @@ class Service:
         except* _Stop:
             pass
         finally:
-            self.vmc_source.close()
-            self.vmc_sink.close()
-            if self.http is not None:
-                self.http.close()
-                with contextlib.suppress(Exception):
-                    await asyncio.wait_for(self.http.wait_closed(), 2.0)
+            await self._close()
+
+    async def _close(self) -> None:
+        self.vmc_source.close()
+        self.vmc_sink.close()
+        if self.osc_control is not None:
+            self.osc_control.close()
+        if self.http is not None:
+            self.http.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.http.wait_closed(), 2.0)
+
+
+class RedactTokens(logging.Filter):
+    """Defence in depth: whatever a library logs, a ``token=...`` or ``Bearer ...`` never reaches the log."""
+
+    PATTERN = re.compile(r"(token=|Bearer\s+)[^\s&'\"]+", re.IGNORECASE)
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        clean = self.PATTERN.sub(r"\1<redacted>", msg)
+        if clean != msg:
+            record.msg, record.args = clean, None
+        return True
 
 
 def _install_uvloop() -> str:
@@ -210,6 +329,7 @@ def run_service(service_factory: Callable[[], Service], banner: Callable[[Servic
 
     async def main() -> None:
         service = service_factory()
+        logging.getLogger().setLevel(str(service.config.section("service")["log_level"]).upper())
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError):
@@ -227,6 +347,8 @@ def run_service(service_factory: Callable[[], Service], banner: Callable[[Servic
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("websockets").setLevel(logging.WARNING)
+    for handler in logging.getLogger().handlers:
+        handler.addFilter(RedactTokens())
     try:
         asyncio.run(main())
     except KeyboardInterrupt:

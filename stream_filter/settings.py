@@ -1,15 +1,19 @@
-"""The service's own configuration tables — ``[service]``, ``[vmc]``, ``[http]`` — with defaults and
-validation that names the key, the value and what is allowed (the filter tables live in config.py)."""
+"""The service's own configuration tables — ``[service]``, ``[vmc]``, ``[mqtt]``, ``[http]``, ``[control]``
+— with defaults and validation that names the key, the value and what is allowed (the filter tables live
+in config.py), and the access rule that spans them: a service that binds anything beyond loopback must
+have a token."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from .config import register_section
+from .config import register_check, register_section
 from .errors import ConfigError, ConfigErrors
 
-__all__ = ["parse_endpoint", "SECTIONS", "is_loopback"]
+__all__ = ["parse_endpoint", "SECTIONS", "is_loopback", "check_access", "MIN_TOKEN"]
+
+MIN_TOKEN = 8
 
 
 def parse_endpoint(text: str, default_host: str, key: str) -> tuple[str, int]:
@@ -34,6 +38,14 @@ def parse_endpoint(text: str, default_host: str, key: str) -> tuple[str, int]:
 
 def is_loopback(host: str) -> bool:
     return host in ("localhost", "::1") or host.startswith("127.")
+
+
+def _hosts(v: Any, key: str) -> Any:
+    """Source hosts allowed to send (IP addresses as the socket reports them, or ``localhost``)."""
+    items = [v] if isinstance(v, str) else v
+    if not isinstance(items, list) or not all(isinstance(x, str) and x for x in items):
+        raise ConfigError(key, v, 'a list of host addresses, e.g. ["192.168.1.20"]')
+    return list(items)
 
 
 Spec = tuple[Any, Callable[[Any, str], Any]]
@@ -63,6 +75,12 @@ def _choice(*choices: str) -> Callable[[Any, str], Any]:
 def _string(v: Any, key: str) -> Any:
     if not isinstance(v, str):
         raise ConfigError(key, v, "a string")
+    return v
+
+
+def _osc_prefix(v: Any, key: str) -> Any:
+    if not isinstance(v, str) or not v.startswith("/") or v.endswith("/") or any(c in v for c in " #*?,[]{}"):
+        raise ConfigError(key, v, 'an OSC address prefix such as "/stream_filter" (no trailing /, no wildcards)')
     return v
 
 
@@ -130,6 +148,7 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         # loss under host stalls is set by receive-buffer depth (PROTOCOLS.md §6): 16 MB holds ~0.2 s of
         # 48 chunked performers
         "rcvbuf": (16 * 1024 * 1024, _number(0, 256 * 1024 * 1024, integer=True)),
+        "allow": ([], _hosts),  # empty: any source; else only these hosts may send VMC (UDP has no token)
     },
     "mqtt": {
         "broker": ("", _optional_endpoint("127.0.0.1")),  # HOST:PORT; empty: MQTT off
@@ -151,7 +170,17 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         "subscribe_rate": (0.0, _number(0, 1000)),
         # per-subscriber kernel send buffer: bounds how stale a slow client's frames can get
         "send_buffer": (65536, _number(0, 64 * 1024 * 1024, integer=True)),
+        # shared secret for /ws/control, /ws/ingest and /ws/subscribe; $STREAM_FILTER_TOKEN overrides it.
+        # Required whenever anything binds beyond loopback (check_access).
         "token": ("", _string),
+    },
+    "control": {
+        # OSC control surface (TouchOSC, QLab, Companion): /stream_filter/<performer|*>/<filter>/<param>
+        "osc_listen": ("127.0.0.1:39542", _optional_endpoint("127.0.0.1")),  # empty: off
+        # OSC carries no token: beyond loopback, only these source hosts may send control
+        "osc_allow": ([], _hosts),
+        "osc_prefix": ("/stream_filter", _osc_prefix),
+        "rate_limit": (1000, _number(0, 1_000_000, integer=True)),  # OSC control messages/s per source
     },
 }
 
@@ -184,5 +213,34 @@ def _validator(name: str) -> Callable[[Mapping[str, Any], str], dict[str, Any]]:
     return validate
 
 
+def check_access(sections: Mapping[str, Mapping[str, Any]]) -> list[ConfigError]:
+    """The access rule across tables: binding beyond loopback needs a token (UDP and OSC consoles cannot
+    carry one, so a non-loopback OSC control port also needs its allow-list of console hosts)."""
+    errors: list[ConfigError] = []
+    http, vmc, ctl = sections["http"], sections["vmc"], sections["control"]
+    binds: list[tuple[str, tuple[str, int]]] = [("vmc.listen", ep) for ep in vmc["listen"]]
+    if http["listen"] is not None:
+        binds.append(("http.listen", http["listen"]))
+    if ctl["osc_listen"] is not None:
+        binds.append(("control.osc_listen", ctl["osc_listen"]))
+    token = http["token"]
+    if token and len(token) < MIN_TOKEN:
+        errors.append(ConfigError("http.token", f"<hidden, {len(token)} characters>",
+                                  f"at least {MIN_TOKEN} characters"))
+    open_binds = [(k, ep) for k, ep in binds if not is_loopback(ep[0])]
+    if open_binds and not token:
+        key, (host, port) = open_binds[0]
+        errors.append(ConfigError(
+            "http.token", "", f"a token of at least {MIN_TOKEN} characters ([http] token or $STREAM_FILTER_TOKEN) "
+            f"because {key} binds {host}:{port}, beyond loopback"))
+    osc = ctl["osc_listen"]
+    if osc is not None and not is_loopback(osc[0]) and not ctl["osc_allow"]:
+        errors.append(ConfigError(
+            "control.osc_allow", [], f"the console hosts that may send OSC control, because control.osc_listen "
+            f"binds {osc[0]}:{osc[1]} (OSC carries no token)"))
+    return errors
+
+
 for _name in SECTIONS:
     register_section(_name, _validator(_name), _defaults(_name))
+register_check(check_access)

@@ -1,14 +1,20 @@
-"""Helpers for tests over real loopback sockets: a running service, a UDP receiver, a strict VMC
-receiver double. Everything binds 127.0.0.1 with ephemeral ports and is bounded in time."""
+"""Helpers for tests over real loopback sockets: a running service (in-process or the CLI), a UDP
+receiver, a strict VMC receiver double. Everything binds 127.0.0.1 with ephemeral ports and is bounded in time."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
+import re
 import socket
 import struct
+import subprocess
+import sys
+import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from stream_filter.config import load_config
@@ -21,6 +27,7 @@ async def running_service(preset: str = "neutral", *, targets: list[str] | None 
                           extra: dict[str, Any] | None = None) -> AsyncIterator[Service]:
     over: dict[str, Any] = {"vmc": {"listen": ["127.0.0.1:0"], "targets": targets or [], **(vmc or {})},
                             "http": {"listen": "127.0.0.1:0" if http else ""},
+                            "control": {"osc_listen": "127.0.0.1:0"},
                             "service": {"stats_s": 0}}
     for k, v in (extra or {}).items():
         over.setdefault(k, {}).update(v)
@@ -32,6 +39,32 @@ async def running_service(preset: str = "neutral", *, targets: list[str] | None 
     finally:
         svc.stop()
         await asyncio.wait_for(task, 10)
+
+
+EXE = str(Path(sys.executable).parent / "stream-filter")
+# every listener on an ephemeral loopback port, so a test never collides with a running service
+EPHEMERAL = ("--set", 'vmc.listen=["127.0.0.1:0"]', "--set", "control.osc_listen=127.0.0.1:0")
+
+
+def start_cli(command: str, *args: str, env: dict[str, str] | None = None,
+              timeout: float = 20.0) -> tuple[subprocess.Popen[str], int, str]:
+    """Run ``stream-filter COMMAND --http 127.0.0.1:0 ARGS`` until its startup line; returns the process,
+    the HTTP port it bound and the output so far (the process keeps writing to ``proc.stdout``)."""
+    proc = subprocess.Popen([EXE, command, "--http", "127.0.0.1:0", *EPHEMERAL, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env={**os.environ, **(env or {})})
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout
+    seen = ""
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        seen += line
+        m = re.search(r"operator page http://127\.0\.0\.1:(\d+)/", line)
+        if m:
+            return proc, int(m.group(1)), seen
+        if proc.poll() is not None:
+            break
+    proc.kill()
+    raise AssertionError(f"no startup line in:\n{seen}")
 
 
 class UdpReceiver:

@@ -5,43 +5,20 @@ from __future__ import annotations
 
 import asyncio
 import json
-import re
 import signal
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import pytest
-from netutil import StrictReceiver, UdpReceiver
+from netutil import StrictReceiver, UdpReceiver, start_cli
 from websockets.asyncio.client import connect
 
 pytestmark = pytest.mark.timeout(60)
-EXE = str(Path(sys.executable).parent / "stream-filter")
-
-
-def _start(*args: str) -> tuple[subprocess.Popen[str], str]:
-    proc = subprocess.Popen([EXE, "demo", "--http", "127.0.0.1:0", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-    assert proc.stdout is not None
-    deadline = time.monotonic() + 20
-    seen = ""
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        seen += line
-        m = re.search(r"http/ws http://127\.0\.0\.1:(\d+)", line)
-        if m:
-            return proc, m.group(1)
-        if proc.poll() is not None:
-            break
-    proc.kill()
-    raise AssertionError(f"no startup line in:\n{seen}")
 
 
 @pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
 async def test_demo_serves_stylised_frames_and_stops_cleanly(stop: signal.Signals) -> None:
     rx = UdpReceiver().start()
-    proc, port = _start("--vmc-out", rx.addr)
+    proc, port, _ = start_cli("demo", "--vmc-out", rx.addr)
     try:
         t0 = time.monotonic()
         async with connect(f"ws://127.0.0.1:{port}/ws/subscribe?format=json") as ws:

@@ -49,13 +49,18 @@ def test_image_is_slim_non_root_with_ports_and_healthcheck() -> None:
     assert health and "/healthz" in health[0]
 
 
-def test_the_image_config_binds_all_interfaces_and_validates() -> None:
+def test_the_image_config_binds_all_interfaces_and_needs_a_token() -> None:
     env = dict(re.findall(r'(\w+)="([^"]*)"', " ".join(rest for op, rest in _instructions() if op == "ENV")))
     sets = env["STREAM_FILTER_SET"]
-    r = subprocess.run([str(Path(sys.executable).parent / "stream-filter"), "check-config",
-                        str(ROOT / "configs" / "default.toml")], capture_output=True, text=True,
-                       env={"STREAM_FILTER_SET": sets, "PATH": "/usr/bin:/bin"}, timeout=60)
+    cmd = [str(Path(sys.executable).parent / "stream-filter"), "check-config", str(ROOT / "configs" / "default.toml")]
+    base = {"STREAM_FILTER_SET": sets, "PATH": "/usr/bin:/bin"}
+    r = subprocess.run(cmd, capture_output=True, text=True, env=base, timeout=60)
+    assert r.returncode == 2 and "http.token" in r.stderr and "0.0.0.0" in r.stderr, r.stderr
+    r = subprocess.run(cmd, capture_output=True, text=True, env={**base, "STREAM_FILTER_TOKEN": "change-me-now"},
+                       timeout=60)
     assert r.returncode == 0, r.stderr
+    # the run line in the image's header comment passes one
+    assert "-e STREAM_FILTER_TOKEN=" in DOCKERFILE
 
 
 @pytest.mark.skipif(shutil.which("hadolint") is None and not (Path(sys.executable).parent / "hadolint").exists(),

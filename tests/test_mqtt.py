@@ -201,7 +201,8 @@ async def test_broker_restart_reconnects_and_resumes() -> None:
 def _start_node(port: int, node: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [EXE, "run", "--preset", "subtle", "--mqtt", f"127.0.0.1:{port}", "--http", "off", "--vmc-in", "127.0.0.1:0",
-         "--set", f"mqtt.node_id='{node}'", "--set", "mqtt.settle_s=0.2", "--set", "vmc.targets=[]"],
+         "--set", f"mqtt.node_id='{node}'", "--set", "mqtt.settle_s=0.2", "--set", "vmc.targets=[]",
+         "--set", "control.osc_listen=127.0.0.1:0"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 

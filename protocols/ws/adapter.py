@@ -1,9 +1,11 @@
 """Thin asyncio adapter: one port serving WebSocket routes and plain HTTP endpoints (websockets 13+).
 
 ``routes`` maps a path to an ``async handler(connection, query)`` for WebSocket upgrades; ``http`` maps a
-path to a function of the request returning ``(status, content_type, body)`` for plain GETs. Anything
-else is 404. Compression is off (per-message deflate costs more CPU per pose frame than it saves,
-PROTOCOLS.md §6) and ``max_size`` bounds any incoming message (1 MiB by default).
+path to a function of the request returning ``(status, content_type, body[, headers])`` for plain GETs
+(a path other than ``/`` ending in ``/`` is a prefix route). Anything else is 404.
+``authorize(connection, request, query)`` guards the WebSocket routes: a refused upgrade gets 401 before
+any WebSocket exists. Compression is off (per-message deflate costs more CPU per pose frame than it
+saves, PROTOCOLS.md §6) and ``max_size`` bounds any incoming message (1 MiB by default).
 """
 
 from __future__ import annotations
@@ -17,11 +19,13 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.datastructures import Headers
 from websockets.http11 import Request, Response
 
-__all__ = ["HttpWsServer", "Query", "HttpHandler", "WsHandler"]
+__all__ = ["HttpWsServer", "Query", "HttpHandler", "HttpResult", "WsHandler", "Authorize"]
 
 Query = dict[str, list[str]]
 WsHandler = Callable[[ServerConnection, Query], Awaitable[None]]
-HttpHandler = Callable[[Request, Query], tuple[int, str, bytes]]
+HttpResult = tuple[int, str, bytes] | tuple[int, str, bytes, Mapping[str, str]]
+HttpHandler = Callable[[Request, Query], HttpResult]
+Authorize = Callable[[ServerConnection, Request, Query], bool]
 
 
 def _response(status: int, content_type: str, body: bytes, extra: Mapping[str, str] | None = None) -> Response:
@@ -34,7 +38,7 @@ def _response(status: int, content_type: str, body: bytes, extra: Mapping[str, s
 
 class HttpWsServer:
     def __init__(self, host: str, port: int, routes: Mapping[str, WsHandler], http_routes: Mapping[str, HttpHandler],
-                 *, max_size: int = 1024 * 1024, authorize: Callable[[Request, Query], bool] | None = None) -> None:
+                 *, max_size: int = 1024 * 1024, authorize: Authorize | None = None) -> None:
         self.host = host
         self.port = port
         self.routes = dict(routes)
@@ -48,7 +52,7 @@ class HttpWsServer:
         query = parse_qs(parts.query)
         path = parts.path
         if path in self.routes:
-            if self.authorize is not None and not self.authorize(request, query):
+            if self.authorize is not None and not self.authorize(connection, request, query):
                 return _response(401, "text/plain; charset=utf-8", b"a token is needed: ?token=... or "
                                  b"Authorization: Bearer ...\n")
             if "upgrade" not in request.headers.get("Connection", "").lower():
@@ -59,13 +63,13 @@ class HttpWsServer:
         if handler is None:
             # a prefix route (static files) ends with "/"
             for prefix, h in self.http_routes.items():
-                if prefix.endswith("/") and path.startswith(prefix):
+                if len(prefix) > 1 and prefix.endswith("/") and path.startswith(prefix):
                     handler = h
                     break
         if handler is None:
             return _response(404, "text/plain; charset=utf-8", b"not found\n")
-        status, ctype, body = handler(request, query)
-        return _response(status, ctype, body)
+        result = handler(request, query)
+        return _response(result[0], result[1], result[2], result[3] if len(result) == 4 else None)
 
     async def _handle(self, connection: ServerConnection) -> None:
         assert connection.request is not None

@@ -61,8 +61,9 @@ class MqttBridge:
     name = "mqtt"
 
     def __init__(self, hub: Hub, settings: dict[str, Any], log: RateLimitedLog,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, controller: control.Controller | None = None) -> None:
         self.hub = hub
+        self.controller = controller or control.Controller(hub)
         self.settings = settings
         self.log = log
         self.clock = clock
@@ -237,25 +238,33 @@ class MqttBridge:
         if not payload:
             return
         reply: dict[str, Any]
+        counted = False  # the controller counts and logs what it executes itself
+        reason = ""
         try:
             cmd = control.parse_command(orjson.loads(payload))
-            if cmd.op == "list":
-                raise control.CommandError("config messages change things; 'list' is for /ws/control")
+            if cmd.op in ("list", "describe"):
+                raise control.CommandError(f"config messages change things; {cmd.op!r} is for /ws/control")
             cmd = control.Command(cmd.op, pid, cmd.params, cmd.name, cmd.on)
             if pid in self.hub.performers:
-                result = control.execute(self.hub, cmd)
+                counted = True
+                result = self.controller.run("mqtt", pid, cmd)
             elif cmd.op == "set" and cmd.params is not None:
                 # not here (yet): check it against the configured chain, keep it for when it arrives
                 clean = control.validate_changes(self.hub.config.chain_for(pid), cmd.params)
                 self.hub.pending_updates.setdefault(pid, {}).update(clean)
+                self.controller.stats.add("mqtt", "ok")
                 result = {"applied": clean, "performers": [], "pending": True}
             else:
                 raise control.CommandError(f"performer {pid!r} is not streaming on this instance")
             reply = {"v": 1, "ok": True, "node": self.node, **result}
         except (ValueError, orjson.JSONDecodeError) as e:
-            reply = {"v": 1, "ok": False, "node": self.node, "reason": f"not JSON: {e}"}
+            reason = f"not JSON: {e}"
         except (ConfigError, control.CommandError) as e:
-            reply = {"v": 1, "ok": False, "node": self.node, "reason": str(e)}
+            reason = str(e)
+        if reason:
+            if not counted:
+                self.controller.reject("mqtt", pid, reason)
+            reply = {"v": 1, "ok": False, "node": self.node, "reason": reason}
         owner = self.owner(pid)
         if owner == self.node or (pid in self.hub.performers) or owner is None:
             await self.link.publish_now(self.topics.config_status(pid), orjson.dumps(reply))

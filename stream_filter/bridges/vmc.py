@@ -45,6 +45,8 @@ class VmcSource:
         self._assemblers: dict[str, FrameAssembler] = {}
         self.malformed = 0
         self.rejected = 0
+        self.refused = 0  # datagrams from sources outside vmc.allow
+        self.allow = set(settings.get("allow") or ())
         self.timeout_s = float(settings["frame_timeout_ms"]) / 1000.0
 
     async def start(self) -> None:
@@ -78,6 +80,10 @@ class VmcSource:
         return dec
 
     def handle(self, port: int, addr: Address, data: bytes, now: float) -> None:
+        if self.allow and addr[0] not in self.allow:
+            self.refused += 1
+            self.log.warn(f"vmc {addr[0]}:{addr[1]}", "refused", "source not in vmc.allow; dropped")
+            return
         pid = self.pid_for(port, addr)
         try:
             dg = self._decoder(addr).decode(data)
@@ -125,7 +131,7 @@ class VmcSource:
             lst.close()
 
     def stats(self) -> dict[str, int]:
-        out = {"malformed": self.malformed, "rejected": self.rejected}
+        out = {"malformed": self.malformed, "rejected": self.rejected, "refused": self.refused}
         for lst in self.listeners:
             for k in ("received", "overflow", "oversize", "flood"):
                 out[k] = out.get(k, 0) + int(getattr(lst.stats, k))

@@ -1,4 +1,5 @@
-"""WebSocket ingest (performers pushing frames) and subscribers (engines receiving stylised frames).
+"""WebSocket ingest (performers pushing frames), subscribers (engines receiving stylised frames, or the raw
+input for A/B views) and the control endpoint.
 
 Backpressure policy for subscribers: every client has a latest-frame slot per performer. The hub drops
 the newest encoded frame into the slot and returns; the client's own task sends what the slots hold
@@ -31,13 +32,14 @@ from protocols.ws.codec import (
     frame_from_message,
 )
 
+from ..control import Controller
 from ..errors import DecodeError
 from ..hub import Hub
 from ..logs import RateLimitedLog
 from ..performer import Performer
 from ..pose import Frame, Layout
 
-__all__ = ["WsIngest", "Subscribers", "Client"]
+__all__ = ["WsIngest", "Subscribers", "Client", "ControlEndpoint"]
 
 
 class WsIngest:
@@ -124,6 +126,8 @@ class Client:
     performers: set[str] | None
     binary: bool
     min_interval: float
+    raw: bool = False  # the input as received, not the stylised output
+    greeted: dict[str, Layout | None] = field(default_factory=dict)  # raw clients: layout of the last hello
     hellos: dict[str, bytes] = field(default_factory=dict)
     slots: dict[str, bytes] = field(default_factory=dict)
     event: asyncio.Event = field(default_factory=asyncio.Event)
@@ -147,7 +151,9 @@ class Client:
 
 
 class Subscribers:
-    """``/ws/subscribe?performers=a,b&format=json|binary&rate=HZ`` and the sink that feeds it."""
+    """``/ws/subscribe?performers=a,b&format=json|binary&rate=HZ&stream=styled|raw`` and the sink that
+    feeds it. ``stream=raw`` is the input as received (frames numbered like the styled ones, so a raw and a
+    styled frame with the same ``seq`` are the same moment of the performance: the page's A/B plot)."""
 
     name = "ws"
 
@@ -158,7 +164,11 @@ class Subscribers:
         self.log = log
         self.clock = clock
         self.clients: set[Client] = set()
+        self.raw_clients: set[Client] = set()
         self.refused = 0
+        self._closed_sent = 0  # totals of clients gone, so the metrics counters never go back
+        self._closed_skipped = 0
+        hub.on_input.append(self.raw_frame)
 
     # -- the sink ----------------------------------------------------------------------------------------
     def _hello(self, p: Performer) -> bytes | None:
@@ -173,6 +183,32 @@ class Subscribers:
         for c in self.clients:
             if c.wants(performer.pid):
                 c.offer_hello(performer.pid, msg)
+        for c in self.raw_clients:
+            if c.wants(performer.pid):
+                c.offer_hello(performer.pid, msg)
+                c.greeted[performer.pid] = performer.layout
+
+    def raw_frame(self, performer: Performer, frame: Frame) -> None:
+        """An input frame for the raw subscribers (a hub ``on_input`` callback; free when there are none)."""
+        if not self.raw_clients:
+            return
+        pid = performer.pid
+        js: bytes | None = None
+        bn: bytes | None = None
+        for c in self.raw_clients:
+            if not c.wants(pid):
+                continue
+            if c.greeted.get(pid) is not frame.layout:
+                c.offer_hello(pid, encode_hello(pid, frame.layout.skeleton, performer.fps, performer.lookahead_ms))
+                c.greeted[pid] = frame.layout
+            if c.binary:
+                if bn is None:
+                    bn = encode_frame_binary(pid, performer.last_seq, frame)
+                c.offer(pid, bn)
+            else:
+                if js is None:
+                    js = encode_frame_json(pid, performer.last_seq, frame)
+                c.offer(pid, js)
 
     def frames(self, performer: Performer, frames: list[Frame]) -> None:
         if not self.clients or not frames:
@@ -195,13 +231,14 @@ class Subscribers:
 
     def gone(self, performer: Performer) -> None:
         msg = orjson.dumps({"v": 1, "type": "gone", "performer": performer.pid})
-        for c in self.clients:
+        for c in (*self.clients, *self.raw_clients):
             if c.wants(performer.pid):
                 c.offer_hello(performer.pid, msg)
+                c.greeted.pop(performer.pid, None)
 
     # -- the endpoint ------------------------------------------------------------------------------------
     async def handle(self, conn: ServerConnection, query: dict[str, list[str]]) -> None:
-        if len(self.clients) >= self.settings["max_subscribers"]:
+        if len(self.clients) + len(self.raw_clients) >= self.settings["max_subscribers"]:
             self.refused += 1
             await conn.close(1013, "too many subscribers")
             return
@@ -211,11 +248,14 @@ class Subscribers:
             rate = float((query.get("rate") or [self.settings["subscribe_rate"]])[0])
         except ValueError:
             rate = -1.0
-        if fmt not in ("json", "binary") or not (rate == 0 or 0 < rate <= 1000) or not math.isfinite(rate):
-            await conn.close(1008, "format is json or binary; rate is 0 (every frame) or 0 < Hz <= 1000")
+        stream = (query.get("stream") or ["styled"])[0]
+        if (fmt not in ("json", "binary") or not (rate == 0 or 0 < rate <= 1000) or not math.isfinite(rate)
+                or stream not in ("styled", "raw")):
+            await conn.close(1008, "format is json or binary; rate is 0 (every frame) or 0 < Hz <= 1000; "
+                             "stream is styled or raw")
             return
         client = Client(conn, set(n for n in names.split(",") if n) or None, fmt == "binary",
-                        1.0 / rate if rate else 0.0)
+                        1.0 / rate if rate else 0.0, raw=stream == "raw")
         sock = conn.transport.get_extra_info("socket")
         if sock is not None and self.settings["send_buffer"]:
             # a small kernel buffer keeps a slow client's backlog short: past it, latest-wins takes over
@@ -226,7 +266,9 @@ class Subscribers:
                 msg = self._hello(p)
                 if msg is not None:
                     client.hellos[p.pid] = msg
-        self.clients.add(client)
+                    client.greeted[p.pid] = p.layout
+        group = self.raw_clients if client.raw else self.clients
+        group.add(client)
         client.event.set()
         try:
             async with asyncio.TaskGroup() as tg:
@@ -235,7 +277,9 @@ class Subscribers:
         except* ConnectionClosed:
             pass
         finally:
-            self.clients.discard(client)
+            group.discard(client)
+            self._closed_sent += client.sent
+            self._closed_skipped += client.skipped
 
     async def _read_loop(self, c: Client) -> None:
         """Subscribers may narrow or widen their selection: ``{"type":"subscribe","performers":[...],
@@ -279,5 +323,40 @@ class Subscribers:
             c.last_send = self.clock()
 
     def stats(self) -> dict[str, int]:
-        return {"subscribers": len(self.clients), "sent": sum(c.sent for c in self.clients),
-                "skipped": sum(c.skipped for c in self.clients), "refused": self.refused}
+        everyone = (*self.clients, *self.raw_clients)
+        return {"subscribers": len(self.clients), "raw_subscribers": len(self.raw_clients),
+                "sent": self._closed_sent + sum(c.sent for c in everyone),
+                "skipped": self._closed_skipped + sum(c.skipped for c in everyone), "refused": self.refused}
+
+
+class ControlEndpoint:
+    """``/ws/control``: JSON commands in, one reply each (``id`` echoed), in order.
+
+    ``{"id": 7, "op": "set", "performer": "alice", "params": {"exaggerate": {"amount": 1.4}}}`` →
+    ``{"v": 1, "type": "result", "id": 7, "ok": true, "result": {...}}`` or ``"ok": false`` with ``"error"``
+    naming the key, the value and what is allowed. The command model is :mod:`stream_filter.control`."""
+
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
+        self.connections = 0
+
+    async def handle(self, conn: ServerConnection, query: dict[str, list[str]]) -> None:
+        src = f"{conn.remote_address[0]}:{conn.remote_address[1]}" if conn.remote_address else "?"
+        self.connections += 1
+        try:
+            async for raw in conn:
+                msg_id: Any = None
+                try:
+                    msg = orjson.loads(raw)
+                except orjson.JSONDecodeError as e:
+                    self.controller.reject("ws", src, f"not JSON: {e}")
+                    reply: dict[str, Any] = {"ok": False, "error": f"not JSON: {e}"}
+                else:
+                    if isinstance(msg, dict):
+                        msg_id = msg.pop("id", None)
+                    reply = self.controller.handle("ws", src, msg)
+                await conn.send(orjson.dumps({"v": 1, "type": "result", "id": msg_id, **reply}).decode())
+        except ConnectionClosed:
+            pass
+        finally:
+            self.connections -= 1

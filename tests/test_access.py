@@ -1,0 +1,141 @@
+"""Access: a token guards control, ingest and subscribe; binding beyond loopback without one refuses to
+start; tokens never reach the log. Every socket here is loopback — the refusals happen before binding."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import subprocess
+import urllib.request
+
+import pytest
+from netutil import EPHEMERAL, EXE, running_service, start_cli
+from websockets.asyncio.client import connect
+from websockets.exceptions import InvalidStatus
+
+from stream_filter.config import load_config
+from stream_filter.errors import ConfigError
+from stream_filter.service import RedactTokens
+
+pytestmark = pytest.mark.timeout(60)
+TOKEN = "s3cret-Token-4-tests"
+
+
+@pytest.mark.parametrize("over, key", [
+    ({"http": {"listen": "0.0.0.0:8765"}}, "http.listen"),
+    ({"vmc": {"listen": ["0.0.0.0:39541"]}}, "vmc.listen"),
+    ({"control": {"osc_listen": "[::]:39542", "osc_allow": ["10.0.0.5"]}}, "control.osc_listen"),
+])
+def test_a_non_loopback_bind_needs_a_token(over: dict, key: str, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[type-arg]
+    monkeypatch.delenv("STREAM_FILTER_TOKEN", raising=False)
+    with pytest.raises(ConfigError) as e:
+        load_config(extra=over)
+    assert e.value.key == "http.token" and key in str(e.value) and "STREAM_FILTER_TOKEN" in str(e.value)
+    with_token = {**over, "http": {**over.get("http", {}), "token": TOKEN}}
+    assert load_config(extra=with_token).section("http")["token"] == TOKEN
+    monkeypatch.setenv("STREAM_FILTER_TOKEN", TOKEN)
+    assert load_config(extra=over).section("http")["token"] == TOKEN
+
+
+def test_token_rules_name_the_key_without_showing_the_secret() -> None:
+    with pytest.raises(ConfigError) as e:
+        load_config(extra={"http": {"token": "short"}})
+    assert e.value.key == "http.token" and "short" not in str(e.value) and "at least 8" in str(e.value)
+    with pytest.raises(ConfigError) as e:
+        load_config(extra={"http": {"token": TOKEN}, "control": {"osc_listen": "0.0.0.0:39542"}})
+    assert e.value.key == "control.osc_allow" and "OSC carries no token" in str(e.value)
+    # loopback needs nothing
+    assert load_config().section("http")["token"] == ""
+
+
+def test_the_cli_refuses_to_start_on_a_non_loopback_bind_without_a_token() -> None:
+    env = {"PATH": "/usr/bin:/bin"}
+    r = subprocess.run([EXE, "run", "--http", "0.0.0.0:0", *EPHEMERAL], capture_output=True, text=True,
+                       timeout=60, env=env)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "http.token" in r.stderr and "http.listen binds 0.0.0.0:0" in r.stderr
+    r = subprocess.run([EXE, "check-config", "--set", "vmc.listen=['0.0.0.0:39541']"], capture_output=True,
+                       text=True, timeout=60, env=env)
+    assert r.returncode == 2 and "vmc.listen binds 0.0.0.0:39541" in r.stderr
+
+
+async def test_with_a_token_requests_without_it_are_refused() -> None:
+    async with running_service("neutral", extra={"http": {"token": TOKEN}}) as svc:
+        host, port = svc.endpoints["http"]
+        base = f"ws://{host}:{port}"
+        for path in ("/ws/control", "/ws/ingest", "/ws/subscribe"):
+            for suffix in ("", "?token=wrong-token-1", "?token="):
+                with pytest.raises(InvalidStatus) as e:
+                    async with connect(base + path + suffix):
+                        pass
+                assert e.value.response.status_code == 401, (path, suffix)
+            with pytest.raises(InvalidStatus):
+                async with connect(base + path, additional_headers={"Authorization": "Bearer nope-nope-nope"}):
+                    pass
+        assert svc.unauthorized == 12
+        # with it: as a query parameter (browsers) or a bearer header (everything else)
+        async with connect(f"{base}/ws/control?token={TOKEN}") as ws:
+            await ws.send(json.dumps({"id": 1, "op": "list"}))
+            assert json.loads(await asyncio.wait_for(ws.recv(), 5))["ok"]
+        async with connect(f"{base}/ws/control", additional_headers={"Authorization": f"Bearer {TOKEN}"}) as ws:
+            await ws.send(json.dumps({"id": 2, "op": "describe"}))
+            assert json.loads(await asyncio.wait_for(ws.recv(), 5))["ok"]
+
+        def get(path: str, headers: dict[str, str] | None = None) -> tuple[int, bytes]:
+            req = urllib.request.Request(f"http://{host}:{port}{path}", headers=headers or {})
+            try:
+                with urllib.request.urlopen(req, timeout=5) as r:
+                    return r.status, r.read()
+            except urllib.error.HTTPError as err:
+                return err.code, err.read()
+
+        status, body = await asyncio.to_thread(get, "/api/session")
+        assert status == 200 and json.loads(body) == {"token_required": True, "ok": False}
+        status, body = await asyncio.to_thread(get, "/api/session", {"Authorization": f"Bearer {TOKEN}"})
+        assert json.loads(body) == {"token_required": True, "ok": True}
+        # the page itself, health and metrics stay open (they carry no control and no pose data)
+        assert (await asyncio.to_thread(get, "/"))[0] == 200
+        assert (await asyncio.to_thread(get, "/metrics"))[0] == 200
+
+
+def test_the_redaction_filter_hides_tokens_whatever_logs_them() -> None:
+    rec = logging.LogRecord("x", logging.INFO, __file__, 1, "GET %s with %s", ("/ws/control?token=abc123&x=1",
+                                                                                "Authorization: Bearer abc123"), None)
+    assert RedactTokens().filter(rec)
+    assert "abc123" not in rec.getMessage() and "token=<redacted>&x=1" in rec.getMessage()
+
+
+async def test_tokens_never_appear_in_the_service_log() -> None:
+    """The real CLI at debug level: refused and accepted requests, control commands — then read it all."""
+    proc, port, seen = start_cli("run", "--set", "service.log_level=debug", env={"STREAM_FILTER_TOKEN": TOKEN})
+    try:
+        base = f"ws://127.0.0.1:{port}"
+        for url in (f"{base}/ws/subscribe?token=wrong-{TOKEN}", f"{base}/ws/control?token=typo{TOKEN[:-1]}"):
+            with pytest.raises(InvalidStatus):
+                async with connect(url):
+                    pass
+        async with connect(f"{base}/ws/control?token={TOKEN}") as ws:
+            for i, cmd in enumerate([{"op": "set", "params": {"exaggerate": {"amount": 1.7}}},
+                                     {"op": "bypass", "on": True}, {"op": "set", "params": {"nope": {}}}]):
+                await ws.send(json.dumps({"id": i, **cmd}))
+                await asyncio.wait_for(ws.recv(), 5)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    log = seen + out
+    assert "unauthorized" in log and "bypass" in log and "command rejected" in log  # the log did talk
+    assert TOKEN not in log and TOKEN[:-1] not in log
+
+
+def test_a_port_in_use_is_a_clear_error_not_a_traceback() -> None:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        r = subprocess.run([EXE, "run", "--http", "off", "--vmc-in", f"127.0.0.1:{port}", "--set",
+                            "control.osc_listen=127.0.0.1:0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert f"cannot listen on 127.0.0.1:{port} (vmc.listen)" in r.stderr and "Traceback" not in r.stderr

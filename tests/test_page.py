@@ -1,0 +1,164 @@
+"""The operator page in real headless Chromium (Debian's ``chromium``, driven over the DevTools protocol)
+against a running ``stream-filter demo``: it shows the performer, a slider drag changes the stylised
+stream as an independent WebSocket subscriber measures it, bypass makes output equal input, the drawing
+is throttled and memory stays flat. Screenshots go to ``test-artifacts/``."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from cdp import Page, chromium_path, launch
+from netutil import running_service, start_cli
+from websockets.asyncio.client import connect
+
+from stream_filter.service import SyntheticSource
+
+pytestmark = pytest.mark.timeout(120)
+# no skip: `make test` installs chromium when it is missing, and a page nobody tested is not done
+assert chromium_path() is not None, "the page tests need Debian's chromium: run `make deps` (make test does)"
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
+
+
+async def _collect(base: str, pid: str, seconds: float) -> dict[str, dict[int, dict]]:  # type: ignore[type-arg]
+    """Raw and stylised frames of one performer for ``seconds``, by sequence number (JSON, every frame)."""
+    got: dict[str, dict[int, dict]] = {"raw": {}, "styled": {}}  # type: ignore[type-arg]
+
+    async def one(kind: str) -> None:
+        async with connect(f"{base}/ws/subscribe?performers={pid}&format=json&stream={kind}") as ws:
+            end = time.monotonic() + seconds
+            while (left := end - time.monotonic()) > 0:
+                try:
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), left))
+                except TimeoutError:
+                    break
+                if msg["type"] == "frame":
+                    got[kind][msg["seq"]] = msg
+
+    await asyncio.gather(one("raw"), one("styled"))
+    return got
+
+
+def _deviation_deg(got: dict[str, dict[int, dict]]) -> tuple[float, int]:  # type: ignore[type-arg]
+    """Mean angle between raw and stylised joint rotations of the same moment, over the frames both have."""
+    common = sorted(set(got["raw"]) & set(got["styled"]))
+    if not common:
+        return float("nan"), 0
+    r = np.array([got["raw"][s]["rot"] for s in common])
+    t = np.array([got["styled"][s]["rot"] for s in common])
+    dots = np.abs(np.sum(r * t, axis=-1)) / (np.linalg.norm(r, axis=-1) * np.linalg.norm(t, axis=-1))
+    return float(np.degrees(2 * np.arccos(np.clip(dots, 0.0, 1.0))).mean()), len(common)
+
+
+@pytest.fixture
+async def demo() -> AsyncIterator[str]:
+    proc, port, _ = start_cli("demo", "--fps", "120", "--set", "vmc.targets=[]")
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=15)
+        except Exception:
+            proc.kill()
+
+
+async def _open(page: Page, host: str) -> None:
+    await page.goto(f"http://{host}/")
+    await page.wait_for("document.querySelector('#performers tbody tr[data-id=\"synthetic\"] td.state')"
+                        "?.textContent === 'streaming'", 20, "the performer row")
+    await page.wait_for("document.querySelector('#p-exaggerate-amount') !== null", 10, "the filter controls")
+
+
+async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: str) -> None:
+    base = f"ws://{demo}"
+    async with launch() as page:
+        await _open(page, demo)
+        row = await page.evaluate("[...document.querySelectorAll('#performers tbody tr td')].map(t => t.textContent)")
+        assert row[0] == "synthetic" and row[1] == "streaming" and row[2] == "120.0" and row[3] == "300 ms"
+        await page.wait_for("window.sfStats.messages.styled > 60 && window.sfStats.draws > 10", 10, "live views")
+
+        before, n0 = _deviation_deg(await _collect(base, "synthetic", 1.0))
+        assert n0 > 40
+        # a real mouse drag of the exaggeration slider to its right end (amount 1.3 -> 5)
+        await page.drag("#p-exaggerate-amount", 0.3, 1.05)
+        await page.wait_for("document.querySelector('#p-exaggerate-amount').value === '5'", 5, "the slider moved")
+        await asyncio.sleep(0.8)  # the ramp (200 ms) and the look-ahead (300 ms) pass
+        after, n1 = _deviation_deg(await _collect(base, "synthetic", 1.0))
+        assert n1 > 40
+        assert after > 1.5 * before, (before, after)
+        ARTIFACTS.mkdir(exist_ok=True)
+        await page.screenshot(ARTIFACTS / "operator-page.png")
+
+        # A/B: bypass makes the output the input, frame for frame
+        await page.click("#bypass")
+        await page.wait_for("document.querySelector('#bypass').textContent === 'raw (bypass)'", 5, "bypass shown")
+        await asyncio.sleep(0.2)
+        got = await _collect(base, "synthetic", 1.0)
+        common = sorted(set(got["raw"]) & set(got["styled"]))
+        assert len(common) > 40
+        for s in common:
+            assert got["styled"][s]["rot"] == got["raw"][s]["rot"] and got["styled"][s]["root"] == got["raw"][s]["root"]
+        await page.screenshot(ARTIFACTS / "operator-page-bypass.png")
+        # and back
+        await page.press("b")
+        await page.wait_for("document.querySelector('#bypass').textContent === 'stylised'", 5, "bypass off")
+        await asyncio.sleep(0.3)
+        back, _ = _deviation_deg(await _collect(base, "synthetic", 0.5))
+        assert back > 1.0
+        assert page.exceptions == []
+    assert (ARTIFACTS / "operator-page.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+async def test_drawing_is_throttled_and_memory_stays_flat_at_120_hz(demo: str) -> None:
+    async with launch() as page:
+        await _open(page, demo)
+        await asyncio.sleep(3.0)  # warm up: rings, history and JIT settle
+        heap0 = await page.heap_used()
+        s0 = await page.evaluate("JSON.stringify(window.sfStats)")
+        await asyncio.sleep(8.0)
+        heap1 = await page.heap_used()
+        s1 = await page.evaluate("JSON.stringify(window.sfStats)")
+        a, b = json.loads(s0), json.loads(s1)
+        styled = b["messages"]["styled"] - a["messages"]["styled"]
+        raw = b["messages"]["raw"] - a["messages"]["raw"]
+        draws = b["draws"] - a["draws"]
+        # ~120 frames a second on each stream, drawn at most once per display refresh (60 Hz here)
+        assert styled > 8 * 80 and raw > 8 * 80, (styled, raw)
+        assert 8 * 20 < draws <= 8 * 65, draws
+        # 2 x 960 frames went through; a page that kept them would grow by megabytes
+        assert heap1 - heap0 < 1_000_000, (heap0, heap1)
+        assert page.exceptions == []
+
+
+async def test_the_page_asks_for_the_token() -> None:
+    token = "page-token-12345"
+    async with running_service("cartoony", extra={"http": {"token": token}}) as svc:
+        feed = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
+        host, port = svc.endpoints["http"]
+        try:
+            async with launch() as page:
+                await page.goto(f"http://{host}:{port}/")
+                await page.wait_for("!document.querySelector('#auth').hidden", 10, "the token form")
+                assert await page.evaluate("document.querySelector('#app').hidden")
+                await page.click("#token")
+                await page.type_text("not-the-token")
+                await page.click("#token-submit")
+                await page.wait_for("document.querySelector('#auth-error').textContent.includes('refused')", 5)
+                await page.click("#token")
+                await page.type_text(token)
+                await page.click("#token-submit")
+                await page.wait_for("document.querySelector('#performers tbody tr[data-id=\"synthetic\"]') !== null",
+                                    15, "the performer row after the token")
+                await page.wait_for("window.sfStats.messages.styled > 10", 10, "frames with the token")
+                ARTIFACTS.mkdir(exist_ok=True)
+                await page.screenshot(ARTIFACTS / "operator-page-token.png")
+        finally:
+            feed.cancel()
+        assert svc.unauthorized == 0  # the page never tried a stream without the token
