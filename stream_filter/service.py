@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import urlsplit
 
 import orjson
 
@@ -92,6 +93,7 @@ class Service:
         control_cfg = config.section("control")
         self.osc_control = OscControl(self.controller, dict(control_cfg)) if control_cfg["osc_listen"] else None
         self.token: str = http_cfg["token"]
+        self.origins: set[str] = set(http_cfg["origins"])
         self.unauthorized = 0
         self.http: HttpWsServer | None = None
         self.mqtt: MqttBridge | None = None
@@ -174,16 +176,31 @@ class Service:
             return True
         return hmac.compare_digest(self._given_token(request, query).encode(), self.token.encode())
 
-    def _authorize(self, connection: Any, request: Any, query: Any) -> bool:
-        """The WebSocket routes (control, ingest, subscribe) need the token when one is set. The log
-        line names the source and the path, never the query (where a browser's token travels)."""
-        if self.token_ok(request, query):
-            return True
-        self.unauthorized += 1
+    def _authorize(self, connection: Any, request: Any, query: Any) -> tuple[int, str] | None:
+        """The WebSocket routes (control, ingest, subscribe): a browser page from another site may not
+        use them (its Origin must be this service's own, or listed in ``http.origins``: otherwise any web
+        page a show machine's browser opens could drive the show), and they need the token when one is
+        set. The log line names the source and the path, never the query (where a browser's token
+        travels)."""
         peer = connection.remote_address
         src = f"http {peer[0]}:{peer[1]}" if peer else "http"
-        self.log.warn(src, "unauthorized", f"{request.path.split('?', 1)[0]} without a valid token; refused (401)")
-        return False
+        path = request.path.split("?", 1)[0]
+        origin = request.headers.get("Origin")
+        if origin is not None and not self._origin_ok(origin, request.headers.get("Host", "")):
+            self.unauthorized += 1
+            self.log.warn(src, "refused origin", f"{path} from a page at {origin[:100]}; refused (403)")
+            return 403, "cross-origin WebSocket refused: add the page's origin to [http] origins"
+        if self.token_ok(request, query):
+            return None
+        self.unauthorized += 1
+        self.log.warn(src, "unauthorized", f"{path} without a valid token; refused (401)")
+        return 401, "a token is needed: ?token=... or Authorization: Bearer ..."
+
+    def _origin_ok(self, origin: str, host: str) -> bool:
+        if origin in self.origins:
+            return True
+        own = urlsplit(origin)
+        return own.scheme in ("http", "https") and own.netloc.lower() == host.lower()
 
     def _session(self, request: Any, query: Any) -> HttpResult:
         """For the page: is a token needed, and is the one it holds (Authorization header) right?"""

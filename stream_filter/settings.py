@@ -78,6 +78,14 @@ def _string(v: Any, key: str) -> Any:
     return v
 
 
+def _origins(v: Any, key: str) -> Any:
+    items = [v] if isinstance(v, str) else v
+    if not isinstance(items, list) or not all(
+            isinstance(x, str) and x.startswith(("http://", "https://")) and x.count("/") == 2 for x in items):
+        raise ConfigError(key, v, 'a list of origins, e.g. ["https://console.example:8443"] (scheme://host[:port])')
+    return list(items)
+
+
 def _osc_prefix(v: Any, key: str) -> Any:
     if not isinstance(v, str) or not v.startswith("/") or v.endswith("/") or any(c in v for c in " #*?,[]{}"):
         raise ConfigError(key, v, 'an OSC address prefix such as "/stream_filter" (no trailing /, no wildcards)')
@@ -173,6 +181,8 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         # shared secret for /ws/control, /ws/ingest and /ws/subscribe; $STREAM_FILTER_TOKEN overrides it.
         # Required whenever anything binds beyond loopback (check_access).
         "token": ("", _string),
+        # web pages from other origins allowed to use the WebSocket routes (the page served here always is)
+        "origins": ([], _origins),
     },
     "control": {
         # OSC control surface (TouchOSC, QLab, Companion): /stream_filter/<performer|*>/<filter>/<param>

@@ -139,3 +139,22 @@ def test_a_port_in_use_is_a_clear_error_not_a_traceback() -> None:
                             "control.osc_listen=127.0.0.1:0"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stdout + r.stderr
     assert f"cannot listen on 127.0.0.1:{port} (vmc.listen)" in r.stderr and "Traceback" not in r.stderr
+
+
+async def test_pages_from_other_sites_cannot_use_the_websockets() -> None:
+    """Cross-site WebSocket hijacking: any page a show machine's browser opens could otherwise drive the
+    show on loopback. Browsers always send Origin; the service's own page is same-origin."""
+    async with running_service("neutral", extra={"http": {"origins": ["https://console.example:8443"]}}) as svc:
+        host, port = svc.endpoints["http"]
+        for path in ("/ws/control", "/ws/subscribe", "/ws/ingest"):
+            with pytest.raises(InvalidStatus) as e:
+                async with connect(f"ws://{host}:{port}{path}", origin="http://evil.example"):  # type: ignore[arg-type]
+                    pass
+            assert e.value.response.status_code == 403
+        for origin in (f"http://{host}:{port}", "https://console.example:8443"):
+            async with connect(f"ws://{host}:{port}/ws/control", origin=origin) as ws:  # type: ignore[arg-type]
+                await ws.send(json.dumps({"id": 1, "op": "list"}))
+                assert json.loads(await asyncio.wait_for(ws.recv(), 5))["ok"]
+        assert svc.unauthorized == 3
+    with pytest.raises(ConfigError, match="http.origins"):
+        load_config(extra={"http": {"origins": ["console.example"]}})

@@ -82,6 +82,10 @@ async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: 
         await _open(page, demo)
         row = await page.evaluate("[...document.querySelectorAll('#performers tbody tr td')].map(t => t.textContent)")
         assert row[0] == "synthetic" and row[1] == "streaming" and row[2] == "120.0" and row[3] == "300 ms"
+        # the controls show the performer's current values from the start (cartoony: amount 1.3)
+        shown = await page.evaluate("(() => { const e = document.querySelector('#p-exaggerate-amount');"
+                                    " return [e.value, e.parentElement.querySelector('output').textContent]; })()")
+        assert shown == ["1.3", "1.30"]
         await page.wait_for("window.sfStats.messages.styled > 60 && window.sfStats.draws > 10", 10, "live views")
 
         before, n0 = _deviation_deg(await _collect(base, "synthetic", 1.0))
@@ -112,6 +116,11 @@ async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: 
         await asyncio.sleep(0.3)
         back, _ = _deviation_deg(await _collect(base, "synthetic", 0.5))
         assert back > 1.0
+        # a change from another surface shows on the page (it polls the service's state)
+        async with connect(f"{base}/ws/control") as ctl:
+            await ctl.send(json.dumps({"id": 1, "op": "set", "params": {"cartoon": {"strength": 2.0}}}))
+            assert json.loads(await asyncio.wait_for(ctl.recv(), 5))["ok"]
+        await page.wait_for("document.querySelector('#p-cartoon-strength').value === '2'", 5, "the page in sync")
         assert page.exceptions == []
     assert (ARTIFACTS / "operator-page.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 

@@ -3,9 +3,10 @@
 ``routes`` maps a path to an ``async handler(connection, query)`` for WebSocket upgrades; ``http`` maps a
 path to a function of the request returning ``(status, content_type, body[, headers])`` for plain GETs
 (a path other than ``/`` ending in ``/`` is a prefix route). Anything else is 404.
-``authorize(connection, request, query)`` guards the WebSocket routes: a refused upgrade gets 401 before
-any WebSocket exists. Compression is off (per-message deflate costs more CPU per pose frame than it
-saves, PROTOCOLS.md §6) and ``max_size`` bounds any incoming message (1 MiB by default).
+``authorize(connection, request, query)`` guards the WebSocket routes: it returns ``None`` to let an
+upgrade through, or ``(status, reason)`` to refuse it before any WebSocket exists. Compression is off
+(per-message deflate costs more CPU per pose frame than it saves, PROTOCOLS.md §6) and ``max_size``
+bounds any incoming message (1 MiB by default).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ Query = dict[str, list[str]]
 WsHandler = Callable[[ServerConnection, Query], Awaitable[None]]
 HttpResult = tuple[int, str, bytes] | tuple[int, str, bytes, Mapping[str, str]]
 HttpHandler = Callable[[Request, Query], HttpResult]
-Authorize = Callable[[ServerConnection, Request, Query], bool]
+Authorize = Callable[[ServerConnection, Request, Query], "tuple[int, str] | None"]
 
 
 def _response(status: int, content_type: str, body: bytes, extra: Mapping[str, str] | None = None) -> Response:
@@ -52,9 +53,9 @@ class HttpWsServer:
         query = parse_qs(parts.query)
         path = parts.path
         if path in self.routes:
-            if self.authorize is not None and not self.authorize(connection, request, query):
-                return _response(401, "text/plain; charset=utf-8", b"a token is needed: ?token=... or "
-                                 b"Authorization: Bearer ...\n")
+            refused = self.authorize(connection, request, query) if self.authorize is not None else None
+            if refused is not None:
+                return _response(refused[0], "text/plain; charset=utf-8", refused[1].encode() + b"\n")
             if "upgrade" not in request.headers.get("Connection", "").lower():
                 return _response(426, "text/plain; charset=utf-8", b"this is a WebSocket endpoint\n",
                                  {"Upgrade": "websocket"})

@@ -225,7 +225,8 @@ function renderControls(force = false) {
   for (const input of document.querySelectorAll("#filters [data-param]")) {
     const [f, k] = input.dataset.param.split(".");
     const v = p.params[f] && p.params[f][k];
-    if (v === undefined || (state.editing.get(input.dataset.param) || 0) > now - 1000) continue;
+    const touched = state.editing.get(input.dataset.param);
+    if (v === undefined || (touched !== undefined && touched > now - 1000)) continue;
     setInput(input, v);
   }
   for (const [f, ms] of Object.entries(p.lookahead_by_filter_ms)) {
