@@ -83,14 +83,14 @@ async def _trial(n: int, seconds: float, broker_port: int, broker_pid: int, rela
     if relay_cpu is not None:
         os.sched_setaffinity(0, {relay_cpu})
     cfg = load_config(preset="cartoony", extra={
-        "vmc": {"listen": ["127.0.0.1:0"], "targets": []}, "http": {"listen": ""},
+        "vmc": {"listen": ["127.0.0.1:0"], "targets": []}, "http": {"listen": ""}, "control": {"osc_listen": ""},
         "service": {"stats_s": 0, "stale_ms": 500},
         "mqtt": {"broker": f"127.0.0.1:{broker_port}", "prefix": "bench", "node_id": "bench", "settle_s": 0.0,
                  "max_queue": 100_000},
     })
     svc = Service(cfg)
     task = asyncio.create_task(svc.run())
-    await svc.ready.wait()
+    await svc.wait_ready(task)
     ctx = mp.get_context("spawn")
     ready_q, res_q, go = ctx.Queue(), ctx.Queue(), ctx.Event()
     proc = ctx.Process(target=_publisher, args=(n, seconds, broker_port, ready_q, res_q, go, gen_cpu), daemon=True)
@@ -105,7 +105,8 @@ async def _trial(n: int, seconds: float, broker_port: int, broker_pid: int, rela
     result = await asyncio.to_thread(res_q.get, True, seconds + 60)
     result["cpu_s"] = time.process_time() - cpu0
     result["broker_cpu_s"] = _proc_cpu(broker_pid) - b0
-    result["dropped"] = svc.mqtt.link.stats.dropped_full + svc.mqtt.link.stats.dropped_offline
+    st = svc.mqtt.link.stats
+    result["dropped"] = st.dropped_full + st.dropped_offline + st.dropped_inbound
     svc.stop()
     await task
     proc.join(5)

@@ -118,11 +118,11 @@ async def _trial_ours(preset: str, n: int, seconds: float, relay_cpu: int | None
         os.sched_setaffinity(0, {relay_cpu})
     cfg = load_config(preset=preset, extra={
         "vmc": {"listen": ["127.0.0.1:0"], "targets": [], "performer_by": "address", "rate_limit": 0},
-        "http": {"listen": ""}, "service": {"stats_s": 0, "stale_ms": 500},
+        "http": {"listen": ""}, "control": {"osc_listen": ""}, "service": {"stats_s": 0, "stale_ms": 500},
     })
     svc = Service(cfg)
     task = asyncio.create_task(svc.run())
-    await svc.ready.wait()
+    await svc.wait_ready(task)
     port = svc.endpoints["vmc_in"][0][1]
     proc, res_q, evt, recv_port = await asyncio.to_thread(_spawn, n, seconds, port, gen_cpu)
     svc.vmc_sink.default_targets[:] = [("127.0.0.1", recv_port)]

@@ -10,20 +10,18 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import logging
-import re
 import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
-from urllib.parse import urlsplit
 
 import orjson
 
 from protocols.ws.adapter import HttpResult, HttpWsServer
 
+from .access import Access, RedactTokens
 from .bridges.mqtt import MqttBridge
 from .bridges.osc_control import OscControl
 from .bridges.vmc import VmcSink, VmcSource
@@ -38,7 +36,7 @@ from .synthetic import SyntheticPerformer
 from .telemetry import CONTENT_TYPE, Telemetry
 from .webpage import SECURITY_HEADERS, StaticFiles
 
-__all__ = ["Service", "SyntheticSource", "run_service", "RedactTokens"]
+__all__ = ["Service", "SyntheticSource", "run_service"]
 
 log = get_logger("service")
 
@@ -92,9 +90,7 @@ class Service:
         self.control_ws = ControlEndpoint(self.controller)
         control_cfg = config.section("control")
         self.osc_control = OscControl(self.controller, dict(control_cfg)) if control_cfg["osc_listen"] else None
-        self.token: str = http_cfg["token"]
-        self.origins: set[str] = set(http_cfg["origins"])
-        self.unauthorized = 0
+        self.access = Access(http_cfg["token"], http_cfg["origins"], self.log)
         self.http: HttpWsServer | None = None
         self.mqtt: MqttBridge | None = None
         mqtt_cfg = config.section("mqtt")
@@ -165,48 +161,28 @@ class Service:
         return 200, found[0], found[1], SECURITY_HEADERS
 
     # -- access ---------------------------------------------------------------------------------------
-    def _given_token(self, request: Any, query: Any) -> str:
-        auth = request.headers.get("Authorization", "")
-        if auth[:7].lower() == "bearer ":
-            return str(auth[7:].strip())
-        return str((query.get("token") or [""])[0])
-
-    def token_ok(self, request: Any, query: Any) -> bool:
-        if not self.token:
-            return True
-        return hmac.compare_digest(self._given_token(request, query).encode(), self.token.encode())
-
     def _authorize(self, connection: Any, request: Any, query: Any) -> tuple[int, str] | None:
-        """The WebSocket routes (control, ingest, subscribe): a browser page from another site may not
-        use them (its Origin must be this service's own, or listed in ``http.origins``: otherwise any web
-        page a show machine's browser opens could drive the show), and they need the token when one is
-        set. The log line names the source and the path, never the query (where a browser's token
-        travels)."""
         peer = connection.remote_address
         src = f"http {peer[0]}:{peer[1]}" if peer else "http"
-        path = request.path.split("?", 1)[0]
-        origin = request.headers.get("Origin")
-        if origin is not None and not self._origin_ok(origin, request.headers.get("Host", "")):
-            self.unauthorized += 1
-            self.log.warn(src, "refused origin", f"{path} from a page at {origin[:100]}; refused (403)")
-            return 403, "cross-origin WebSocket refused: add the page's origin to [http] origins"
-        if self.token_ok(request, query):
-            return None
-        self.unauthorized += 1
-        self.log.warn(src, "unauthorized", f"{path} without a valid token; refused (401)")
-        return 401, "a token is needed: ?token=... or Authorization: Bearer ..."
-
-    def _origin_ok(self, origin: str, host: str) -> bool:
-        if origin in self.origins:
-            return True
-        own = urlsplit(origin)
-        return own.scheme in ("http", "https") and own.netloc.lower() == host.lower()
+        return self.access.check(src, request.path.split("?", 1)[0], request.headers, query)
 
     def _session(self, request: Any, query: Any) -> HttpResult:
         """For the page: is a token needed, and is the one it holds (Authorization header) right?"""
-        body = {"token_required": bool(self.token), "ok": self.token_ok(request, query)}
+        body = {"token_required": bool(self.access.token), "ok": self.access.token_ok(request.headers, query)}
         return 200, "application/json", orjson.dumps(body)
     # -- running --------------------------------------------------------------------------------------
+    async def wait_ready(self, task: asyncio.Task[None], timeout: float = 30.0) -> None:
+        """Until every socket is bound — or raise why not (``task`` runs :meth:`run`): a port in use must
+        not leave a caller waiting for a readiness that will never come."""
+        ready = asyncio.ensure_future(self.ready.wait())
+        done, _ = await asyncio.wait({task, ready}, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+        if not ready.done():
+            ready.cancel()
+        if task in done:
+            task.result()  # raises what stopped it
+        if not self.ready.is_set():
+            raise TimeoutError(f"the service was not ready after {timeout:g} s")
+
     def stop(self) -> None:
         self._stop.set()
 
@@ -318,19 +294,6 @@ class Service:
                 await asyncio.wait_for(self.http.wait_closed(), 2.0)
 
 
-class RedactTokens(logging.Filter):
-    """Defence in depth: whatever a library logs, a ``token=...`` or ``Bearer ...`` never reaches the log."""
-
-    PATTERN = re.compile(r"(token=|Bearer\s+)[^\s&'\"]+", re.IGNORECASE)
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        msg = record.getMessage()
-        clean = self.PATTERN.sub(r"\1<redacted>", msg)
-        if clean != msg:
-            record.msg, record.args = clean, None
-        return True
-
-
 def _install_uvloop() -> str:
     try:
         import uvloop
@@ -352,14 +315,11 @@ def run_service(service_factory: Callable[[], Service], banner: Callable[[Servic
             with contextlib.suppress(NotImplementedError):
                 loop.add_signal_handler(sig, service.stop)
         task = asyncio.create_task(service.run())
-        ready = asyncio.create_task(service.ready.wait())
-        await asyncio.wait({task, ready}, return_when=asyncio.FIRST_COMPLETED)
-        if service.ready.is_set():
-            print(service.startup_line() + f" [{loop_kind}]", flush=True)
-            if banner is not None:
-                print(banner(service), flush=True)
+        await service.wait_ready(task, timeout=3600.0)
+        print(service.startup_line() + f" [{loop_kind}]", flush=True)
+        if banner is not None:
+            print(banner(service), flush=True)
         await task
-        ready.cancel()
         print("stream-filter: stopped", flush=True)
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -120,10 +120,11 @@ class _ServiceCollector(Collector):
             pub = CounterMetricFamily("stream_filter_mqtt_published", "MQTT messages published")
             pub.add_metric([], st["published"])
             yield pub
-            dropped = CounterMetricFamily("stream_filter_mqtt_dropped", "MQTT messages not published",
-                                          labels=["reason"])
+            dropped = CounterMetricFamily("stream_filter_mqtt_dropped", "MQTT messages dropped: not published "
+                                          "(offline, queue_full) or not taken in (inbound_full)", labels=["reason"])
             dropped.add_metric(["offline"], st["dropped_offline"])
             dropped.add_metric(["queue_full"], st["dropped_full"])
+            dropped.add_metric(["inbound_full"], st["dropped_inbound"])
             yield dropped
 
     def _control(self, svc: Service) -> Iterator[Metric]:
@@ -132,6 +133,11 @@ class _ServiceCollector(Collector):
         for (surface, outcome), n in sorted(svc.controller.stats.counts.items()):
             fam.add_metric([surface, outcome], n)
         yield fam
+        refused = CounterMetricFamily("stream_filter_http_refused", "WebSocket upgrades refused (no token, "
+                                      "wrong origin)", labels=["reason"])
+        for reason, n in sorted(svc.access.refused.items()):
+            refused.add_metric([reason], n)
+        yield refused
 
 
 class Telemetry:

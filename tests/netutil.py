@@ -34,7 +34,7 @@ async def running_service(preset: str = "neutral", *, targets: list[str] | None 
     svc = Service(load_config(preset=preset, sets=list(sets), extra=over))
     task = asyncio.create_task(svc.run())
     try:
-        await asyncio.wait_for(svc.ready.wait(), 10)
+        await svc.wait_ready(task, 10)
         yield svc
     finally:
         svc.stop()

@@ -15,9 +15,9 @@ from netutil import EPHEMERAL, EXE, running_service, start_cli
 from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
+from stream_filter.access import RedactTokens
 from stream_filter.config import load_config
 from stream_filter.errors import ConfigError
-from stream_filter.service import RedactTokens
 
 pytestmark = pytest.mark.timeout(60)
 TOKEN = "s3cret-Token-4-tests"
@@ -74,7 +74,7 @@ async def test_with_a_token_requests_without_it_are_refused() -> None:
             with pytest.raises(InvalidStatus):
                 async with connect(base + path, additional_headers={"Authorization": "Bearer nope-nope-nope"}):
                     pass
-        assert svc.unauthorized == 12
+        assert svc.access.refused == {"origin": 0, "token": 12}
         # with it: as a query parameter (browsers) or a bearer header (everything else)
         async with connect(f"{base}/ws/control?token={TOKEN}") as ws:
             await ws.send(json.dumps({"id": 1, "op": "list"}))
@@ -155,6 +155,6 @@ async def test_pages_from_other_sites_cannot_use_the_websockets() -> None:
             async with connect(f"ws://{host}:{port}/ws/control", origin=origin) as ws:  # type: ignore[arg-type]
                 await ws.send(json.dumps({"id": 1, "op": "list"}))
                 assert json.loads(await asyncio.wait_for(ws.recv(), 5))["ok"]
-        assert svc.unauthorized == 3
-    with pytest.raises(ConfigError, match="http.origins"):
+        assert svc.access.refused == {"origin": 3, "token": 0}
+    with pytest.raises(ConfigError, match=r"http\.origins"):
         load_config(extra={"http": {"origins": ["console.example"]}})

@@ -14,7 +14,7 @@ CORE = Path(__file__).resolve().parent.parent / "stream_filter"
 IO_MODULES = {"socket", "asyncio", "selectors", "ssl", "http", "urllib", "websockets", "aiomqtt", "pythonosc",
               "time", "threading", "subprocess"}
 # the composition root and the command line may do I/O; nothing else in the core
-EDGE = {"service.py", "cli.py", "control.py", "web.py", "logs.py", "replay.py", "vmc.py", "ws.py", "mqtt.py"}
+EDGE = {"service.py", "cli.py", "control.py", "access.py", "logs.py", "replay.py", "vmc.py", "ws.py", "mqtt.py"}
 
 
 def test_core_modules_import_no_io_or_clock() -> None:

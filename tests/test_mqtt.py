@@ -273,3 +273,28 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
                     out = ""
                 assert "Traceback" not in (out or ""), out
             peer.stop()
+
+
+def test_the_client_libraries_overload_warning_is_counted_not_flooded() -> None:
+    """aiomqtt warns once per dropped message when its inbound queue is full; the link counts them and
+    lets one line through per interval."""
+    import logging
+
+    from protocols.mqtt.adapter import QUEUE_FULL, LinkStats, _ClientLog
+
+    now = [0.0]
+    stats = LinkStats()
+    flt = _ClientLog(stats, interval=5.0, clock=lambda: now[0])
+
+    def rec(msg: str) -> logging.LogRecord:
+        return logging.LogRecord("aiomqtt", logging.WARNING, __file__, 1, msg, None, None)
+
+    passed = []
+    for i in range(1000):
+        now[0] = i * 0.01  # 1000 drops over 10 s
+        r = rec(QUEUE_FULL + ". Discarding message.")
+        if flt.filter(r):
+            passed.append(r.getMessage())
+    assert stats.dropped_inbound == 1000
+    assert len(passed) == 2 and "inbound queue full" in passed[0] and "499 more" in passed[1]
+    assert flt.filter(rec("some other warning"))  # everything else passes untouched

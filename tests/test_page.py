@@ -170,4 +170,4 @@ async def test_the_page_asks_for_the_token() -> None:
                 await page.screenshot(ARTIFACTS / "operator-page-token.png")
         finally:
             feed.cancel()
-        assert svc.unauthorized == 0  # the page never tried a stream without the token
+        assert svc.access.refused_total == 0  # the page never tried a stream without the token

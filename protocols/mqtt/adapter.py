@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import logging
 import socket
+import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,6 +26,35 @@ from paho.mqtt.properties import Properties
 __all__ = ["MqttLink", "LinkStats", "publish_properties"]
 
 log = logging.getLogger("stream_filter.mqtt")
+QUEUE_FULL = "Message queue is full"
+
+
+class _ClientLog(logging.Filter):
+    """aiomqtt logs one warning per message it drops when its inbound queue is full — a log flood under
+    overload. This filter counts those drops (``dropped_inbound``) and lets one line through per
+    ``interval`` with the count since the last."""
+
+    def __init__(self, stats: LinkStats, interval: float = 5.0, clock: Callable[[], float] = time.monotonic) -> None:
+        super().__init__()
+        self.stats = stats
+        self.interval = interval
+        self.clock = clock
+        self._last = -float("inf")
+        self._quiet = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if QUEUE_FULL not in str(record.msg):
+            return True
+        self.stats.dropped_inbound += 1
+        now = self.clock()
+        if now - self._last < self.interval:
+            self._quiet += 1
+            return False
+        more = f" (and {self._quiet} more in the last {self.interval:g} s)" if self._quiet else ""
+        record.msg = f"mqtt inbound queue full: a frame dropped{more}; the relay is overloaded"
+        record.args = None
+        self._last, self._quiet = now, 0
+        return True
 
 
 def publish_properties(expiry_s: int | None = None, user: dict[str, str] | None = None) -> Properties | None:
@@ -46,6 +76,7 @@ class LinkStats:
     dropped_offline: int = 0
     dropped_full: int = 0
     received: int = 0
+    dropped_inbound: int = 0  # arrived while the inbound queue was full (the relay fell behind)
 
 
 @dataclass
@@ -76,6 +107,10 @@ class MqttLink:
         self._out: asyncio.Queue[_Out] = asyncio.Queue(self.max_queue)
         self._stop = False
         self._connected_evt = asyncio.Event()
+        # aiomqtt's own log, with its per-message overload warning counted and rate-limited
+        self._client_log = logging.getLogger(f"stream_filter.mqtt.client.{self.client_id}")
+        if not any(isinstance(f, _ClientLog) for f in self._client_log.filters):
+            self._client_log.addFilter(_ClientLog(self.stats))
 
     # -- subscriptions (kept across reconnects) --------------------------------------------------------
     async def subscribe(self, topic: str) -> None:
@@ -123,7 +158,7 @@ class MqttLink:
                     self.host, self.port, identifier=self.client_id, protocol=aiomqtt.ProtocolVersion.V5,
                     will=will, keepalive=self.keepalive, timeout=5.0,
                     socket_options=[(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)],
-                    max_queued_incoming_messages=4096,
+                    max_queued_incoming_messages=4096, logger=self._client_log,
                 ) as client:
                     self._client = client
                     self.connected = True

@@ -306,4 +306,5 @@ class MqttBridge:
         return {"connected": self.link.connected, "node": self.node, "owned": sorted(self.owned),
                 "nodes_online": sorted(self.online_nodes()), "published": st.published,
                 "dropped_offline": st.dropped_offline, "dropped_full": st.dropped_full,
+                "dropped_inbound": st.dropped_inbound,
                 "connects": st.connects, "disconnects": st.disconnects, "malformed": self.malformed}
