@@ -30,6 +30,7 @@ from .filters import FILTERS
 from .hub import Hub
 from .logs import RateLimitedLog, get_logger
 from .performer import Performer
+from .pipeline import validate_changes as pipeline_validate
 
 __all__ = ["Command", "CommandError", "Controller", "parse_command", "validate_changes", "execute",
            "describe_params", "OPS"]
@@ -84,38 +85,10 @@ def parse_command(msg: Any) -> Command:
 
 def validate_changes(chain: ChainConfig, changes: Mapping[str, Mapping[str, Any]],
                      current: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, dict[str, Any]]:
-    """Check a whole change set against a chain: every filter in it, every parameter known, live and in
-    range. Returns the cleaned set; raises :class:`ConfigError` naming the first bad key."""
-    clean: dict[str, dict[str, Any]] = {}
-    for fname, params in changes.items():
-        if fname not in FILTERS:
-            raise ConfigError(fname, params, "a filter: " + ", ".join(FILTERS))
-        if fname not in chain.order:
-            raise ConfigError(fname, params, "a filter in this performer's chain: " + ", ".join(chain.order))
-        if not isinstance(params, Mapping):
-            raise ConfigError(fname, params, "a table of parameters")
-        cls = FILTERS[fname]
-        clean[fname] = {}
-        for key, value in params.items():
-            try:
-                spec = cls.spec(key)
-            except KeyError:
-                raise ConfigError(f"{fname}.{key}", value,
-                                  f"{fname} has " + ", ".join(p.name for p in cls.PARAMS)) from None
-            v = spec.validate(value, f"{fname}.{key}")
-            now = (current or chain.filters)[fname][key]
-            if spec.offline_only and v != now:
-                raise ConfigError(f"{fname}.{key}", value, "an offline-only parameter (it changes a take's length)")
-            if not spec.live:
-                if v == now:
-                    continue
-                raise ConfigError(f"{fname}.{key}", value,
-                                  "structural: change it in the config (or switch preset) to rebuild the pipeline")
-            clean[fname][key] = v
-    if "timing" in clean and clean["timing"].get("mode") == "retime" and not FILTERS["timing"].lookahead_for(
-            {**chain.filters["timing"], "mode": "retime"}, 1000.0):
-        raise ConfigError("timing.mode", "retime", "retime needs look-ahead (max_segment_ms > 0)")
-    return clean
+    """Check a whole change set against a performer's chain (before or without its pipeline); the same
+    rules as :meth:`Pipeline.validate_update`."""
+    timing = FILTERS["timing"].lookahead_for({**chain.filters["timing"], "mode": "retime"}, 1000.0)
+    return pipeline_validate(chain.order, changes, current or chain.filters, timing)
 
 
 def _targets(hub: Hub, performer: str | None) -> list[Performer]:

@@ -22,7 +22,7 @@ stages keep running, so switching back is seamless).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -36,7 +36,7 @@ from .filters.base import frames_for_ms
 from .pose import Frame, FrameBlock, Layout, Skeleton
 from .ring import RollingArray
 
-__all__ = ["Pipeline", "StageRunner"]
+__all__ = ["Pipeline", "StageRunner", "validate_changes"]
 
 F64 = NDArray[np.float64]
 
@@ -77,6 +77,43 @@ class StageRunner:
         self.next_out = start + n
         buf.trim(start + n - self._hist)
         return out
+
+
+def validate_changes(order: Sequence[str], changes: Mapping[str, Mapping[str, Any]],
+                     current: Mapping[str, Mapping[str, Any]], timing_lookahead: int) -> dict[str, dict[str, Any]]:
+    """Check a whole live change set against a chain (``order``, the ``current`` parameters, the look-ahead
+    reserved for ``timing``): every filter in the chain, every parameter known, live and in range.
+    Returns the cleaned set — structural parameters given their current value are dropped — or raises
+    :class:`ConfigError` naming the first bad key. Nothing is applied here: callers apply all or nothing."""
+    clean: dict[str, dict[str, Any]] = {}
+    for fname, params in changes.items():
+        if fname not in FILTERS:
+            raise ConfigError(fname, params, "a filter: " + ", ".join(FILTERS))
+        if fname not in order:
+            raise ConfigError(fname, params, "a filter in this performer's chain: " + ", ".join(order))
+        if not isinstance(params, Mapping):
+            raise ConfigError(fname, params, "a table of parameters")
+        cls = FILTERS[fname]
+        clean[fname] = {}
+        for key, value in params.items():
+            try:
+                spec = cls.spec(key)
+            except KeyError:
+                raise ConfigError(f"{fname}.{key}", value,
+                                  f"{fname} has " + ", ".join(p.name for p in cls.PARAMS)) from None
+            v = spec.validate(value, f"{fname}.{key}")
+            now = current[fname][key]
+            if spec.offline_only and v != now:
+                raise ConfigError(f"{fname}.{key}", value, "an offline-only parameter (it changes a take's length)")
+            if not spec.live:
+                if v == now:
+                    continue
+                raise ConfigError(f"{fname}.{key}", value,
+                                  "structural: change it in the config (or switch preset) to rebuild the pipeline")
+            clean[fname][key] = v
+    if "timing" in clean and clean["timing"].get("mode") == "retime" and not timing_lookahead:
+        raise ConfigError("timing.mode", "retime", "retime needs look-ahead reserved (timing.max_segment_ms > 0)")
+    return clean
 
 
 class Pipeline:
@@ -127,29 +164,8 @@ class Pipeline:
     # -- live control ----------------------------------------------------------------------------------------
     def validate_update(self, changes: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
         """Check a whole change set (``{filter: {param: value}}``) without applying any of it."""
-        clean: dict[str, dict[str, Any]] = {}
-        for fname, params in changes.items():
-            if fname not in FILTERS:
-                raise ConfigError(fname, params, "a filter: " + ", ".join(FILTERS))
-            if fname not in self.chain.order:
-                raise ConfigError(fname, params, "a filter in this performer's chain: " + ", ".join(self.chain.order))
-            cls = FILTERS[fname]
-            clean[fname] = {}
-            for key, value in params.items():
-                try:
-                    spec = cls.spec(key)
-                except KeyError:
-                    raise ConfigError(f"{fname}.{key}", value,
-                                      f"{fname} has " + ", ".join(p.name for p in cls.PARAMS)) from None
-                v = spec.validate(value, f"{fname}.{key}")
-                if not spec.live:
-                    if v == self.filter(fname).params[key]:
-                        continue
-                    raise ConfigError(f"{fname}.{key}", value, "structural: changing it rebuilds the pipeline")
-                clean[fname][key] = v
-        if "timing" in clean and clean["timing"].get("mode") == "retime" and not self.filter("timing").lookahead:
-            raise ConfigError("timing.mode", "retime", "retime needs look-ahead reserved when the pipeline is built")
-        return clean
+        timing = self.filter("timing").lookahead if "timing" in self.chain.order else 0
+        return validate_changes(self.chain.order, changes, {f.name: f.params for f in self.filters}, timing)
 
     def update(self, changes: Mapping[str, Mapping[str, Any]]) -> None:
         """Validate the whole change set, then apply it (all or nothing). Numbers ramp over ``ramp_ms``."""
