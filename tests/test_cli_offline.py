@@ -109,3 +109,19 @@ def test_parameter_reference_in_the_docs_matches_the_code() -> None:
 
     assert block(ROOT / "docs" / "FILTERS.md", "parameters").strip() == parameter_tables().strip(), (
         "docs/FILTERS.md is out of date: run `make docs`")
+
+
+def test_a_closed_pipe_is_not_an_error() -> None:
+    """`stream-filter check-config … | head -1`: the reader leaving early is no traceback. The read end is
+    closed before the program (which takes a few hundred ms to start) writes anything."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    exe = str(Path(sys.executable).parent / "stream-filter")
+    proc = subprocess.Popen([exe, "check-config", "--preset", "cartoony"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=60) == 0 and "Traceback" not in err, err
