@@ -99,6 +99,12 @@ class Hub:
             p.fps = fps
         return p
 
+    def count(self, pid: str, kind: str, n: int = 1) -> None:
+        """Attribute bad input (``malformed``, ``late``, ``dropped``) to a performer, if it is known yet."""
+        p = self.performers.get(pid)
+        if p is not None:
+            setattr(p.counters, kind, getattr(p.counters, kind) + n)
+
     def _announce(self, p: Performer) -> None:
         for s in self.sinks:
             s.hello(p)

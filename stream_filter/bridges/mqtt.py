@@ -216,16 +216,12 @@ class MqttBridge:
             frame = frame_from_message(msg, layout)
         except DecodeError as e:
             self.malformed += 1
-            p = self.hub.performers.get(pid)
-            if p is not None:
-                p.counters.malformed += 1
+            self.hub.count(pid, "malformed")
             self.log.warn(f"mqtt {self.topics.raw(pid)}", "malformed frame", str(e))
             return
         last = self.last_seq.get(pid)
         if last is not None and msg.seq <= last:
-            p = self.hub.performers.get(pid)
-            if p is not None:
-                p.counters.late += 1
+            self.hub.count(pid, "late")
             return
         self.last_seq[pid] = msg.seq
         if not math.isfinite(frame.time):

@@ -89,16 +89,12 @@ class VmcSource:
             dg = self._decoder(addr).decode(data)
         except DecodeError as e:
             self.malformed += 1
-            p = self.hub.performers.get(pid)
-            if p is not None:
-                p.counters.malformed += 1
+            self.hub.count(pid, "malformed")
             self.log.warn(f"vmc {addr[0]}:{addr[1]}", "malformed datagram", str(e))
             return
         if dg.rejected:
             self.rejected += len(dg.rejected)
-            p = self.hub.performers.get(pid)
-            if p is not None:
-                p.counters.malformed += len(dg.rejected)
+            self.hub.count(pid, "malformed", len(dg.rejected))
             self.log.warn(f"vmc {addr[0]}:{addr[1]}", "message dropped", dg.rejected[0][1])
         asm = self._assemblers.get(pid)
         if asm is None:
@@ -111,9 +107,7 @@ class VmcSource:
         for af in asm.feed(dg, now):
             self._ingest(pid, asm, af, now)
         if asm.late != late:
-            p = self.hub.performers.get(pid)
-            if p is not None:
-                p.counters.late += asm.late - late
+            self.hub.count(pid, "late", asm.late - late)
             self.log.warn(f"vmc {addr[0]}:{addr[1]}", "late frame", "/VMC/Ext/T did not advance; frame dropped")
 
     def _ingest(self, pid: str, asm: FrameAssembler, af: Any, now: float) -> None:

@@ -266,7 +266,8 @@ class Subscribers:
                 msg = self._hello(p)
                 if msg is not None:
                     client.hellos[p.pid] = msg
-                    client.greeted[p.pid] = p.layout
+                    if client.raw:
+                        client.greeted[p.pid] = p.layout
         group = self.raw_clients if client.raw else self.clients
         group.add(client)
         client.event.set()
