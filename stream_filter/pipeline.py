@@ -228,9 +228,9 @@ class Pipeline:
         else:
             out = data.copy()
             rot = self.layout.rot_view(out)
-            dots = np.vecdot(rot, self.layout.rot_view(raw))
-            if dots.min() < 0.0:  # back into the sender's hemisphere
-                rot[dots < 0.0] *= -1.0
+            # back into the sender's hemisphere: multiplying by ±1 is exact, and cheaper than finding the
+            # flipped joints first (on most frames some are)
+            rot *= np.copysign(1.0, np.vecdot(rot, self.layout.rot_view(raw)))[..., None]
         meta = rows[:, :m].copy()
         self._held.trim(a + k)
         self.n_out = a + k

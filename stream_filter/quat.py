@@ -32,6 +32,8 @@ __all__ = [
     "exp",
     "power",
     "slerp",
+    "slerp_pairs",
+    "slerp_coefficients",
     "angle",
     "angle_between",
     "rotate",
@@ -84,21 +86,21 @@ _LEFT: Final = _left_table(False)
 _LEFT_CONJ: Final = _left_table(True)
 
 
-def mul(a: F64, b: F64) -> F64:
-    """Hamilton product ``a ⊗ b``, broadcast over leading axes.
+def mul(a: F64, b: F64, out: F64 | None = None) -> F64:
+    """Hamilton product ``a ⊗ b``, broadcast over leading axes (into ``out`` when given).
 
     Built as ``L(a) b`` with ``L(a) = a @ T`` (one matmul against a constant table) and one batched dot:
     three numpy calls instead of the sixteen products a component-wise formula needs, which is what
     dominates for ~50 joints.
     """
     left = (a @ _LEFT).reshape((*a.shape[:-1], 4, 4))
-    return np.vecdot(left, b[..., None, :])
+    return np.vecdot(left, b[..., None, :], out=out)
 
 
-def mul_conj(a: F64, b: F64) -> F64:
+def mul_conj(a: F64, b: F64, out: F64 | None = None) -> F64:
     """``conj(a) ⊗ b`` — the rotation from ``a`` to ``b`` — in one product (no separate conjugate)."""
     left = (a @ _LEFT_CONJ).reshape((*a.shape[:-1], 4, 4))
-    return np.vecdot(left, b[..., None, :])
+    return np.vecdot(left, b[..., None, :], out=out)
 
 
 def left_matrix(a: F64) -> F64:
@@ -134,13 +136,14 @@ def log(q: F64) -> F64:
     return v * (half / np.maximum(n, 1e-300))[..., None]
 
 
-def log_canonical(q: F64) -> F64:
-    """``log(canonical(q))``: the principal half-angle vector (rotation angle in ``[0, π]``), fused."""
+def log_canonical(q: F64, out: F64 | None = None) -> F64:
+    """``log(canonical(q))``: the principal half-angle vector (rotation angle in ``[0, π]``), fused (into
+    ``out`` when given)."""
     v = q[..., :3]
     w = q[..., 3]
     n = np.sqrt(np.vecdot(v, v))
     scale = np.copysign(np.arctan2(n, np.abs(w)) / np.maximum(n, 1e-300), w)
-    return v * scale[..., None]
+    return np.multiply(v, scale[..., None], out=out)
 
 
 def exp(v: F64) -> F64:
@@ -148,15 +151,16 @@ def exp(v: F64) -> F64:
     h = np.sqrt(np.vecdot(v, v))
     out = np.empty((*v.shape[:-1], 4))
     hs = h + 1e-300  # sin(h)/h -> 1 at h = 0; the offset vanishes for any h that matters
-    out[..., :3] = v * (np.sin(hs) / hs)[..., None]
-    out[..., 3] = np.cos(h)
+    np.multiply(v, (np.sin(hs) / hs)[..., None], out=out[..., :3])
+    np.cos(h, out=out[..., 3])
     return out
 
 
-def power(q: F64, t: ArrayLike, max_half: float | F64 | None = None) -> F64:
+def power(q: F64, t: ArrayLike, max_half: float | F64 | None = None, out: F64 | None = None) -> F64:
     """``q**t`` along the shortest arc from identity: the rotation angle times ``t`` (about the same axis).
 
     Fused ``exp(t·log(canonical(q)))``; ``max_half`` optionally caps the resulting *half* angle (radians).
+    ``out`` (shaped like ``q``, not overlapping it) receives the result in place.
     """
     v = q[..., :3]
     w = q[..., 3]
@@ -164,16 +168,17 @@ def power(q: F64, t: ArrayLike, max_half: float | F64 | None = None) -> F64:
     half = np.arctan2(n, np.abs(w)) * t
     if max_half is not None:
         half = np.minimum(half, max_half)
-    out = np.empty(q.shape)
+    if out is None:
+        out = np.empty(q.shape)
     capped = max_half is not None and (
         max_half <= np.pi if isinstance(max_half, float) else bool(np.all(max_half <= np.pi))
     )
     if capped:
         # sin(half) >= 0 for half in [0, pi], so the sign of w can be copied onto the ratio
-        out[..., :3] = v * np.copysign(np.sin(half) / (n + 1e-300), w)[..., None]
+        np.multiply(v, np.copysign(np.sin(half) / (n + 1e-300), w)[..., None], out=out[..., :3])
     else:
-        out[..., :3] = v * (np.sin(half) * np.copysign(1.0 / (n + 1e-300), w))[..., None]
-    out[..., 3] = np.cos(half)
+        np.multiply(v, (np.sin(half) * np.copysign(1.0 / (n + 1e-300), w))[..., None], out=out[..., :3])
+    np.cos(half, out=out[..., 3])
     return out
 
 
@@ -208,6 +213,29 @@ def slerp(a: F64, b: F64, t: ArrayLike) -> F64:
         k0 = np.sin((1.0 - t) * theta) / s
         k1 = np.sin(t * theta) / s
     return a * k0[..., None] + b * k1[..., None]
+
+
+def slerp_coefficients(t: ArrayLike) -> F64:
+    """The sine coefficients ``(1 − t, t, 1)`` stacked on a new first axis, for :func:`slerp_pairs`."""
+    t = np.asarray(t, dtype=np.float64)
+    return np.stack([1.0 - t, t, np.ones_like(t)])
+
+
+def slerp_pairs(ab: F64, coef: F64) -> F64:
+    """:func:`slerp` of ``ab[0] → ab[1]`` (``ab`` is ``(2, ..., 4)``) at the ``t`` that ``coef`` holds
+    (from :func:`slerp_coefficients`, shape ``(3, ...)``), with the same arithmetic and so the same bits.
+
+    For a fixed ``t`` (a cached plan) this saves the per-call work: the three sines are one call and the
+    two weights one division."""
+    d = np.vecdot(ab[0], ab[1])
+    neg = d < 0.0
+    if np.count_nonzero(neg):
+        ab = np.stack([ab[0], np.where(neg[..., None], -ab[1], ab[1])])
+        d = np.abs(d)
+    theta = np.arccos(np.minimum(d, 1.0)) + 1e-300
+    sines = np.sin(coef * theta)
+    w = ab * (sines[:2] / sines[2])[..., None]
+    return w[0] + w[1]
 
 
 def angle(q: F64) -> F64:

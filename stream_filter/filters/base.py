@@ -124,11 +124,13 @@ class Increments:
         if hi <= lo:
             return
         i0 = lo - a
-        prev = data[i0 : hi - a]
-        nxt = data[i0 + 1 : hi - a + 1]
+        span = data[i0 : hi - a + 1]
+        prev = span[:-1]
+        nxt = span[1:]
         rows = self._w.extend(hi - lo)
-        rel = Q.mul_conj(self._layout.rot_view(prev), self._layout.rot_view(nxt))
-        rows[:, : 3 * self._j] = Q.log_canonical(rel).reshape(hi - lo, 3 * self._j)
+        rot = self._layout.rot_view(span)
+        rel = Q.mul_conj(rot[:-1], rot[1:])
+        Q.log_canonical(rel, out=rows[:, : 3 * self._j].reshape(hi - lo, self._j, 3))
         for c0, c1, at in self._runs:
             np.subtract(nxt[:, c0:c1], prev[:, c0:c1], out=rows[:, at : at + c1 - c0])
 

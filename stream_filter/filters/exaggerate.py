@@ -26,7 +26,7 @@ Look-ahead: ``W/2`` for the windowed bases, 0 otherwise.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -93,6 +93,7 @@ class Exaggerate(Filter):
         self.lin_cols = np.concatenate(cols)
         self.n_curves = lay.n_curves
         self._first: F64 | None = None
+        self._steady: _Gains | None = None
         self._lin_base: F64 | None = None
         self._chan_prev: F64 | None = None
         self.rest_rot: F64 | None = None  # calibrated rest rotations (J, 4), or identity
@@ -125,14 +126,28 @@ class Exaggerate(Filter):
         self.rest_root = np.array(root, dtype=np.float64)
         self._lin_base = None
 
-    def _is_identity(self) -> bool:
-        if self.ramping():
-            return False
-        return bool(
-            self.ramps["amount"].current == 1.0
-            and self.ramps["root"].current == 1.0
-            and self.ramps["max_angle_deg"].current >= 180.0
-        )
+    def _gains(self, n: int) -> _Gains:
+        """The per-frame gains for the next ``n`` frames (advancing the ramps). While nothing ramps they
+        are constants, computed once and kept until the next :meth:`update`."""
+        if self._steady is not None and not self.ramping():
+            return self._steady
+        ramping = self.ramping()
+        amount = self.ramps["amount"].take(n)
+        root_gain = self.ramps["root"].take(n)
+        max_deg = self.ramps["max_angle_deg"].take(n)
+        wj, wc = self.take_weights(n)
+        aj = 1.0 + wj * (column(amount) - 1.0)  # float, (J,) or (n, J)
+        if isinstance(max_deg, float) and max_deg >= 180.0:
+            max_deg = 180.0
+        identity = not ramping and amount == 1.0 and root_gain == 1.0 and max_deg >= 180.0
+        g = _Gains(identity, amount, root_gain, aj, aj if isinstance(aj, float) else aj[..., None], max_deg,
+                   np.radians(column(max_deg)) * 0.5, 1.0 + wc * (column(amount) - 1.0))
+        self._steady = None if ramping else g
+        return g
+
+    def update(self, changes: Mapping[str, Any]) -> None:
+        super().update(changes)
+        self._steady = None
 
     def _extreme_bases(self, data: F64, start: int, n: int) -> F64:
         """Smoothed min/max/center of every channel for frames ``[start, start+n)``: ``(n, width)``."""
@@ -164,20 +179,14 @@ class Exaggerate(Filter):
             self._first = data[self.history - start].copy() if start <= 0 else self.center(data, 1)[0].copy()
         if self.base == "mean":
             self._inc.update(data, start - self.history)
-        if self._is_identity():
+        g = self._gains(n)
+        if g.identity:
             if self.base == "mean":
                 self._inc.trim(start + n - self.half)
             elif self.base in WINDOWED:
                 self._extreme_bases(data, start, n)  # keep the windows current
             return self.center(data, n)
-        amount = self.ramps["amount"].take(n)
-        root_gain = self.ramps["root"].take(n)
-        max_deg = self.ramps["max_angle_deg"].take(n)
-        wj, wc = self.take_weights(n)
-        aj = 1.0 + wj * (column(amount) - 1.0)  # float, (J,) or (n, J)
-        aj3 = aj if isinstance(aj, float) else aj[..., None]
-        if isinstance(max_deg, float) and max_deg >= 180.0:
-            max_deg = 180.0
+        root_gain, aj, aj3, max_deg = g.root, g.aj, g.aj3, g.max_deg
 
         x = self.center(data, n)
         out = x.copy()
@@ -202,17 +211,17 @@ class Exaggerate(Filter):
             out[:, lay.rot] = q.reshape(n, 4 * j)
         else:
             # about a fixed pose: q' = q_b · (q_b⁻¹ q)^A, the half angle capped at max_angle/2
-            max_half = np.radians(column(max_deg)) * 0.5
+            max_half = g.max_half
             if self.base == "first":
                 assert self._first is not None
                 q_b: F64 | None = lay.rot_view(self._first[None])[0]
             else:
                 q_b = self.rest_rot if self.base == "rest" else None
             if q_b is None:
-                q = Q.power(rot, aj, max_half)
+                Q.power(rot, aj, max_half, out=lay.rot_view(out))
             else:
                 q = Q.mul(q_b, Q.power(Q.mul_conj(q_b, rot), aj, max_half))
-            out[:, lay.rot] = q.reshape(n, 4 * j)
+                out[:, lay.rot] = q.reshape(n, 4 * j)
         if self.base == "mean":
             self._inc.trim(start + n - self.half)
 
@@ -226,8 +235,7 @@ class Exaggerate(Filter):
             out[:, 0:3] = br + column(root_gain) * (x[:, 0:3] - br)
         if self.n_curves:
             bc = b[..., 3 : 3 + self.n_curves]
-            gc = 1.0 + wc * (column(amount) - 1.0)
-            cur = bc + gc * (x[:, lay_c] - bc)
+            cur = bc + g.gc * (x[:, lay_c] - bc)
             out[:, lay_c] = np.minimum(np.maximum(cur, 0.0), 1.0)
         if self.touch_pos:
             assert lay.pos is not None
@@ -254,3 +262,16 @@ class Exaggerate(Filter):
                         b[3 + self.n_curves :] = self.ctx.skeleton.offsets[1:].ravel()
             self._lin_base = b
         return self._lin_base
+
+
+class _Gains(NamedTuple):
+    """What one call of :meth:`Exaggerate.process` scales by (floats, ``(J,)`` or per-frame arrays)."""
+
+    identity: bool
+    amount: Any
+    root: Any
+    aj: Any  # per-joint amount
+    aj3: Any  # the same, broadcastable over rotation vectors
+    max_deg: Any
+    max_half: Any  # half of the largest deviation angle, radians
+    gc: Any  # curve gains

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,8 +45,7 @@ class Overlap(Filter):
         self.max_delay = float(params["max_delay_ms"]) * ctx.fps / 1000.0
         self.history = math.ceil(self.max_delay) + 1
         self.depth = ctx.skeleton.depth.astype(np.float64)
-        self._cols = np.arange(ctx.layout.n_joints)
-        self._plan: tuple[int, tuple[NDArray[np.intp], NDArray[np.intp], F64, NDArray[np.intp]]] | None = None
+        self._plan: tuple[tuple[int, int], _Plan] | None = None
 
     def update(self, changes: Mapping[str, Any]) -> None:
         super().update(changes)
@@ -60,25 +59,32 @@ class Overlap(Filter):
         geometric = (1.0 - f**d) / np.where(near_one, 1.0, 1.0 - f)
         return np.where(near_one, d, geometric)
 
-    def _gather_plan(self, n: int) -> tuple[NDArray[np.intp], NDArray[np.intp], F64, NDArray[np.intp]]:
-        """Window rows below and above each output joint's source time, the fractions ``(n, J)``, and the
-        flat indices of the (frame, joint) pairs that need a slerp (a fraction above zero)."""
-        if self._plan is not None and self._plan[0] == n:
+    def _gather_plan(self, n: int, width: int) -> _Plan:
+        """Where each output joint's rotation comes from, as flat indices into the window.
+
+        The source time of a joint is ``here − lag = (here − ⌈lag⌉) + (⌈lag⌉ − lag)``: the older neighbour
+        row ``here − ⌈lag⌉``, the newer one a row later (never past ``here``), and a fraction that never
+        depends on where the frame sits in the window, so any chunking gives the same bits. Every joint
+        is slerped — a fraction of 0 returns the older neighbour exactly — so the whole gather is one
+        ``take`` and one slerp, with the slerp's sine coefficients precomputed. Cached while nothing ramps."""
+        if self._plan is not None and self._plan[0] == (n, width):
             return self._plan[1]
         ramping = self.ramping()
+        lay = self.ctx.layout
+        j = lay.n_joints
         delay = column(self.ramps["delay_ms"].take(n)) * (self.ctx.fps / 1000.0)
         falloff = np.broadcast_to(self.ramps["falloff"].take(n), (n,))
         wj, _ = self.take_weights(n)
         lag = np.minimum(delay * self._level_factor(falloff) * wj, self.max_delay)  # (n, J) frames
-        # source = here - lag = (here - ceil(lag)) + (ceil(lag) - lag): the fraction never depends on
-        # where the frame sits in the window, so any chunking gives the same bits
         whole = np.ceil(lag)
-        frac = whole - lag
         here = self.history + np.arange(n)[:, None]
-        lo_i = (here - whole).astype(np.intp)
-        hi_i = np.minimum(lo_i + 1, here)
-        plan = (lo_i, hi_i, frac, np.flatnonzero(frac > 0.0))
-        self._plan = None if ramping else (n, plan)
+        older = (here - whole).astype(np.intp)  # (n, J) rows
+        newer = np.minimum(older + 1, here)
+        cols = lay.rot.start + 4 * np.arange(j)[:, None] + np.arange(4)  # (J, 4)
+        # flat indices of (row, joint, component) in a C-contiguous window of ``width`` columns
+        pairs = np.stack([older, newer])[..., None] * width + cols  # (2, n, J, 4)
+        plan = _Plan(pairs, Q.slerp_coefficients(whole - lag))
+        self._plan = None if ramping else ((n, width), plan)
         return plan
 
     def process(self, data: F64, start: int, n: int) -> F64:
@@ -86,14 +92,15 @@ class Overlap(Filter):
         if not self.ramping() and self.ramps["delay_ms"].current == 0.0:
             return x
         lay = self.ctx.layout
-        j = lay.n_joints
-        lo_i, hi_i, frac, inter = self._gather_plan(n)
-        rot = lay.rot_view(data)
-        q = rot[lo_i, self._cols]  # (n, J, 4): each joint's older neighbour
-        if len(inter):
-            flat = q.reshape(n * j, 4)
-            later = rot[hi_i.ravel()[inter], inter % j]
-            flat[inter] = Q.slerp(flat[inter], later, frac.ravel()[inter])
+        if not data.flags.c_contiguous:
+            data = np.ascontiguousarray(data)
+        plan = self._gather_plan(n, data.shape[1])
+        q = Q.slerp_pairs(np.take(data, plan.pairs), plan.coef)  # (n, J, 4)
         out = x.copy()
-        out[:, lay.rot] = q.reshape(n, 4 * j)
+        out[:, lay.rot] = q.reshape(n, 4 * lay.n_joints)
         return out
+
+
+class _Plan(NamedTuple):
+    pairs: NDArray[np.intp]  # (2, n, J, 4) flat window indices of each joint's older and newer neighbour
+    coef: F64  # (3, n, J) slerp sine coefficients (1 − t, t, 1)

@@ -90,20 +90,20 @@ class SlowInOut(Filter):
         self.tracker.feed_window(data, start - self.history, lay, weights, self.ctx.fps, 1.0,
                                  self.ctx.skeleton.height)
         amount = per_frame(self.ramps["amount"].take(n), n)
-        offsets = np.zeros(n)
+        offsets: F64 | None = None
         latch = easing_scalar(self.params["type"], self.params["function"])
-        warped = False
+        segment_at = self.tracker.segment_at
         for i in range(n):
             t = start + i
-            seg = self.tracker.segment_at(t, latch)
+            seg = segment_at(t, latch)
             if seg is None or amount[i] == 0.0:
                 continue
             span = seg.t1 - seg.t0
             u = (t - seg.t0) / span
+            if offsets is None:
+                offsets = np.zeros(n)
             offsets[i] = span * amount[i] * (seg.latched(u) - u)
-            warped = True
-        x = self.center(data, n)
-        if not warped:
-            return x
+        if offsets is None:
+            return self.center(data, n)
         out = sample_rows(data, self.history + np.arange(n), offsets, lay)
         return out
