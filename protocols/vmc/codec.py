@@ -201,14 +201,18 @@ def decode_general(data: bytes) -> Datagram:
     return Datagram(tuple(ops), rejected=tuple(rejected))
 
 
+_PlanItem = tuple[int, tuple[str, ...], int, int, tuple[int, int], "Op | None"]
+
+
 @dataclass
 class LayoutCache:
     """The fixed bytes of one recurring datagram layout and where its float32 words are.
 
     ``static`` holds the datagram with every float word (and the bundle timetags) zeroed; ``mask`` is 0xFF
     on fixed bytes and 0 elsewhere, so ``(datagram & mask) == static`` checks the layout in one pass. The
-    float words come out with one ``take`` over a big-endian float32 view, and ``shape`` rebuilds the ops
-    around them.
+    float words come out with one gather over a big-endian float32 view, and ``shape`` rebuilds the ops
+    around them. Matching copies the datagram into preallocated words first: cheaper than wrapping each
+    new ``bytes`` in an array, and the float view over those words is made once.
     """
 
     size: int
@@ -217,7 +221,11 @@ class LayoutCache:
     words: NDArray[np.intp]
     shape: tuple[tuple[int, tuple[str, ...], int, Op | None], ...]  # kind, names, n floats, constant op
     hits: int = 0
-    _scratch: NDArray[np.uint32] = field(default_factory=lambda: np.zeros(0, dtype=np.uint32))
+    _raw: NDArray[np.uint32] = field(init=False, repr=False)  # the datagram being matched, as words
+    _raw_bytes: memoryview = field(init=False, repr=False)
+    _raw_f4: NDArray[Any] = field(init=False, repr=False)  # the same words as big-endian floats
+    _scratch: NDArray[np.uint32] = field(init=False, repr=False)
+    _plan: tuple[_PlanItem, ...] = field(init=False, repr=False)
 
     @classmethod
     def learn(cls, data: bytes, datagram: Datagram) -> LayoutCache | None:
@@ -251,34 +259,47 @@ class LayoutCache:
             shape.append((op.kind, op.names, n, const))
         mask32 = mask.view(np.uint32)
         static = (np.frombuffer(data, dtype=np.uint32) & mask32).tobytes()
-        return cls(len(data), mask32, static, np.asarray(words, dtype=np.intp), tuple(shape),
-                   _scratch=np.empty(len(data) // 4, dtype=np.uint32))
+        return cls(len(data), mask32, static, np.asarray(words, dtype=np.intp), tuple(shape))
 
     def match(self, data: bytes) -> Datagram | None:
+        """The datagram's ops when ``data`` has this layout, else ``None``."""
         if len(data) != self.size:
             return None
-        words = np.frombuffer(data, dtype=np.uint32)
-        np.bitwise_and(words, self.mask, out=self._scratch)
+        # copy into preallocated words (cheaper than wrapping the bytes in a new array), then check
+        self._raw_bytes[:] = data
+        np.bitwise_and(self._raw, self.mask, out=self._scratch)
         if self._scratch.tobytes() != self.static:
             return None
         # the same words read as big-endian float32, all at once (float32 values: the assembler widens them)
-        floats = words.view(">f4")[self.words]
+        floats = self._raw_f4[self.words]
+        self.hits += 1
         ops = []
+        for kind, names, a, b, rows, const in self._plan:
+            if const is not None:
+                ops.append(const)
+            elif kind == BONES:
+                ops.append(Op(BONES, names, floats[a:b].reshape(rows)))
+            elif kind == T:
+                ops.append(Op(T, args=(float(floats[a]),)))
+            else:
+                ops.append(Op(kind, names, floats[a:b]))
+        return Datagram(tuple(ops), True)
+
+    def __post_init__(self) -> None:
+        self._raw = np.zeros(self.size // 4, dtype=np.uint32)
+        self._raw_bytes = self._raw.data.cast("B")
+        self._raw_f4 = self._raw.view(">f4")
+        self._scratch = np.empty_like(self._raw)
+        # where each op's floats sit in the gathered run: (kind, names, first, end, bone shape, constant)
+        plan: list[_PlanItem] = []
         at = 0
         for kind, names, n, const in self.shape:
             if const is not None:
-                ops.append(const)
+                plan.append((kind, names, 0, 0, (0, 7), const))
                 continue
-            vals = floats[at : at + n]
+            plan.append((kind, names, at, at + n, (n // 7, 7), None))
             at += n
-            if kind == BONES:
-                ops.append(Op(BONES, names, vals.reshape(-1, 7)))
-            elif kind == T:
-                ops.append(Op(T, args=(float(vals[0]),)))
-            else:
-                ops.append(Op(kind, names, vals))
-        self.hits += 1
-        return Datagram(tuple(ops), True)
+        self._plan = tuple(plan)
 
 
 def _bundle_starts(el: osc.Message | osc.Bundle) -> list[int]:
@@ -335,6 +356,11 @@ class AssembledFrame:
     new_layout: bool  # the set of blend shapes changed: the performer's pipeline must be rebuilt
 
 
+#: a run of bone names resolved: table rows, positions in the run kept (None: all), index of Hips in the
+#: run or -1, no row repeated, and the rows as a slice when they are consecutive
+_BoneRun = tuple[NDArray[np.intp], NDArray[np.intp] | None, int, bool, "NDArray[np.intp] | slice"]
+
+
 class FrameAssembler:
     """Latest-state table of one VMC performer; closes frames (see the module docstring).
 
@@ -361,8 +387,7 @@ class FrameAssembler:
         self._last_sender_t: float | None = None
         self._layout_changed = False
         self._applies = False  # the sender ends its frames with Blend/Apply
-        # names tuple -> (joint indices, positions in the run kept, index of Hips in the run or -1, unique)
-        self._name_cache: dict[tuple[str, ...], tuple[NDArray[np.intp], NDArray[np.intp] | None, int, bool]] = {}
+        self._name_cache: dict[tuple[str, ...], _BoneRun] = {}
         self.late = 0
         self.unknown_bones = 0
         self.status: tuple[Any, ...] = ()
@@ -395,9 +420,12 @@ class FrameAssembler:
     def rot(self) -> F64:
         return self._rot
 
-    def _indices(self, names: tuple[str, ...]) -> tuple[NDArray[np.intp], NDArray[np.intp] | None, int, bool]:
+    def _indices(self, names: tuple[str, ...]) -> _BoneRun:
+        """Where a run of bone names goes in the table (cached per distinct run; a sender repeats a few)."""
         got = self._name_cache.get(names)
         if got is None:
+            if len(self._name_cache) >= 256:  # a sender that keeps renaming bones: bounded memory
+                self._name_cache.clear()
             idx, keep = [], []
             for k, n in enumerate(names):
                 c = canonical_bone(n)
@@ -409,8 +437,13 @@ class FrameAssembler:
                 idx.append(i)
                 keep.append(k)
             hips = idx.index(0) if 0 in idx else -1
-            got = (np.asarray(idx, dtype=np.intp), None if len(keep) == len(names) else np.asarray(keep, dtype=np.intp),
-                   hips, len(set(idx)) == len(idx))
+            at = np.asarray(idx, dtype=np.intp)
+            # consecutive table rows (what an ordered sender gives) are written through a slice
+            dest: NDArray[np.intp] | slice = at
+            if len(idx) and idx == list(range(idx[0], idx[0] + len(idx))):
+                dest = slice(idx[0], idx[0] + len(idx))
+            got = (at, None if len(keep) == len(names) else np.asarray(keep, dtype=np.intp),
+                   hips, len(set(idx)) == len(idx), dest)
             self._name_cache[names] = got
         return got
 
@@ -436,18 +469,18 @@ class FrameAssembler:
             k = op.kind
             if k == BONES:
                 assert op.values is not None
-                idx, keep, hips, unique = self._indices(op.names)
+                idx, keep, hips, unique, dest = self._indices(op.names)
                 if not len(idx):
                     continue
                 vals = op.values if keep is None else op.values[keep]
-                if not unique or np.count_nonzero(self._touched[idx]):
+                if not unique or np.count_nonzero(self._touched[dest]):
                     # a repeated bone starts the next frame: apply the run one bone at a time
                     for i, v in zip(idx.tolist(), vals, strict=True):
                         if self._touched[i]:
                             self._close(out, now)
                         self._set_bones(np.array([i]), v[None], 0 if i == 0 else -1)
                 else:
-                    self._set_bones(idx, vals, hips)
+                    self._set_bones(dest, vals, hips)
             elif k == BLENDS:
                 assert op.values is not None
                 ci = self._curve_indices(op.names)
@@ -470,7 +503,7 @@ class FrameAssembler:
                 self.status, self.status_raw = op.args, op.raw
         return out
 
-    def _set_bones(self, idx: NDArray[np.intp], vals: F64, hips: int) -> None:
+    def _set_bones(self, idx: NDArray[np.intp] | slice, vals: F64, hips: int) -> None:
         self._pos[idx] = vals[:, 0:3]
         self._rot[idx] = vals[:, 3:7]
         if hips >= 0:
@@ -567,7 +600,10 @@ class VmcEncoder:
         self.options = options or EncoderOptions()
         if self.options.bundling not in ("chunked", "single", "unbundled"):
             raise ValueError("bundling is chunked, single or unbundled")
-        self._template: _Template | None = None
+        # templates by layout key: a stream alternates between a few (frames with and without the periodic
+        # OK, Set/Period divisors), and each is built once
+        self._templates: dict[tuple[Any, ...], _Template] = {}
+        self._names: tuple[tuple[str, ...], bytes, tuple[str, ...]] | None = None  # (all names, sent, picked)
         self._frames = 0
 
     def _build(self, key: tuple[Any, ...], names: Sequence[str], curve_names: Sequence[str], root: bool,
@@ -623,6 +659,16 @@ class VmcEncoder:
         words = np.asarray(float_offsets, dtype=np.intp)
         return _Template(key, datagrams, buf, words[:-1], int(words[-1]))
 
+    def _picked_names(self, names: tuple[str, ...], sent: NDArray[np.bool_]) -> tuple[str, ...]:
+        """The wire names of the bones in ``sent``, remembered while the names and the mask stay the same."""
+        mask = sent.tobytes()
+        last = self._names
+        if last is not None and last[1] == mask and last[0] == names:
+            return last[2]
+        picked = tuple(names[i] for i in np.flatnonzero(sent).tolist())
+        self._names = (names, mask, picked)
+        return picked
+
     def encode(self, frame: Frame, sent: NDArray[np.bool_], wire_names: Sequence[str], sender_t: float,
                *, curve_names: Sequence[str] | None = None, status: tuple[int, ...] = (1, 3, 0, 1),
                bones: bool = True, blends: bool = True, root: bool = True, force_ok: bool = False,
@@ -638,12 +684,20 @@ class VmcEncoder:
         every = self.options.ok_every
         ok = force_ok or (every > 0 and self._frames % every == 0)
         self._frames += 1
-        idx = np.flatnonzero(sent) if bones else np.zeros(0, dtype=np.intp)
-        names = tuple(wire_names[i] for i in idx.tolist())
+        if bones:
+            every_bone = bool(sent.all())
+            idx = np.flatnonzero(sent)
+            names = self._picked_names(tuple(wire_names), sent)
+        else:
+            every_bone = False
+            idx = np.zeros(0, dtype=np.intp)
+            names = ()
         key = (names, curve_names, root_on, root_len, ok, status if ok else ())
-        tpl = self._template
-        if tpl is None or tpl.key != key:
-            tpl = self._template = self._build(key, names, curve_names, root_on, root_len, ok, status)
+        tpl = self._templates.get(key)
+        if tpl is None:
+            if len(self._templates) >= 8:
+                self._templates.clear()
+            tpl = self._templates[key] = self._build(key, names, curve_names, root_on, root_len, ok, status)
         values: list[F64] = []
         if root_on:
             if lay.aux_size >= ROOT_AUX:
@@ -652,11 +706,12 @@ class VmcEncoder:
                 values.append(np.array([0, 0, 0, 0, 0, 0, 1.0]))
         if len(idx):
             pose = np.empty((len(idx), 7))
-            pos = frame.pos
-            pose[:, 0:3] = pos[idx] if pos is not None else sk.offsets[idx]
+            pos = frame.pos if frame.pos is not None else sk.offsets
+            sel = slice(None) if every_bone else idx  # every bone (the usual case): no gather
+            pose[:, 0:3] = pos[sel]
             if idx[0] == 0:
                 pose[0, 0:3] = frame.root  # Hips: the root translation
-            pose[:, 3:7] = frame.rot[idx]
+            pose[:, 3:7] = frame.rot[sel]
             values.append(pose.ravel())
         if curve_names:
             values.append(frame.curves if len(frame.curves) == len(curve_names) else np.zeros(len(curve_names)))
