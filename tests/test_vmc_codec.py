@@ -128,6 +128,51 @@ def test_fast_path_equals_general_decoder_and_falls_back_on_layout_change() -> N
     assert dec.fast_hits > hits and dec.general > 5
 
 
+def test_fast_path_values_do_not_change_when_the_next_datagram_is_matched() -> None:
+    """The layout cache reads each datagram through one preallocated buffer: what it returned for the
+    previous datagram must be a copy, not a view of that buffer."""
+    a, b = _frames(2)
+    enc = VmcEncoder(EncoderOptions(ok_every=0, bundling="single"))
+    dec = VmcDecoder()
+    dec.decode(bytes(enc.encode(a, np.ones(55, bool), NAMES, 0.0)[0]))  # learn the layout
+    first = dec.decode(bytes(enc.encode(a, np.ones(55, bool), NAMES, 0.0)[0]))
+    kept = [op.values.copy() for op in first.ops if op.values is not None]
+    second = dec.decode(bytes(enc.encode(b, np.ones(55, bool), NAMES, 1 / 60)[0]))
+    assert first.fast and second.fast
+    assert all(np.array_equal(k, op.values) for k, op in zip(kept, [o for o in first.ops if o.values is not None],
+                                                                strict=True))
+    assert not np.array_equal(kept[1], [o for o in second.ops if o.values is not None][1])
+
+
+def test_encoder_output_is_the_same_whichever_templates_it_has_cached() -> None:
+    """Frames with the periodic OK and frames without alternate; each layout's template is built once
+    and reused, and every frame's bytes equal those of a fresh encoder in the same state."""
+    frames = _frames(5)
+    sent = np.ones(55, bool)
+    enc = VmcEncoder(EncoderOptions(ok_every=2))
+    for i, f in enumerate(frames * 3):
+        got = b"".join(bytes(d) for d in enc.encode(f, sent, NAMES, 0.1 * i))
+        fresh = VmcEncoder(EncoderOptions(ok_every=2))
+        fresh._frames = i % 2  # the same place in the OK cadence
+        assert got == b"".join(bytes(d) for d in fresh.encode(f, sent, NAMES, 0.1 * i))
+        assert (OK.encode() in got) == (i % 2 == 0)
+    assert len(enc._templates) == 2
+    # a picked subset of bones is a new layout; the names follow the mask
+    sent[[3, 4]] = False
+    msgs = _messages(enc.encode(frames[0], sent, NAMES, 2.0))
+    assert [m.params[0] for m in msgs if m.address == BONE] == [n for k, n in enumerate(NAMES) if k not in (3, 4)]
+
+
+def test_assembler_name_cache_is_bounded_under_ever_new_bone_names() -> None:
+    dec = VmcDecoder()
+    asm = FrameAssembler()
+    for i in range(600):
+        asm.feed(dec.decode(osc.encode_bundle([_bone("Hips"), _bone(f"Bogus{i}"), osc.encode_message(BLEND_APPLY)])),
+                 i * 0.01)
+    assert len(asm._name_cache) <= 256
+    assert asm.unknown_bones == 600
+
+
 def test_fast_path_rejects_a_changed_name_of_the_same_length() -> None:
     enc = VmcEncoder(EncoderOptions(ok_every=0, bundling="single"))
     f = _frames(1)[0]
