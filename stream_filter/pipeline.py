@@ -70,13 +70,13 @@ class StageRunner:
             self.started = True
         buf = self.buf
         buf.append(data)
-        n = buf.end - self._ahead - start
-        if n <= 0:
+        end = buf.end - self._ahead  # outputs [start, end) are ready
+        if end <= start:
             return None
-        out = self.filter.process(buf.window(start - self._hist, start + n + self._ahead), start, n)
-        self.next_out = start + n
-        buf.trim(start + n - self._hist)
-        return out
+        self.next_out = end
+        hist = self._hist
+        # the rows before end - hist are not needed again once this window is taken
+        return self.filter.process(buf.window_then_trim(start - hist, buf.end, end - hist), start, end - start)
 
 
 def validate_changes(order: Sequence[str], changes: Mapping[str, Mapping[str, Any]],

@@ -36,29 +36,54 @@ class RollingArray:
         return self.end - self.start
 
     def append(self, rows: F64) -> None:
-        self.extend(len(rows))[:] = rows
+        n = len(rows)
+        at = self._lo + self.end - self.start
+        if at + n > len(self._store):
+            at = self._make_room(n)
+        self._store[at : at + n] = rows
+        self.end += n
 
     def extend(self, n: int) -> F64:
         """Make room for ``n`` new rows at the end and return them (uninitialised) to be filled in."""
-        used = self.end - self.start
-        if self._lo + used + n > len(self._store):
-            if used + n > len(self._store):
-                grown = np.empty((used + n + self._spare, *self._store.shape[1:]))
-                grown[:used] = self._store[self._lo : self._lo + used]
-                self._store = grown
-            else:
-                self._store[:used] = self._store[self._lo : self._lo + used]
-            self._lo = 0
-        at = self._lo + used
+        at = self._lo + self.end - self.start
+        if at + n > len(self._store):
+            at = self._make_room(n)
         self.end += n
         return self._store[at : at + n]
+
+    def _make_room(self, n: int) -> int:
+        """Move the live rows to the front (growing the storage if they and ``n`` more do not fit);
+        returns the storage row where the next row goes."""
+        used = self.end - self.start
+        if used + n > len(self._store):
+            grown = np.empty((used + n + self._spare, *self._store.shape[1:]))
+            grown[:used] = self._store[self._lo : self._lo + used]
+            self._store = grown
+        else:
+            self._store[:used] = self._store[self._lo : self._lo + used]
+        self._lo = 0
+        return used
 
     def window(self, a: int, b: int) -> F64:
         """View of rows ``[a, b)``; valid until the next :meth:`append`."""
         if a < self.start or b > self.end or a > b:
             raise IndexError(f"rows [{a}, {b}) not held (have [{self.start}, {self.end}))")
-        at = self._lo + (a - self.start)
-        return self._store[at : at + (b - a)]
+        at = self._lo + a - self.start
+        return self._store[at : at + b - a]
+
+    def window_then_trim(self, a: int, b: int, keep_from: int) -> F64:
+        """:meth:`window` of ``[a, b)``, then :meth:`trim` to ``keep_from`` — in one call, for the per-frame
+        path. The view stays valid: trimming only moves the start index, never the rows."""
+        start = self.start
+        if a < start or b > self.end or a > b:
+            raise IndexError(f"rows [{a}, {b}) not held (have [{start}, {self.end}))")
+        lo = self._lo
+        at = lo + a - start
+        if keep_from > start:
+            keep_from = min(keep_from, self.end)
+            self._lo = lo + keep_from - start
+            self.start = keep_from
+        return self._store[at : at + b - a]
 
     def trim(self, a: int) -> None:
         """Forget rows before ``a``."""

@@ -125,5 +125,7 @@ class Cartoon(Filter):
         out[:, 0:3] += d[:, 3 * j : 3 * j + 3]
         if lay.n_curves:
             curves = lay.curves
-            out[:, curves] = np.minimum(np.maximum(x[:, curves] + d[:, 3 * j + 3 :], 0.0), 1.0)
+            cur = x[:, curves] + d[:, 3 * j + 3 :]
+            np.maximum(cur, 0.0, out=cur)
+            np.minimum(cur, 1.0, out=out[:, curves])
         return out

@@ -235,8 +235,9 @@ class Exaggerate(Filter):
             out[:, 0:3] = br + column(root_gain) * (x[:, 0:3] - br)
         if self.n_curves:
             bc = b[..., 3 : 3 + self.n_curves]
-            cur = bc + g.gc * (x[:, lay_c] - bc)
-            out[:, lay_c] = np.minimum(np.maximum(cur, 0.0), 1.0)
+            cur = bc + g.gc * (x[:, lay_c] - bc) if bc.any() else g.gc * x[:, lay_c]
+            np.maximum(cur, 0.0, out=cur)
+            np.minimum(cur, 1.0, out=out[:, lay_c])
         if self.touch_pos:
             assert lay.pos is not None
             bp = b[..., 3 + self.n_curves :]
