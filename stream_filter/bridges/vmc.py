@@ -48,6 +48,7 @@ class VmcSource:
         self.refused = 0  # datagrams from sources outside vmc.allow
         self.allow = set(settings.get("allow") or ())
         self.timeout_s = float(settings["frame_timeout_ms"]) / 1000.0
+        self._pids: dict[tuple[int, Address], str] = {}
 
     async def start(self) -> None:
         s = self.settings
@@ -60,6 +61,16 @@ class VmcSource:
         self.log.warn(f"vmc {addr[0]}:{addr[1]}", "flood", f"over {self.settings['rate_limit']} datagrams/s; dropping")
 
     def pid_for(self, port: int, addr: Address) -> str:
+        """The performer a datagram belongs to (remembered per listener and source: this runs per datagram)."""
+        key = (port, addr)
+        pid = self._pids.get(key)
+        if pid is None:
+            if len(self._pids) >= 4096:  # bounded under a spray of sources
+                self._pids.clear()
+            pid = self._pids[key] = self._pid_for(port, addr)
+        return pid
+
+    def _pid_for(self, port: int, addr: Address) -> str:
         names = self.settings["names"]
         if self.settings["performer_by"] == "address":
             key = f"{addr[0]}:{addr[1]}"
