@@ -9,11 +9,12 @@ import time
 
 import numpy as np
 
+from stream_filter import quat as Q
 from stream_filter.bvh import read_bvh, write_bvh
 from stream_filter.config import load_config
 from stream_filter.offline import apply_clip
 from stream_filter.pipeline import Pipeline
-from stream_filter.pose import FrameBlock
+from stream_filter.pose import FrameBlock, Layout, Skeleton
 from stream_filter.synthetic import SyntheticPerformer
 
 from .baseline import loop_filters
@@ -36,6 +37,15 @@ def _per_frame_ns(pipe: Pipeline, frames: FrameBlock, warm: int, count: int) -> 
         if i >= warm:
             samples.append(t1 - t0)
     return samples, outs
+
+
+def _tiny_frames(n: int, joints: int = 2, fps: float = 120.0) -> FrameBlock:
+    """A two-joint skeleton swinging on sines: the chain's cost with almost no per-joint work left."""
+    sk = Skeleton(("Hips", "Spine")[:joints], (-1, 0)[:joints], np.zeros((joints, 3)))
+    t = np.arange(n) / fps
+    ang = 0.6 * np.sin(2.0 * np.pi * np.outer(t, np.linspace(0.7, 1.3, joints)))
+    rot = Q.from_axis_angle(np.array([0.0, 0.0, 1.0]), ang)
+    return FrameBlock.from_arrays(Layout(sk), t, np.zeros((n, 3)), rot)
 
 
 def _frames_for(name: str, ctx: Context, n: int) -> tuple[FrameBlock, float]:
@@ -86,6 +96,13 @@ def chain_cost(ctx: Context) -> list[Row]:
         ns, _ = _per_frame_ns(Pipeline(sk, neutral.chain, fps), frames, warm, count // 2)
         rows.append(Row("chain", f"neutral chain per frame, {label}", median_us(ns), "us",
                         note="pipeline and buffering overhead with every filter idle"))
+    # the floor: what a frame costs whatever the skeleton (numpy calls and interpreter work per stage)
+    tiny = _tiny_frames(warm + count)
+    meds = [median_us(_per_frame_ns(Pipeline(tiny.layout.skeleton, cfg.chain, 120.0), tiny, warm, count)[0])
+            for _ in range(1 if ctx.quick else 3)]
+    rows.append(Row("chain", "cartoony chain per frame, 2-joint skeleton (the fixed cost)", min(meds), "us",
+                    note="what a frame costs with almost no per-joint work: the rest of the rows above is "
+                         "this plus a fraction of a microsecond per joint"))
     return rows
 
 

@@ -213,8 +213,8 @@ def _ladder(run: Any, steps: list[int]) -> tuple[int, list[tuple[int, dict[str, 
 
 
 def _describe(trials: list[tuple[int, dict[str, Any]]]) -> str:
-    return "; ".join(f"N={n}: {r['received']}/{r['sent']} frames, relay cpu {r['cpu_s'] / r['send_s']:.0%} "
-                     f"of a core while the load ran" for n, r in trials)
+    return "; ".join(f"N={n}: {r['received']}/{r['sent']} frames, relay cpu "
+                     f"{1e6 * r['cpu_s'] / max(r['received'], 1):.0f} us per frame relayed" for n, r in trials)
 
 
 @suite("relay")
