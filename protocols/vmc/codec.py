@@ -388,6 +388,7 @@ class FrameAssembler:
         self._layout_changed = False
         self._applies = False  # the sender ends its frames with Blend/Apply
         self._name_cache: dict[tuple[str, ...], _BoneRun] = {}
+        self._curve_cache: dict[tuple[str, ...], NDArray[np.intp]] = {}
         self.late = 0
         self.unknown_bones = 0
         self.status: tuple[Any, ...] = ()
@@ -448,6 +449,13 @@ class FrameAssembler:
         return got
 
     def _curve_indices(self, names: tuple[str, ...]) -> NDArray[np.intp]:
+        """Where a run of blend-shape names goes (cached per run, like the bones; a new name re-lays the
+        table, which keeps the cached runs valid: existing curves keep their index)."""
+        got = self._curve_cache.get(names)
+        if got is not None:
+            return got
+        if len(self._curve_cache) >= 256:
+            self._curve_cache.clear()
         out = []
         for n in names:
             i = self._curve_index.get(n)
@@ -459,7 +467,8 @@ class FrameAssembler:
                 self._set_layout(Layout(vmc_skeleton(self.curve_names), ROOT_AUX), old)
                 self._layout_changed = True
             out.append(i)
-        return np.asarray(out, dtype=np.intp)
+        got = self._curve_cache[names] = np.asarray(out, dtype=np.intp)
+        return got
 
     def feed(self, dgram: Datagram, now: float) -> list[AssembledFrame]:
         """Apply one datagram received at ``now`` (seconds); return the frames it closed."""
@@ -556,8 +565,8 @@ class FrameAssembler:
             self.late += 1
             return
         self._meta[0] = t
-        block = FrameBlock(self._layout, self._meta[None].copy(), self._row[None].copy())
-        out.append(AssembledFrame(block.frame(0), self.sent.copy(), sender_t, self._layout_changed))
+        frame = Frame(self._layout, self._meta.copy(), self._row.copy())
+        out.append(AssembledFrame(frame, self.sent.copy(), sender_t, self._layout_changed))
         self._layout_changed = False
 
 
