@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from conftest import clip
-from helpers import angles_of, chain, frames_from_angles, run
+from helpers import angles_of, chain, frames_from_angles, run, run_chunked
 
 from stream_filter.metrics import bone_length_error
 
@@ -49,3 +49,13 @@ def test_bones_keep_their_length_on_real_capture(delay: float) -> None:
     out = run(c.frames[1:], chain(f"overlap.delay_ms={delay}"), c.fps)
     assert bone_length_error(out) < 1e-12
     assert not np.array_equal(out.rot, c.frames[1:].rot)
+
+
+def test_a_long_block_equals_frame_at_a_time() -> None:
+    """Offline blocks longer than one gather plan are processed in pieces; the bits do not change."""
+    frames = frames_from_angles(_wave(n=1300), FPS)
+    cfg = chain("overlap.delay_ms=23", "overlap.falloff=0.7")
+    whole = run(frames, cfg, FPS)
+    parts = run_chunked(frames, cfg, FPS, [*range(1, 400), 700, 1100])
+    assert np.array_equal(whole.data, parts.data)
+    assert not np.array_equal(whole.rot, frames.rot)

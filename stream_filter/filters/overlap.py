@@ -91,6 +91,12 @@ class Overlap(Filter):
         x = self.center(data, n)
         if not self.ramping() and self.ramps["delay_ms"].current == 0.0:
             return x
+        if n > _CHUNK:
+            # a long offline block in pieces: the gather plan (8 indices per rotation value) stays small,
+            # and each piece reads only its own window, so the result is the same
+            h = self.history
+            return np.concatenate([self.process(data[i : i + h + min(_CHUNK, n - i)], start + i, min(_CHUNK, n - i))
+                                   for i in range(0, n, _CHUNK)])
         lay = self.ctx.layout
         if not data.flags.c_contiguous:
             data = np.ascontiguousarray(data)
@@ -99,6 +105,9 @@ class Overlap(Filter):
         out = x.copy()
         out[:, lay.rot] = q.reshape(n, 4 * lay.n_joints)
         return out
+
+
+_CHUNK = 512  # frames per gather plan
 
 
 class _Plan(NamedTuple):
