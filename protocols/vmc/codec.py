@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from stream_filter.errors import DecodeError
 from stream_filter.humanoid import HUMAN_BONES, humanoid_skeleton
-from stream_filter.pose import Frame, FrameBlock, Layout, Skeleton
+from stream_filter.pose import Frame, Layout, Skeleton
 
 from . import osc
 
