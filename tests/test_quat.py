@@ -129,3 +129,17 @@ def test_euler_round_trip_property(angles: list[float], order: str) -> None:
     q = Q.from_euler(ang, order)
     back = Q.to_euler(q, order, ref=ang)
     assert same_rotation(Q.from_euler(back, order), q) < 1e-13
+
+
+def test_slerp_pairs_is_slerp_bit_for_bit() -> None:
+    """The cached-coefficient slerp (overlap's gather) does slerp's arithmetic, opposite hemispheres
+    included."""
+    rng = np.random.default_rng(11)
+    a = Q.normalize(rng.normal(size=(7, 55, 4)))
+    b = Q.normalize(a + 0.3 * rng.normal(size=a.shape))
+    b[:, ::5] *= -1.0  # some pairs on opposite hemispheres: the shorter arc is taken
+    t = rng.random((7, 55))
+    t[:, ::7] = 0.0
+    got = Q.slerp_pairs(np.stack([a, b]), Q.slerp_coefficients(t))
+    assert np.array_equal(got, Q.slerp(a, b, t))
+    assert np.array_equal(got[:, ::7], a[:, ::7])  # t = 0 returns the first exactly
