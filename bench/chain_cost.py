@@ -39,11 +39,11 @@ def _per_frame_ns(pipe: Pipeline, frames: FrameBlock, warm: int, count: int) -> 
     return samples, outs
 
 
-def _tiny_frames(n: int, joints: int = 2, fps: float = 120.0) -> FrameBlock:
+def _tiny_frames(n: int, fps: float = 120.0) -> FrameBlock:
     """A two-joint skeleton swinging on sines: the chain's cost with almost no per-joint work left."""
-    sk = Skeleton(("Hips", "Spine")[:joints], (-1, 0)[:joints], np.zeros((joints, 3)))
+    sk = Skeleton(("Hips", "Spine"), (-1, 0), np.zeros((2, 3)))
     t = np.arange(n) / fps
-    ang = 0.6 * np.sin(2.0 * np.pi * np.outer(t, np.linspace(0.7, 1.3, joints)))
+    ang = 0.6 * np.sin(2.0 * np.pi * np.outer(t, [0.7, 1.3]))
     rot = Q.from_axis_angle(np.array([0.0, 0.0, 1.0]), ang)
     return FrameBlock.from_arrays(Layout(sk), t, np.zeros((n, 3)), rot)
 

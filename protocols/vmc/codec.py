@@ -593,7 +593,6 @@ def _pose_message(address: str, name: str, n_floats: int) -> tuple[bytes, int]:
 
 @dataclass
 class _Template:
-    key: tuple[Any, ...]
     datagrams: list[tuple[int, int]]  # (start, end) in buf
     buf: bytearray
     words: NDArray[np.intp]  # float32 word index in buf for each value
@@ -615,7 +614,7 @@ class VmcEncoder:
         self._names: tuple[tuple[str, ...], bytes, tuple[str, ...]] | None = None  # (all names, sent, picked)
         self._frames = 0
 
-    def _build(self, key: tuple[Any, ...], names: Sequence[str], curve_names: Sequence[str], root: bool,
+    def _build(self, names: Sequence[str], curve_names: Sequence[str], root: bool,
                root_len: int, ok: bool, status: tuple[int, ...]) -> _Template:
         msgs: list[tuple[bytes, int, int]] = []  # bytes, offset of first float, float count
         if ok:
@@ -666,7 +665,7 @@ class VmcEncoder:
                     float_offsets.extend(range((at + off) // 4, (at + off) // 4 + nf))
             datagrams.append((start, len(buf)))
         words = np.asarray(float_offsets, dtype=np.intp)
-        return _Template(key, datagrams, buf, words[:-1], int(words[-1]))
+        return _Template(datagrams, buf, words[:-1], int(words[-1]))
 
     def _picked_names(self, names: tuple[str, ...], sent: NDArray[np.bool_]) -> tuple[str, ...]:
         """The wire names of the bones in ``sent``, remembered while the names and the mask stay the same."""
@@ -706,7 +705,7 @@ class VmcEncoder:
         if tpl is None:
             if len(self._templates) >= 8:
                 self._templates.clear()
-            tpl = self._templates[key] = self._build(key, names, curve_names, root_on, root_len, ok, status)
+            tpl = self._templates[key] = self._build(names, curve_names, root_on, root_len, ok, status)
         values: list[F64] = []
         if root_on:
             if lay.aux_size >= ROOT_AUX:

@@ -107,8 +107,7 @@ class Cartoon(Filter):
 
     def process(self, data: F64, start: int, n: int) -> F64:
         lay = self.ctx.layout
-        ramping = self.ramping()
-        if not ramping and self.ramps["strength"].current == 0.0:
+        if not self.ramping() and self.ramps["strength"].current == 0.0:
             self._inc = None  # idle: the increments are rebuilt from the window when switched on
             return self.center(data, n)
         if self._inc is None:
@@ -119,7 +118,7 @@ class Cartoon(Filter):
         out = x.copy()
         # one FIR over the cached increments gives rotations and linear channels alike
         d = fir(self._inc.window(start - self.history, start + n + self.lookahead - 1), self.inc_taps)
-        d *= self._gain_cache if self._gain_cache is not None and not ramping else self._gains(n)
+        d *= self._gains(n)
         self._inc.trim(start + n - self.history)
         Q.mul(lay.rot_view(x), Q.exp(d[:, : 3 * j].reshape(n, j, 3)), out=lay.rot_view(out))
         out[:, 0:3] += d[:, 3 * j : 3 * j + 3]

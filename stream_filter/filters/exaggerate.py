@@ -140,7 +140,7 @@ class Exaggerate(Filter):
         if isinstance(max_deg, float) and max_deg >= 180.0:
             max_deg = 180.0
         identity = not ramping and amount == 1.0 and root_gain == 1.0 and max_deg >= 180.0
-        g = _Gains(identity, amount, root_gain, aj, aj if isinstance(aj, float) else aj[..., None], max_deg,
+        g = _Gains(identity, root_gain, aj, aj if isinstance(aj, float) else aj[..., None], max_deg,
                    np.radians(column(max_deg)) * 0.5, 1.0 + wc * (column(amount) - 1.0))
         self._steady = None if ramping else g
         return g
@@ -235,7 +235,7 @@ class Exaggerate(Filter):
             out[:, 0:3] = br + column(root_gain) * (x[:, 0:3] - br)
         if self.n_curves:
             bc = b[..., 3 : 3 + self.n_curves]
-            cur = bc + g.gc * (x[:, lay_c] - bc) if bc.any() else g.gc * x[:, lay_c]
+            cur = bc + g.gc * (x[:, lay_c] - bc)
             np.maximum(cur, 0.0, out=cur)
             np.minimum(cur, 1.0, out=out[:, lay_c])
         if self.touch_pos:
@@ -269,7 +269,6 @@ class _Gains(NamedTuple):
     """What one call of :meth:`Exaggerate.process` scales by (floats, ``(J,)`` or per-frame arrays)."""
 
     identity: bool
-    amount: Any
     root: Any
     aj: Any  # per-joint amount
     aj3: Any  # the same, broadcastable over rotation vectors
