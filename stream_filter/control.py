@@ -28,12 +28,11 @@ from .config import ChainConfig, load_config, preset_names
 from .errors import ConfigError, StreamFilterError
 from .filters import FILTERS
 from .hub import Hub
+from .live import LiveParams
 from .logs import RateLimitedLog, get_logger
 from .performer import Performer
-from .pipeline import validate_changes as pipeline_validate
 
-__all__ = ["Command", "CommandError", "Controller", "parse_command", "validate_changes", "execute",
-           "describe_params", "OPS"]
+__all__ = ["Command", "CommandError", "Controller", "parse_command", "execute", "describe_params", "OPS"]
 
 OPS = ("set", "preset", "bypass", "recalibrate", "list", "describe")
 log = get_logger("control")
@@ -81,14 +80,6 @@ def parse_command(msg: Any) -> Command:
             raise CommandError("bypass needs on: true or false")
         return Command(op, performer, on=msg["on"])
     return Command(op, performer)
-
-
-def validate_changes(chain: ChainConfig, changes: Mapping[str, Mapping[str, Any]],
-                     current: Mapping[str, Mapping[str, Any]] | None = None) -> dict[str, dict[str, Any]]:
-    """Check a whole change set against a performer's chain (before or without its pipeline); the same
-    rules as :meth:`Pipeline.validate_update`."""
-    timing = FILTERS["timing"].lookahead_for({**chain.filters["timing"], "mode": "retime"}, 1000.0)
-    return pipeline_validate(chain.order, changes, current or chain.filters, timing)
 
 
 def _targets(hub: Hub, performer: str | None) -> list[Performer]:
@@ -139,15 +130,15 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
     targets = _targets(hub, cmd.performer)
     if cmd.op == "set":
         assert cmd.params is not None
-        plans = [(p, validate_changes(p.chain, cmd.params, p.current_params())) for p in targets]  # all first
-        applied = plans[0][1] if plans else validate_changes(
-            hub.global_chain or hub.config.chain, cmd.params, _global_current(hub))
-        for p, clean in plans:
-            p.update(clean)
-        if cmd.performer is None:
-            for f, params in applied.items():
-                hub.global_updates.setdefault(f, {}).update(params)
-        return {"applied": applied, "performers": [p.pid for p, _ in plans]}
+        # validate for every target (and for performers to come) before anything changes: all or nothing
+        plans = [(p, *p.live.with_changes(cmd.params)) for p in targets]
+        glob = hub.global_live.with_changes(cmd.params) if cmd.performer is None else None
+        for p, live, clean in plans:
+            p.commit(live, clean)
+        if glob is not None:
+            hub.global_live = glob[0]
+        applied = plans[0][2] if plans else glob[1] if glob is not None else {}
+        return {"applied": applied, "performers": [p.pid for p, _, _ in plans]}
     if cmd.op == "preset":
         assert cmd.name is not None
         if cmd.name not in preset_names():
@@ -163,7 +154,7 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
             p.preset = cmd.name
         if cmd.performer is None:
             hub.global_chain, hub.global_preset = new, cmd.name
-            hub.global_updates.clear()
+            hub.global_live = LiveParams(new)
         return {"preset": cmd.name, "performers": [p.pid for p in targets], "rebuilt": rebuilt}
     if cmd.op == "recalibrate":
         done = []
@@ -172,14 +163,6 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
                 done.append(p.pid)
         return {"recalibrated": done}
     raise CommandError(f"unknown op {cmd.op!r}")  # pragma: no cover - parse_command checks
-
-
-def _global_current(hub: Hub) -> dict[str, dict[str, Any]]:
-    chain = hub.global_chain or hub.config.chain
-    out = {k: dict(v) for k, v in chain.filters.items()}
-    for f, params in hub.global_updates.items():
-        out[f].update(params)
-    return out
 
 
 def _structural(old: ChainConfig, new: ChainConfig) -> bool:

@@ -20,8 +20,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import ConfigError
+from .weights import REGIONS
 
-__all__ = ["Param", "Ramp", "Kind", "column", "per_frame"]
+__all__ = ["Param", "Ramp", "Kind", "column", "per_frame", "MAX_WEIGHT_ENTRIES", "MAX_PATTERN"]
+
+#: a joints table is a handful of patterns; the limits keep a hostile command from costing seconds of
+#: matching (every pattern is tried on every joint when a pipeline is built)
+MAX_WEIGHT_ENTRIES = 64
+MAX_PATTERN = 64
 
 Kind = Literal["float", "int", "bool", "choice", "weights", "range"]
 F64 = NDArray[np.float64]
@@ -91,10 +97,15 @@ class Param:
         if self.kind == "weights":
             if not isinstance(value, Mapping):
                 raise bad
+            if len(value) > MAX_WEIGHT_ENTRIES:
+                raise ConfigError(key, f"<{len(value)} entries>", f"at most {MAX_WEIGHT_ENTRIES} patterns")
             out: dict[str, float] = {}
             for pattern, w in value.items():
-                if not isinstance(pattern, str) or not pattern:
-                    raise ConfigError(f"{key}", pattern, "joint patterns are non-empty strings")
+                if not isinstance(pattern, str) or not pattern or len(pattern) > MAX_PATTERN:
+                    raise ConfigError(f"{key}", str(pattern)[:MAX_PATTERN],
+                                      f"joint patterns are non-empty strings of at most {MAX_PATTERN} characters")
+                if pattern.startswith("@") and pattern[1:].lower() not in REGIONS:
+                    raise ConfigError(f"{key}", pattern, "a glob or one of " + ", ".join("@" + r for r in REGIONS))
                 if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= float(w) <= 1.0:
                     raise ConfigError(f"{key}.{pattern}", w, "a weight in [0, 1]")
                 out[pattern] = float(w)

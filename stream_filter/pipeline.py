@@ -22,7 +22,7 @@ stages keep running, so switching back is seamless).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -30,13 +30,14 @@ from numpy.typing import NDArray
 
 from . import quat as Q
 from .config import ChainConfig
-from .errors import ConfigError, FrameError
+from .errors import FrameError
 from .filters import FILTERS, Filter, FilterContext
 from .filters.base import frames_for_ms
+from .live import validate_changes
 from .pose import Frame, FrameBlock, Layout, Skeleton
 from .ring import RollingArray
 
-__all__ = ["Pipeline", "StageRunner", "validate_changes"]
+__all__ = ["Pipeline", "StageRunner", "check_block"]
 
 F64 = NDArray[np.float64]
 
@@ -79,41 +80,21 @@ class StageRunner:
         return self.filter.process(buf.window_then_trim(start - hist, buf.end, end - hist), start, end - start)
 
 
-def validate_changes(order: Sequence[str], changes: Mapping[str, Mapping[str, Any]],
-                     current: Mapping[str, Mapping[str, Any]], timing_lookahead: int) -> dict[str, dict[str, Any]]:
-    """Check a whole live change set against a chain (``order``, the ``current`` parameters, the look-ahead
-    reserved for ``timing``): every filter in the chain, every parameter known, live and in range.
-    Returns the cleaned set — structural parameters given their current value are dropped — or raises
-    :class:`ConfigError` naming the first bad key. Nothing is applied here: callers apply all or nothing."""
-    clean: dict[str, dict[str, Any]] = {}
-    for fname, params in changes.items():
-        if fname not in FILTERS:
-            raise ConfigError(fname, params, "a filter: " + ", ".join(FILTERS))
-        if fname not in order:
-            raise ConfigError(fname, params, "a filter in this performer's chain: " + ", ".join(order))
-        if not isinstance(params, Mapping):
-            raise ConfigError(fname, params, "a table of parameters")
-        cls = FILTERS[fname]
-        clean[fname] = {}
-        for key, value in params.items():
-            try:
-                spec = cls.spec(key)
-            except KeyError:
-                raise ConfigError(f"{fname}.{key}", value,
-                                  f"{fname} has " + ", ".join(p.name for p in cls.PARAMS)) from None
-            v = spec.validate(value, f"{fname}.{key}")
-            now = current[fname][key]
-            if spec.offline_only and v != now:
-                raise ConfigError(f"{fname}.{key}", value, "an offline-only parameter (it changes a take's length)")
-            if not spec.live:
-                if v == now:
-                    continue
-                raise ConfigError(f"{fname}.{key}", value,
-                                  "structural: change it in the config (or switch preset) to rebuild the pipeline")
-            clean[fname][key] = v
-    if "timing" in clean and clean["timing"].get("mode") == "retime" and not timing_lookahead:
-        raise ConfigError("timing.mode", "retime", "retime needs look-ahead reserved (timing.max_segment_ms > 0)")
-    return clean
+def check_block(block: FrameBlock, layout: Layout) -> None:
+    """Raise :class:`FrameError` unless ``block`` fits ``layout`` and holds only finite values and unit
+    quaternions. One reduction each answers "any NaN or infinity?" (a sum is finite only if every term is,
+    barring an overflow that only absurd values reach) and "any non-unit quaternion?"."""
+    lay = block.layout
+    if lay.width != layout.width or lay.meta_width != layout.meta_width:
+        raise FrameError("frame layout does not match this performer's skeleton")
+    meta = block.meta
+    finite_meta = math.isfinite(float(meta[0, 0])) if meta.size == 1 else math.isfinite(float(meta.sum()))
+    if not (finite_meta and math.isfinite(float(block.data.sum()))):
+        raise FrameError("frame holds NaN or infinite values")
+    rot = lay.rot_view(block.data)
+    norms = np.vecdot(rot, rot)
+    if norms.min() < 0.9025 or norms.max() > 1.1025:  # |q| outside [0.95, 1.05]
+        raise FrameError("rotation is not a unit quaternion")
 
 
 class Pipeline:
@@ -162,14 +143,13 @@ class Pipeline:
         raise KeyError(name)
 
     # -- live control ----------------------------------------------------------------------------------------
-    def validate_update(self, changes: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-        """Check a whole change set (``{filter: {param: value}}``) without applying any of it."""
-        timing = self.filter("timing").lookahead if "timing" in self.chain.order else 0
-        return validate_changes(self.chain.order, changes, {f.name: f.params for f in self.filters}, timing)
-
     def update(self, changes: Mapping[str, Mapping[str, Any]]) -> None:
-        """Validate the whole change set, then apply it (all or nothing). Numbers ramp over ``ramp_ms``."""
-        clean = self.validate_update(changes)
+        """Validate the whole change set (:func:`stream_filter.live.validate_changes`, the one validator),
+        then apply it: all or nothing. Numbers ramp over ``ramp_ms``."""
+        self.apply(validate_changes(self.chain, changes))
+
+    def apply(self, clean: Mapping[str, Mapping[str, Any]]) -> None:
+        """Apply a change set already validated against this pipeline's chain (it cannot fail)."""
         for fname, params in clean.items():
             if params:
                 self.filter(fname).update(params)
@@ -179,23 +159,10 @@ class Pipeline:
         return self._held.window(a, b)[:, 0]
 
     def _ingest(self, block: FrameBlock) -> F64:
-        """Validated, hemisphere-continuous copy of the block's data rows.
-
-        One reduction each answers "any NaN or infinity?" (a sum is finite only if every term is, barring
-        an overflow that only absurd values reach) and "any non-unit quaternion?"."""
+        """Validated (:func:`check_block`), hemisphere-continuous copy of the block's data rows."""
+        check_block(block, self.layout)
         lay = block.layout
-        if lay.width != self.layout.width or lay.meta_width != self.layout.meta_width:
-            raise FrameError("frame layout does not match this performer's skeleton")
-        data = block.data
-        meta = block.meta
-        finite_meta = math.isfinite(float(meta[0, 0])) if meta.size == 1 else math.isfinite(float(meta.sum()))
-        if not (finite_meta and math.isfinite(float(data.sum()))):
-            raise FrameError("frame holds NaN or infinite values")
-        rot = lay.rot_view(data)
-        norms = np.vecdot(rot, rot)
-        if norms.min() < 0.9025 or norms.max() > 1.1025:  # |q| outside [0.95, 1.05]
-            raise FrameError("rotation is not a unit quaternion")
-        data = data.copy()
+        data = block.data.copy()
         rot = lay.rot_view(data)
         prev = self._prev_rot
         if len(data) == 1 and prev is not None:

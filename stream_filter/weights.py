@@ -11,6 +11,7 @@ can silence ``"Blink*"``.
 from __future__ import annotations
 
 import fnmatch
+import functools
 import re
 from collections.abc import Callable, Mapping, Sequence
 from typing import Final
@@ -54,6 +55,13 @@ def region_names() -> tuple[str, ...]:
     return tuple(REGIONS)
 
 
+@functools.lru_cache(maxsize=256)
+def _glob(pattern: str) -> re.Pattern[str]:
+    """A compiled case-insensitive glob. Our own small cache: ``fnmatch`` keeps up to 32,768 compiled
+    patterns process-wide, which a stream of commands with ever-new patterns would fill."""
+    return re.compile(fnmatch.translate(pattern.lower()))
+
+
 def matches(pattern: str, name: str) -> bool:
     """Does ``pattern`` (a glob or ``@region``) select ``name``?"""
     if pattern.startswith("@"):
@@ -63,7 +71,7 @@ def matches(pattern: str, name: str) -> bool:
                 "joints", pattern, "a glob or one of " + ", ".join("@" + r for r in REGIONS)
             )
         return region(name)
-    return fnmatch.fnmatchcase(name.lower(), pattern.lower())
+    return _glob(pattern).match(name.lower()) is not None
 
 
 def resolve(names: Sequence[str], table: Mapping[str, float]) -> NDArray[np.float64]:

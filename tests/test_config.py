@@ -103,13 +103,16 @@ def test_all_errors_of_a_file_are_reported_together(tmp_path: Path) -> None:
     assert str(f) in str(info.value)
 
 
-def test_unknown_region_is_reported() -> None:
-    from stream_filter.pipeline import Pipeline
-    from stream_filter.synthetic import SyntheticPerformer
-
-    cfg = load_config(sets=["exaggerate.joints={'@tail'=0}"])
-    with pytest.raises(ConfigError, match="@arms"):
-        Pipeline(SyntheticPerformer().skeleton, cfg.chain, 60.0)
+def test_unknown_region_is_a_config_error_not_a_crash_at_the_first_frame(tmp_path: Path) -> None:
+    """Issue 9 #5: an unknown @region passed validation (check-config said OK) and the service exited when
+    the next pipeline was built. It is now refused where it is written, in the file, a --set or a
+    per-performer table, naming the key and the regions there are."""
+    with pytest.raises(ConfigError, match=r"exaggerate\.joints = '@tail'.*@arms"):
+        load_config(sets=["exaggerate.joints={'@tail'=0}"])
+    f = tmp_path / "show.toml"
+    f.write_text('[performers.alice.cartoon]\njoints = { "@legz" = 0.5 }\n')
+    with pytest.raises(ConfigError, match=r"performers\.alice\.cartoon\.joints = '@legz'"):
+        load_config(f)
 
 
 def test_missing_file_and_bad_toml(tmp_path: Path) -> None:

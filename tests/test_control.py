@@ -60,7 +60,7 @@ def test_an_invalid_change_is_rejected_whole_and_never_half_applied() -> None:
     assert not r["ok"]
     assert "cartoon.strength" in r["error"] and "99" in r["error"] and "[0, 4]" in r["error"]
     assert {pid: hub.performers[pid].current_params() for pid in ("a", "b")} == before
-    assert hub.global_updates == {}
+    assert dict(hub.global_live.changes) == {}
     # a structural parameter is refused with the reason, too
     r = ctl.handle("test", "t", {"op": "set", "params": {"cartoon": {"sigma_ms": 80}}})
     assert not r["ok"] and "structural" in r["error"]

@@ -61,7 +61,7 @@ async def test_ws_control_answers_every_request_by_id_with_reasons() -> None:
         # nobody streams yet: a change for everyone is kept for whoever comes
         ok = await ask({"id": 3, "op": "set", "params": {"exaggerate": {"amount": 2.2}}})
         assert ok["ok"] and ok["result"]["applied"] == {"exaggerate": {"amount": 2.2}}
-        assert svc.hub.global_updates == {"exaggerate": {"amount": 2.2}}
+        assert svc.hub.global_live.current()["exaggerate"]["amount"] == 2.2
         bad = await ask({"id": 4, "op": "set", "params": {"exaggerate": {"amount": -1}}})
         assert bad["id"] == 4 and not bad["ok"] and "exaggerate.amount = -1" in bad["error"]
         missing = await ask({"id": 5, "op": "bypass", "performer": "ghost", "on": True})
