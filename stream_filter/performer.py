@@ -10,20 +10,24 @@ Lifecycle (one table, :data:`TRANSITIONS`; an illegal transition raises with the
 
 *warming*: frames are collected until the stream rate is known (sources that declare it skip this),
 then the pipeline is built and fills its look-ahead; *streaming*: one frame out per frame in; *stale*: the
-pipeline is flushed so receivers get the last real pose, and dropped; input again starts a fresh
-pipeline. A change of the frame layout (a sender starts sending a new blend shape) flushes and rebuilds
-the pipeline the same way.
+pipeline is drained so receivers get the last real poses, and dropped; input again starts a fresh
+pipeline. A performer announced but never fed (a WebSocket hello alone) goes stale and gone on the same
+clock, from when it was announced. A change of the frame layout (a sender starts sending a new blend
+shape) and a new stream epoch (the sender restarted, :mod:`stream_filter.epoch`) drain and rebuild the
+pipeline the same way. Drained frames go to :attr:`Performer.tail`, which the hub sends on paced at the
+stream's rate: a burst of a whole look-ahead within a millisecond overruns receivers' socket buffers.
 
 The stream rate matters because filters are sized in milliseconds: a VMC stream does not say its rate,
-so the first :data:`RATE_FRAMES` frames are held, the median interval measured, and snapped to the
-nearest common capture rate when within 10%.
+so its first frames are held (:data:`RATE_FRAMES` at least), and :func:`estimate_fps` measures them —
+robustly, because a start-up burst or a stray timestamp must not size a pipeline for 110 kHz. A frame
+that could not be filtered (NaN, a non-unit quaternion) is dropped alone and never held.
 """
 
 from __future__ import annotations
 
 import enum
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -31,12 +35,19 @@ import numpy as np
 
 from .config import ChainConfig
 from .errors import FrameError, StreamFilterError
-from .pipeline import Pipeline
+from .live import LiveParams
+from .pipeline import Pipeline, check_block
 from .pose import Frame, FrameBlock, Layout
 
-__all__ = ["State", "Performer", "Counters", "TRANSITIONS", "estimate_fps", "RATE_FRAMES"]
+__all__ = ["State", "Performer", "Counters", "TRANSITIONS", "estimate_fps", "RATE_FRAMES", "MIN_FPS", "MAX_FPS"]
 
 RATE_FRAMES: Final = 8
+#: frames held at most while the rate cannot be measured (a start-up burst, all intervals unusable):
+#: then the chain's ``fps`` is used
+MAX_HELD: Final = 64
+#: the range a measured rate is clamped to: filters are sized in milliseconds, so a rate is a size
+MIN_FPS: Final = 10.0
+MAX_FPS: Final = 480.0
 COMMON_RATES: Final = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 72.0, 90.0, 100.0, 120.0, 144.0, 240.0)
 
 
@@ -57,20 +68,26 @@ TRANSITIONS: Final[dict[tuple[State, str], State]] = {
     (State.STALE, "input"): State.WARMING,
     (State.STALE, "timeout"): State.GONE,
 }
+# a rebuild from STREAMING/WARMING and a restart are the same transition: back to warming up
 
 
 class IllegalTransition(StreamFilterError):
     pass
 
 
-def estimate_fps(times: list[float], fallback: float) -> float:
-    """Frame rate from capture times: the median interval, snapped to a common rate within 10%."""
-    if len(times) < 3:
-        return fallback
-    dt = float(np.median(np.diff(times)))
-    if dt <= 0:
-        return fallback
-    fps = 1.0 / dt
+def estimate_fps(times: Sequence[float]) -> float | None:
+    """Frame rate from capture times, or ``None`` while it cannot be told.
+
+    The median of the usable intervals — positive, finite, and no shorter than a frame at
+    :data:`MAX_FPS` (shorter ones are a burst: frames that queued up and arrived together, which say
+    nothing about the rate) — needs at least three of them. It is clamped to ``[MIN_FPS, MAX_FPS]`` and
+    snapped to the nearest common capture rate when within 10%. Linear in the number of times."""
+    t = np.asarray(times, dtype=np.float64)
+    dt = np.diff(t[np.isfinite(t)])
+    dt = dt[dt >= 0.5 / MAX_FPS]
+    if len(dt) < 3:
+        return None
+    fps = min(max(1.0 / float(np.median(dt)), MIN_FPS), MAX_FPS)
     best = min(COMMON_RATES, key=lambda r: abs(r - fps))
     return best if abs(best - fps) <= 0.1 * best else fps
 
@@ -83,6 +100,7 @@ class Counters:
     malformed: int = 0  # undecodable input attributed to this performer
     late: int = 0  # out-of-order or duplicate frames
     rebuilds: int = 0
+    restarts: int = 0  # new stream epochs: the sender restarted, or came back after a silence
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -90,30 +108,38 @@ class Counters:
 
 @dataclass
 class Performer:
-    """A performer known to the service. ``chain`` is its (per-performer) filter configuration."""
+    """A performer known to the service. ``live`` is its chain and the live changes on top of it."""
 
     pid: str
     source: str
-    chain: ChainConfig
+    live: LiveParams
     fps: float | None = None  # declared by the source, or estimated
     stale_s: float = 1.0
     gone_s: float = 10.0
+    last_input: float = 0.0  # arrival of the latest input (creation time until the first)
     state: State = State.WARMING
     counters: Counters = field(default_factory=Counters)
     pipeline: Pipeline | None = None
     layout: Layout | None = None
     extras: dict[str, Any] = field(default_factory=dict)  # protocol facts sinks need (VMC bone names…)
-    last_input: float = 0.0
     started: float | None = None
     bypass: bool = False
     preset: str | None = None  # the preset its chain came from, when one did
     on_rebuild: Callable[[Performer], None] | None = None
+    declared_fps: float | None = None
     _held: list[Frame] = field(default_factory=list)
-    _pending_updates: dict[str, dict[str, Any]] = field(default_factory=dict)
     _seqs: deque[int] = field(default_factory=deque)  # source sequence numbers of frames in the pipeline
     _next_seq: int = 0
     #: source sequence numbers of the frames handed out by the last ingest/tick (sinks label frames with them)
     out_seqs: list[int] = field(default_factory=list)
+    #: frames that drained a pipeline that ended (stale, restart, new layout), with their sequence numbers:
+    #: the hub paces them at the stream's rate instead of sending them in one burst
+    tail: list[tuple[Frame, int]] = field(default_factory=list)
+    tail_fps: float | None = None  # the rate of the epoch the tail ended
+
+    def __post_init__(self) -> None:
+        if self.declared_fps is None:
+            self.declared_fps = self.fps
 
     # -- lifecycle -------------------------------------------------------------------------------------
     def _go(self, event: str) -> None:
@@ -121,6 +147,10 @@ class Performer:
         if nxt is None:
             raise IllegalTransition(f"performer {self.pid}: no '{event}' from state {self.state.value}")
         self.state = nxt
+
+    @property
+    def chain(self) -> ChainConfig:
+        return self.live.chain
 
     @property
     def last_seq(self) -> int:
@@ -132,38 +162,55 @@ class Performer:
         return self.pipeline.lookahead_ms if self.pipeline is not None else float(self.chain.total_lookahead_ms())
 
     # -- frames ----------------------------------------------------------------------------------------
-    def ingest(self, frame: Frame, now: float, new_layout: bool = False, seq: int | None = None) -> list[Frame]:
+    def ingest(self, frame: Frame, now: float, new_layout: bool = False, seq: int | None = None,
+               restart: bool = False) -> list[Frame]:
         """One frame in (arrived at ``now``, the source's ``seq`` if it numbers its frames); the frames
-        that come out, whose source numbers are then in :attr:`out_seqs`. Raises :class:`FrameError` for
-        a frame the pipeline refuses (counted by the caller)."""
+        that come out, whose source numbers are then in :attr:`out_seqs`. ``restart``: the source says a
+        new epoch begins with this frame (the sender restarted, see :mod:`stream_filter.epoch`): what the
+        pipeline holds is drained into :attr:`tail` and the rate is measured again. Raises
+        :class:`FrameError` for a frame the pipeline refuses (counted here as ``dropped``)."""
         out: list[Frame] = []
         self.out_seqs = []
         if self.state is State.STALE:
             self._go("input")
-        if self.started is None:
-            self.started = frame.time
+            self.fps = self.declared_fps  # a new epoch: its rate is measured again
         self.last_input = now
         self.counters.frames_in += 1
+        if restart and (self.pipeline is not None or self._held):
+            self.counters.restarts += 1
+            self._end_epoch("rebuild")
+            self.fps = self.declared_fps
         changed = new_layout or (self.layout is not None and frame.layout.width != self.layout.width)
-        if changed and self.layout is not None:
-            out += self._flush()
-            if self.state is not State.WARMING:
-                self._go("rebuild")
+        if changed and self.layout is not None and (self.pipeline is not None or self._held):
             self.counters.rebuilds += 1
+            self._end_epoch("rebuild")
+        if self.started is None:
+            self.started = frame.time
         self.layout = frame.layout
-        self._seqs.append(self._next_seq if seq is None else seq)
-        self._next_seq = (self._next_seq if seq is None else seq) + 1
         if self.pipeline is None:
+            try:
+                check_block(frame.as_block(), frame.layout)  # a bad frame is dropped alone, never held
+            except FrameError:
+                self.counters.dropped += 1
+                raise
             self._held.append(frame)
-            if self.fps is None and len(self._held) < RATE_FRAMES:
-                return out
-            fps = self.fps or estimate_fps([f.time for f in self._held], self.chain.fps)
+            self._seqs.append(self._next_seq if seq is None else seq)
+            self._next_seq = (self._next_seq if seq is None else seq) + 1
+            fps = self.fps
+            if fps is None:
+                fps = estimate_fps([f.time for f in self._held]) if len(self._held) >= RATE_FRAMES else None
+                if fps is None:
+                    if len(self._held) < MAX_HELD:
+                        return out
+                    fps = min(max(self.chain.fps, MIN_FPS), MAX_FPS)
             self.fps = fps
             self._build(fps)
             held, self._held = self._held, []
             block = FrameBlock(held[0].layout, np.stack([f.meta for f in held]), np.stack([f.data for f in held]))
             out += self._push(block)
         else:
+            self._seqs.append(self._next_seq if seq is None else seq)
+            self._next_seq = (self._next_seq if seq is None else seq) + 1
             out += self._push(frame.as_block())
         return out
 
@@ -171,8 +218,8 @@ class Performer:
         assert self.layout is not None
         self.pipeline = Pipeline(self.layout.skeleton, self.chain, fps, self.layout.aux_size, performer=self.pid)
         self.pipeline.bypass = self.bypass
-        if self._pending_updates:
-            self.pipeline.update(self._pending_updates)
+        if self.live.changes:
+            self.pipeline.apply(self.live.changes)  # validated against this chain when they were made
         if self.on_rebuild is not None:
             self.on_rebuild(self)
 
@@ -191,30 +238,44 @@ class Performer:
         self.out_seqs += [self._seqs.popleft() for _ in range(len(got))]
         return got.frames()
 
-    def _flush(self) -> list[Frame]:
-        out: list[Frame] = []
+    def _end_epoch(self, event: str) -> None:
+        """Drain the pipeline into :attr:`tail` and forget it (and any frames held to measure the rate)."""
         if self.pipeline is not None:
             got = self.pipeline.flush()
+            self.tail_fps = self.pipeline.fps
             self.counters.frames_out += len(got)
-            self.out_seqs += [self._seqs.popleft() for _ in range(len(got))]
-            out = got.frames()
+            self.tail += zip(got.frames(), [self._seqs.popleft() for _ in range(len(got))], strict=True)
         self.pipeline = None
         self._held = []
         self._seqs.clear()
-        return out
-
-    def tick(self, now: float) -> list[Frame]:
-        """Advance the lifecycle on the clock: stale after ``stale_s`` of silence (flushing what the
-        look-ahead still holds), gone after ``gone_s``."""
-        idle = now - self.last_input
-        self.out_seqs = []
-        if self.state in (State.WARMING, State.STREAMING) and idle >= self.stale_s and self.counters.frames_in:
-            out = self._flush()
+        if event == "rebuild" and self.state is not State.WARMING:
+            self._go("rebuild")
+        elif event == "silence":
             self._go("silence")
-            return out
-        if self.state is State.STALE and idle >= self.gone_s:
+
+    def take_tail(self) -> list[tuple[Frame, int]]:
+        tail, self.tail = self.tail, []
+        return tail
+
+    def reset(self) -> None:
+        """After an internal error: drop the pipeline and what it holds (no output), warm up again."""
+        self.pipeline = None
+        self._held = []
+        self._seqs.clear()
+        self.tail = []
+        self.fps = self.declared_fps
+        if self.state is State.STREAMING:
+            self._go("rebuild")
+
+    def tick(self, now: float) -> None:
+        """Advance the lifecycle on the clock: stale after ``stale_s`` of silence (draining what the
+        look-ahead still holds into :attr:`tail`), gone after ``gone_s``. A performer that never sent a
+        frame (a WebSocket hello and nothing else) ages the same way from when it was announced."""
+        idle = now - self.last_input
+        if self.state in (State.WARMING, State.STREAMING) and idle >= self.stale_s:
+            self._end_epoch("silence")
+        elif self.state is State.STALE and idle >= self.gone_s:
             self._go("timeout")
-        return []
 
     # -- control ---------------------------------------------------------------------------------------
     def set_bypass(self, on: bool) -> None:
@@ -222,21 +283,27 @@ class Performer:
         if self.pipeline is not None:
             self.pipeline.bypass = on
 
-    def update(self, changes: dict[str, dict[str, Any]]) -> None:
-        """Live parameter changes (validated whole by the pipeline; kept for the next rebuild too)."""
+    def update(self, changes: Any) -> dict[str, dict[str, Any]]:
+        """Validate a live change set against this performer's chain and apply it whole (or raise
+        :class:`~stream_filter.errors.ConfigError`, changing nothing). Returns the cleaned set."""
+        live, clean = self.live.with_changes(changes)
+        self.commit(live, clean)
+        return clean
+
+    def commit(self, live: LiveParams, clean: dict[str, dict[str, Any]]) -> None:
+        """Take a validated :class:`LiveParams` (from ``self.live.with_changes``): the second half of an
+        all-or-nothing change across several performers."""
+        self.live = live
         if self.pipeline is not None:
-            self.pipeline.update(changes)
-        for f, params in changes.items():
-            self._pending_updates.setdefault(f, {}).update(params)
+            self.pipeline.apply(clean)
 
     def replace_chain(self, chain: ChainConfig, live: dict[str, dict[str, Any]] | None = None) -> None:
         """Switch to another chain (a preset). With ``live`` — the new chain has the same structure — its
         live values ramp in; otherwise the pipeline is rebuilt from the next frame (its look-ahead is
         dropped: a visible hitch of that length, the price of a new structure)."""
-        self.chain = chain
-        self._pending_updates.clear()
+        self.live = LiveParams(chain)
         if live is not None and self.pipeline is not None:
-            self.pipeline.update(live)
+            self.pipeline.apply(live)
             return
         if self.pipeline is not None:
             self.pipeline = None
@@ -259,13 +326,7 @@ class Performer:
 
     def current_params(self) -> dict[str, dict[str, Any]]:
         """Every filter's parameters as they are now (live changes included; ramp targets for numbers)."""
-        out = {k: dict(v) for k, v in self.chain.filters.items()}
-        for f, params in self._pending_updates.items():
-            out[f].update(params)
-        if self.pipeline is not None:
-            for flt in self.pipeline.filters:
-                out[flt.name].update(flt.params)
-        return out
+        return self.live.current()
 
     def lookahead_by_filter_ms(self) -> dict[str, float]:
         if self.pipeline is not None:

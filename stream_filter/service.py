@@ -2,8 +2,10 @@
 
 Everything the service runs is a named task in one group — UDP listeners, the HTTP/WebSocket server,
 the tick that closes timed-out VMC frames and ages performers, the stats logger, the built-in synthetic
-performer — so an unexpected failure in any of them stops the service cleanly instead of leaving a
-half-running relay, and SIGINT/SIGTERM end it the same way.
+performer — and SIGINT/SIGTERM end the group cleanly. No input can end it: every task's loop handles one
+datagram, message, frame or tick at a time inside a fault boundary (:mod:`stream_filter.faults`), so an
+unexpected exception is counted in ``stream_filter_internal_errors_total{component}``, logged once with
+its traceback, resets the performer or connection involved, and the loop goes on.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from .bridges.ws import ControlEndpoint, Subscribers, WsIngest
 from .config import Config
 from .control import Controller
 from .errors import UsageError
+from .faults import Faults
 from .hub import Hub
 from .logs import RateLimitedLog, get_logger
 from .performer import State
@@ -57,8 +60,11 @@ class SyntheticSource:
         start = clock()
         i = 0
         while True:
-            frame = perf.frames(i, 1).frame(0)
-            hub.ingest(self.pid, "synthetic", frame, clock(), fps=self.fps)
+            try:
+                frame = perf.frames(i, 1).frame(0)
+                hub.ingest(self.pid, "synthetic", frame, clock(), fps=self.fps)
+            except Exception as e:
+                hub.faults.record("synthetic", e)
             i += 1
             delay = start + i / self.fps - clock()
             if delay < -1.0:  # the host stalled: skip ahead rather than burst
@@ -75,7 +81,8 @@ class Service:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config
         self.clock = clock
-        self.hub = Hub(config, clock)
+        self.faults = Faults(clock)
+        self.hub = Hub(config, clock, self.faults)
         self.log = RateLimitedLog(get_logger("input"))
         self.synthetic = synthetic
         vmc = dict(config.section("vmc"))
@@ -195,17 +202,27 @@ class Service:
     async def _ticker(self, period: float = 0.005) -> None:
         while True:
             now = self.clock()
-            self.vmc_source.tick(now)
-            self.hub.tick()
+            try:
+                self.vmc_source.tick(now)
+            except Exception as e:
+                self.faults.record("vmc-source", e, "tick")
+            try:
+                self.hub.tick()
+            except Exception as e:
+                self.faults.record("hub", e, "tick")
             await asyncio.sleep(period)
 
     async def _stats(self, every: float) -> None:
         while True:
             await asyncio.sleep(every)
-            for p in self.hub.performers.values():
-                d = p.describe()
-                log.info("performer %s: %s, in %d out %d dropped %d malformed %d late %d", d["id"], d["state"],
-                         d["frames_in"], d["frames_out"], d["dropped"], d["malformed"], d["late"])
+            try:
+                for p in list(self.hub.performers.values()):
+                    d = p.describe()
+                    log.info("performer %s: %s, in %d out %d dropped %d malformed %d late %d restarts %d", d["id"],
+                             d["state"], d["frames_in"], d["frames_out"], d["dropped"], d["malformed"], d["late"],
+                             d["restarts"])
+            except Exception as e:
+                self.faults.record("stats", e)
 
     def startup_line(self) -> str:
         chain = self.config.chain

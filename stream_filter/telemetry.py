@@ -36,6 +36,7 @@ _PERFORMER_COUNTERS = (
     ("malformed", "Undecodable input attributed to the performer"),
     ("late", "Out-of-order or duplicate frames dropped"),
     ("rebuilds", "Pipeline rebuilds (new skeleton, structural preset change)"),
+    ("restarts", "New stream epochs (the sender restarted its clock)"),
 )
 
 
@@ -50,6 +51,11 @@ class _ServiceCollector(Collector):
         yield from self._inputs(svc)
         yield from self._outputs(svc)
         yield from self._control(svc)
+        errors = CounterMetricFamily("stream_filter_internal_errors", "Unexpected exceptions caught at a fault "
+                                     "boundary (the performer or connection was reset)", labels=["component"])
+        for component, n in sorted(svc.faults.counts.items()):
+            errors.add_metric([component], n)
+        yield errors
         up = GaugeMetricFamily("stream_filter_uptime_seconds", "Seconds since the service started")
         up.add_metric([], svc.clock() - svc.started_at)
         yield up

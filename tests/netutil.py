@@ -148,3 +148,17 @@ class StrictReceiver:
         elif address == "/VMC/Ext/Blend/Apply":
             self.frames.append(dict(self._bones))
             self._bones.clear()
+
+
+TIMEOUT_FACTOR = float(os.environ.get("STREAM_FILTER_TIMEOUT_FACTOR", "1"))
+
+
+async def eventually(condition: Any, timeout: float = 5.0, interval: float = 0.02, what: str = "") -> None:
+    """Poll ``condition()`` until it is true, or fail after ``timeout`` seconds (times
+    ``$STREAM_FILTER_TIMEOUT_FACTOR`` on slow machines). Instead of sleeping and then asserting exact
+    counts, which a loaded machine turns into flakes."""
+    deadline = time.monotonic() + timeout * TIMEOUT_FACTOR
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not true after {timeout * TIMEOUT_FACTOR:g} s: {what or condition}")
+        await asyncio.sleep(interval)

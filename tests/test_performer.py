@@ -7,6 +7,7 @@ import pytest
 
 from stream_filter.config import load_config
 from stream_filter.hub import Hub
+from stream_filter.live import LiveParams
 from stream_filter.performer import TRANSITIONS, IllegalTransition, Performer, State, estimate_fps
 from stream_filter.synthetic import SyntheticPerformer
 
@@ -32,8 +33,11 @@ class Collect:
     def hello(self, p: Performer) -> None:
         self.hellos += 1
 
-    def frames(self, p: Performer, frames: list) -> None:  # type: ignore[type-arg]
+    def frames(self, p: Performer, frames: list, seqs: list[int]) -> None:  # type: ignore[type-arg]
         self.got += frames
+
+    def reset(self, p: Performer) -> None:
+        pass
 
     def gone(self, p: Performer) -> None:
         self.gone_ids.append(p.pid)
@@ -55,9 +59,15 @@ def test_lifecycle_warming_streaming_stale_gone_and_back() -> None:
     assert p.counters.frames_out == 100 - round(0.3 * 60)  # cartoony: 300 ms look-ahead
     clock.t += 0.6
     hub.tick()
-    assert p.state is State.STALE and p.counters.frames_out == 100  # the look-ahead was flushed out
-    hub.ingest("a", "test", frames.frame(150), clock.t)  # input again: a fresh pipeline warms up
-    assert p.state is State.WARMING and p.pipeline is not None and p.pipeline.n_in == 1
+    assert p.state is State.STALE and p.counters.frames_out == 100  # the look-ahead was drained
+    assert len(sink.got) == 83  # ... and goes out at the stream's rate: the first of its 18 frames now
+    clock.t += 17 / 60
+    hub.tick()
+    assert len(sink.got) == 100
+    for i in range(8):  # input again: a new epoch, the rate is measured again, then a fresh pipeline
+        hub.ingest("a", "test", frames.frame(150 + i), clock.t + i / 60)
+        assert (p.pipeline is None) == (i < 7)
+    assert p.state is State.WARMING and p.pipeline is not None and p.pipeline.n_in == 8
     assert sink.hellos == 2 and len(sink.got) == 100  # a hello per pipeline built
     clock.t += 3.0
     hub.tick()
@@ -66,7 +76,7 @@ def test_lifecycle_warming_streaming_stale_gone_and_back() -> None:
 
 
 def test_transition_table_refuses_illegal_moves() -> None:
-    p = Performer("x", "test", load_config().chain)
+    p = Performer("x", "test", LiveParams(load_config().chain))
     assert (State.GONE, "input") not in TRANSITIONS
     p.state = State.GONE
     with pytest.raises(IllegalTransition, match="gone"):
@@ -74,10 +84,10 @@ def test_transition_table_refuses_illegal_moves() -> None:
 
 
 def test_rate_estimate_snaps_to_common_rates() -> None:
-    assert estimate_fps(list(np.arange(10) / 59.7), 30.0) == 60.0
-    assert estimate_fps(list(np.arange(10) / 119.0 + np.random.default_rng(0).normal(0, 1e-4, 10)), 30.0) == 120.0
-    assert estimate_fps(list(np.arange(10) / 37.0), 30.0) == pytest.approx(37.0)
-    assert estimate_fps([1.0, 1.0], 30.0) == 30.0
+    assert estimate_fps(list(np.arange(10) / 59.7)) == 60.0
+    assert estimate_fps(list(np.arange(10) / 119.0 + np.random.default_rng(0).normal(0, 1e-4, 10))) == 120.0
+    assert estimate_fps(list(np.arange(10) / 37.0)) == pytest.approx(37.0)
+    assert estimate_fps([1.0, 1.0]) is None
 
 
 def test_layout_change_rebuilds_the_pipeline() -> None:

@@ -155,9 +155,15 @@ async def test_messages_the_filters_do_not_own_are_forwarded_unchanged() -> None
     try:
         async with running_service("cartoony", targets=[rx.addr]) as svc:
             await _send_frames(sender, svc.endpoints["vmc_in"][0], 5, extra=[cam, thru])
+            # and a datagram of nothing but pass-through messages: forwarded as it came, in one datagram
+            alone = osc.encode_bundle([thru] * 300)
+            sender.send(alone, svc.endpoints["vmc_in"][0])
             await asyncio.sleep(0.3)
         raw = [d for d, _ in rx.datagrams]
-        assert raw.count(cam) == 5 and raw.count(thru) == 5
+        # every message byte for byte (bundled together: one datagram out per datagram in)
+        msgs = [d[m.start : m.end] for d in raw for m in osc.iter_messages(osc.decode(d).root)]
+        assert msgs.count(cam) == 5 and msgs.count(thru) == 5 + 300
+        assert raw.count(alone) == 1
     finally:
         rx.close()
         sender.close()

@@ -14,9 +14,17 @@ datagram that matches the template (one masked compare) has all its floats read 
 
 **Assembly.** VMC has no end-of-bones marker (PROTOCOLS.md §1): :class:`FrameAssembler` keeps a
 latest-state table per performer and closes a frame on ``Blend/Apply``, on a second ``/VMC/Ext/T``, on
-a repeated bone, or after a short quiet timeout. Bones that were not sent hold their last value. Time is
-the arrival time handed in by the adapter, refined by ``/VMC/Ext/T`` deltas when the sender has them;
-a ``T`` that does not advance marks a late or duplicate frame, which is dropped and counted.
+a repeated bone, or after a short quiet timeout. Bones that were not sent hold their last value — so a
+value that is not a pose (NaN, infinity, a quaternion far from unit length) is never kept: the frame that
+carries it is dropped (``invalid``) and the bad entries are taken out of the table, so the frames after
+it are clean whether or not they resend that bone. Time is the arrival time handed in by the adapter,
+refined by ``/VMC/Ext/T`` deltas when the sender has them. A ``T`` that is no clock (NaN, infinite, beyond
+:data:`~stream_filter.epoch.MAX_SENDER_TIME_S`) is rejected as malformed and the frame is timed by
+arrival; a ``T`` that does not advance marks a late or duplicate frame, which is dropped and counted; a
+``T`` that jumps back by more than a second, or any frame after a silence of ``gap_s``, starts a new epoch
+(:mod:`stream_filter.epoch`): the sender restarted, so the bones and blend shapes it did not send in that
+frame are forgotten and the frame is marked ``restart`` for the performer to start over. Blend-shape
+names are bounded (``max_curves``); names beyond it are ignored and counted.
 
 **Encoding.** :class:`VmcEncoder` writes a frame as datagrams of chunked bundles (≤ 1,200 bytes by
 default; one bundle or unbundled messages on request) whose pose arguments are all float32 — EVMC4U
@@ -27,6 +35,7 @@ per frame, one numpy assignment writes every float into a preallocated buffer.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
@@ -34,6 +43,7 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
+from stream_filter.epoch import RESTART_BACK_S, Order, Verdict, plausible_time
 from stream_filter.errors import DecodeError
 from stream_filter.humanoid import HUMAN_BONES, humanoid_skeleton
 from stream_filter.pose import Frame, Layout, Skeleton
@@ -354,6 +364,7 @@ class AssembledFrame:
     sent: NDArray[np.bool_]  # which bones the sender has sent so far
     sender_time: float | None
     new_layout: bool  # the set of blend shapes changed: the performer's pipeline must be rebuilt
+    restart: bool = False  # a new epoch: the sender restarted (or came back after a silence)
 
 
 #: a run of bone names resolved: table rows, positions in the run kept (None: all), index of Hips in the
@@ -366,8 +377,11 @@ class FrameAssembler:
 
     The state is kept as the packed row of the frame being built, so closing a frame is one copy."""
 
-    def __init__(self, timeout_s: float = 0.05) -> None:
+    def __init__(self, timeout_s: float = 0.05, gap_s: float = 1.0, max_curves: int = 128) -> None:
         self.timeout_s = timeout_s
+        self.gap_s = gap_s
+        self.max_curves = max_curves
+        self._curve_touched = np.zeros(0, dtype=bool)  # blend shapes sent in the frame being built
         self.curve_names: list[str] = []
         self._curve_index: dict[str, int] = {}
         sk = vmc_skeleton()
@@ -384,13 +398,19 @@ class FrameAssembler:
         self._last_arrival = 0.0
         self._t0: tuple[float, float] | None = None  # (arrival, sender T) of the first timed frame
         self._last_out_time: float | None = None
-        self._last_sender_t: float | None = None
+        self._order = Order(RESTART_BACK_S, gap_s)  # the sender's T
+        self._restarting = False  # the frame being built begins a new epoch (what was held is forgotten)
+        self._last_close = -float("inf")  # arrival of the last frame closed (the epoch gap without T)
         self._layout_changed = False
         self._applies = False  # the sender ends its frames with Blend/Apply
         self._name_cache: dict[tuple[str, ...], _BoneRun] = {}
         self._curve_cache: dict[tuple[str, ...], NDArray[np.intp]] = {}
         self.late = 0
         self.unknown_bones = 0
+        self.invalid = 0  # frames dropped for values that are not a pose (their entries left the table)
+        self.bad_time = 0  # /VMC/Ext/T values that are no clock (ignored: the frame is timed by arrival)
+        self.dropped_curves = 0  # blend-shape values whose name came past max_curves
+        self.restarts = 0
         self.status: tuple[Any, ...] = ()
         self.status_raw = b""
 
@@ -412,6 +432,10 @@ class FrameAssembler:
         assert layout.pos is not None
         self._pos = row[layout.pos].reshape(layout.n_joints, 3)
         self._curves = row[layout.curves]
+        touched = np.zeros(layout.n_curves, dtype=bool)
+        keep = min(len(self._curve_touched), layout.n_curves)
+        touched[:keep] = self._curve_touched[:keep]
+        self._curve_touched = touched
 
     @property
     def layout(self) -> Layout:
@@ -460,6 +484,9 @@ class FrameAssembler:
         for n in names:
             i = self._curve_index.get(n)
             if i is None:
+                if len(self.curve_names) >= self.max_curves:
+                    out.append(-1)  # past the bound: this name's values are dropped
+                    continue
                 i = len(self.curve_names)
                 self.curve_names.append(n)
                 self._curve_index[n] = i
@@ -473,6 +500,8 @@ class FrameAssembler:
     def feed(self, dgram: Datagram, now: float) -> list[AssembledFrame]:
         """Apply one datagram received at ``now`` (seconds); return the frames it closed."""
         out: list[AssembledFrame] = []
+        if not self._open and self._last_out_time is not None and now - self._last_arrival > self.gap_s:
+            self._begin_epoch()  # back after a silence: what is held is the old epoch's
         self._last_arrival = now
         for op in dgram.ops:
             k = op.kind
@@ -493,7 +522,14 @@ class FrameAssembler:
             elif k == BLENDS:
                 assert op.values is not None
                 ci = self._curve_indices(op.names)
-                self._curves[ci] = op.values
+                if ci.size and ci.min() < 0:
+                    ok = ci >= 0
+                    self.dropped_curves += int(len(ci) - np.count_nonzero(ok))
+                    self._curves[ci[ok]] = op.values[ok]
+                    self._curve_touched[ci[ok]] = True
+                else:
+                    self._curves[ci] = op.values
+                    self._curve_touched[ci] = True
                 self._open = True
             elif k == ROOT_POSE:
                 assert op.values is not None
@@ -502,9 +538,15 @@ class FrameAssembler:
                 self._meta[14] = 1.0 if n == 13 else 0.0
                 self._open = True
             elif k == T:
+                t_val = float(op.args[0])
+                if not plausible_time(t_val):
+                    self.bad_time += 1  # no clock: ignored, the frame is timed by arrival
+                    continue
                 if self._frame_t is not None and self._open:
                     self._close(out, now)
-                self._frame_t = float(op.args[0])
+                if not self._restarting and self._order.peek(t_val, now) is Verdict.RESTART:
+                    self._begin_epoch()  # the sender restarted: forget the old epoch before this frame lands
+                self._frame_t = t_val
             elif k == APPLY:
                 self._applies = True
                 self._close(out, now)
@@ -530,14 +572,21 @@ class FrameAssembler:
             self._close(out, now)
         return out
 
-    def _frame_time(self, now: float) -> float | None:
-        """Capture time: arrival, refined by the sender's T deltas; ``None`` marks a late frame."""
+    def _frame_time(self, now: float) -> tuple[float | None, bool]:
+        """Capture time (arrival, refined by the sender's T deltas; ``None`` marks a late frame) and whether
+        this frame starts a new epoch."""
         st = self._frame_t
+        restart = False
         if st is None:
             t = now
+            restart = self._last_out_time is not None and now - self._last_close > self.gap_s
         else:
-            if self._last_sender_t is not None and st <= self._last_sender_t:
-                return None
+            verdict = self._order.check(st, now)
+            if verdict is Verdict.LATE:
+                return None, False
+            if verdict is Verdict.RESTART:
+                restart = True
+                self._t0 = None
             if self._t0 is None:
                 self._t0 = (now, st)
             t = self._t0[0] + (st - self._t0[1])
@@ -545,28 +594,95 @@ class FrameAssembler:
             if abs(t - now) > 1.0:
                 self._t0 = (now, st)
                 t = now
-            self._last_sender_t = st
+        if restart:
+            self._last_out_time = None
         if self._last_out_time is not None and t <= self._last_out_time:
             t = self._last_out_time + 1e-6
         self._last_out_time = t
-        return t
+        self._last_close = now
+        return t, restart
+
+    def _begin_epoch(self) -> None:
+        self._forget_untouched()
+        self._restarting = True
+
+    def _forget_untouched(self) -> None:
+        """A new epoch: what the sender did not send in this frame is the old epoch's — forget it (bones back
+        to the rest pose and unsent, blend shapes not sent in this frame leave the table)."""
+        lay = self._layout
+        rest = lay.identity_row()
+        stale = ~self._touched
+        self._rot[stale] = rest[lay.rot].reshape(lay.n_joints, 4)[stale]
+        assert lay.pos is not None
+        self._pos[stale] = rest[lay.pos].reshape(lay.n_joints, 3)[stale]
+        if not self._touched[0]:
+            self._row[0:3] = 0.0
+        self.sent[:] = False
+        on = self._curve_touched
+        if len(self.curve_names) and not on.all():
+            keep = [n for n, k in zip(self.curve_names, on.tolist(), strict=True) if k]
+            values = self._curves[on].copy()
+            bones = self._row[: lay.curves.start].copy()
+            self.curve_names = keep
+            self._curve_index = {n: i for i, n in enumerate(keep)}
+            self._curve_cache.clear()
+            self._curve_touched = np.ones(len(keep), dtype=bool)
+            self._set_layout(Layout(vmc_skeleton(keep), ROOT_AUX), None)
+            self._row[: lay.curves.start] = bones  # the joints' part of the layout is the same
+            self._curves[:] = values
+            self._layout_changed = True
+
+    def _scrub(self) -> bool:
+        """Is the table a pose? If not, take out every entry that is not (NaN, infinity, a non-unit
+        quaternion) and say so: a held value that is not a pose must never outlive its frame."""
+        row = self._row
+        meta = self._meta
+        if math.isfinite(float(row.sum())) and math.isfinite(float(meta.sum())):
+            norms = np.vecdot(self._rot, self._rot)
+            if norms.min() >= 0.9025 and norms.max() <= 1.1025:
+                return True
+        lay = self._layout
+        rest = lay.identity_row()
+        bad = ~np.isfinite(self._rot).all(axis=1) | ~np.isfinite(self._pos).all(axis=1)
+        norms = np.where(bad, 1.0, np.vecdot(np.nan_to_num(self._rot), np.nan_to_num(self._rot)))
+        bad |= (norms < 0.9025) | (norms > 1.1025)
+        self._rot[bad] = rest[lay.rot].reshape(lay.n_joints, 4)[bad]
+        assert lay.pos is not None
+        self._pos[bad] = rest[lay.pos].reshape(lay.n_joints, 3)[bad]
+        self.sent[bad] = False
+        if not np.isfinite(row[0:3]).all() or bad[0]:
+            row[0:3] = 0.0
+        self._curves[~np.isfinite(self._curves)] = 0.0
+        if not np.isfinite(meta[1:]).all():
+            meta[1:] = 0.0
+            meta[7] = 1.0
+        return False
 
     def _close(self, out: list[AssembledFrame], now: float) -> None:
         if not self._open:
             self._frame_t = None
             return
         sender_t = self._frame_t
-        t = self._frame_time(now)
+        t, restart = self._frame_time(now)
         self._open = False
+        restart = restart or self._restarting
+        if restart:
+            self.restarts += 1
+            if not self._restarting:
+                self._forget_untouched()
+            self._restarting = False
         self.sent |= self._touched
         self._touched[:] = False
+        self._curve_touched[:] = False
         self._frame_t = None
         if t is None:
             self.late += 1
             return
         self._meta[0] = t
         frame = Frame(self._layout, self._meta.copy(), self._row.copy())
-        out.append(AssembledFrame(frame, self.sent.copy(), sender_t, self._layout_changed))
+        if not self._scrub():
+            self.invalid += 1  # the frame still goes out as it came: the performer drops and counts it
+        out.append(AssembledFrame(frame, self.sent.copy(), sender_t, self._layout_changed, restart))
         self._layout_changed = False
 
 

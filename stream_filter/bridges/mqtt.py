@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import os
 import socket
 import time
@@ -44,6 +43,7 @@ from protocols.ws.codec import (
 )
 
 from .. import control
+from ..epoch import RESTART_BACK_FRAMES, Order, Verdict
 from ..errors import ConfigError, DecodeError
 from ..hub import Hub
 from ..logs import RateLimitedLog
@@ -82,7 +82,7 @@ class MqttBridge:
         self.layouts: dict[str, tuple[Layout, bool]] = {}  # pid -> (layout, layout changed since last frame)
         self.owned: set[str] = set()
         self.joined_at: float | None = None
-        self.last_seq: dict[str, int] = {}
+        self.order: dict[str, Order] = {}  # the seq order of each owned performer's raw stream
         self.malformed = 0
         self.published_skeletons: set[str] = set()
         self._lock = asyncio.Lock()
@@ -129,7 +129,7 @@ class MqttBridge:
         want = {p for p in self.hellos if self.owner(p) == self.node} if settled else set()
         for pid in sorted(want - self.owned):
             await self.link.subscribe(self.topics.raw(pid))
-            self.last_seq.pop(pid, None)
+            self.order.pop(pid, None)
         for pid in sorted(self.owned - want):
             await self.link.unsubscribe(self.topics.raw(pid))
         if want != self.owned:
@@ -143,8 +143,11 @@ class MqttBridge:
         ticker = asyncio.create_task(self._periodic(), name="mqtt-rebalance")
         try:
             async for m in self.link.messages():
-                payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload or "").encode()
-                await self._handle(str(m.topic), bytes(payload))
+                try:
+                    payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload or "").encode()
+                    await self._handle(str(m.topic), bytes(payload))
+                except Exception as e:  # the fault boundary: this message is lost, nothing else
+                    self.hub.faults.record("mqtt", e, str(m.topic)[:200])
         finally:
             ticker.cancel()
 
@@ -219,15 +222,16 @@ class MqttBridge:
             self.hub.count(pid, "malformed")
             self.log.warn(f"mqtt {self.topics.raw(pid)}", "malformed frame", str(e))
             return
-        last = self.last_seq.get(pid)
-        if last is not None and msg.seq <= last:
+        order = self.order.get(pid)
+        if order is None:
+            order = self.order[pid] = Order(RESTART_BACK_FRAMES, self.hub.stale_s)
+        verdict = order.check(msg.seq, now)
+        if verdict is Verdict.LATE:
             self.hub.count(pid, "late")
             return
-        self.last_seq[pid] = msg.seq
-        if not math.isfinite(frame.time):
-            return
         self.layouts[pid] = (layout, False)
-        self.hub.ingest(pid, "mqtt", frame, now, new_layout=changed, fps=hello.fps, seq=msg.seq)
+        self.hub.ingest(pid, "mqtt", frame, now, new_layout=changed, fps=hello.fps, seq=msg.seq,
+                        restart=verdict is Verdict.RESTART)
 
     async def _config(self, pid: str, payload: bytes) -> None:
         """A retained config message: validated whole, applied, answered on config/status."""
@@ -246,8 +250,7 @@ class MqttBridge:
                 result = self.controller.run("mqtt", pid, cmd)
             elif cmd.op == "set" and cmd.params is not None:
                 # not here (yet): check it against the configured chain, keep it for when it arrives
-                clean = control.validate_changes(self.hub.config.chain_for(pid), cmd.params)
-                self.hub.pending_updates.setdefault(pid, {}).update(clean)
+                clean = self.hub.set_pending(pid, cmd.params)
                 self.controller.stats.add("mqtt", "ok")
                 result = {"applied": clean, "performers": [], "pending": True}
             else:
@@ -271,11 +274,9 @@ class MqttBridge:
         if msg is not None:  # offline now: _announce says it on connect
             self.link.publish_nowait(self.topics.skeleton(performer.pid), msg, qos=0, retain=True)
 
-    def frames(self, performer: Performer, frames: list[Frame]) -> None:
+    def frames(self, performer: Performer, frames: list[Frame], seqs: list[int]) -> None:
         if not self.settings["output"] or not frames or not valid_level(performer.pid):
             return
-        seqs = performer.out_seqs if len(performer.out_seqs) == len(frames) else [
-            performer.counters.frames_out - len(frames) + i for i in range(len(frames))]
         topic = self.topics.styled(performer.pid)
         binary = self.settings["format"] == "binary"
         for f, seq in zip(frames, seqs, strict=True):
@@ -285,6 +286,9 @@ class MqttBridge:
 
     def gone(self, performer: Performer) -> None:
         pass
+
+    def reset(self, performer: Performer) -> None:
+        pass  # nothing is held per performer on the way out
 
     async def goodbye(self) -> None:
         """A clean stop: say offline ourselves (a clean disconnect does not fire the Last Will). No

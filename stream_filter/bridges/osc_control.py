@@ -148,7 +148,10 @@ class OscControl:
         assert self.listener is not None
         async for batch in self.listener:
             for addr, data, _t in batch:
-                self.handle(addr, data)
+                try:
+                    self.handle(addr, data)
+                except Exception as e:  # the fault boundary: this datagram is lost, nothing else
+                    self.controller.hub.faults.record("osc-control", e, f"from {addr[0]}:{addr[1]}")
 
     def allowed(self, host: str) -> bool:
         return is_loopback(host) or host in self.allow

@@ -1,5 +1,11 @@
 """VMC/OSC sources and sinks: UDP listeners → per-source decoders → per-performer frame assembly → hub;
-hub → per-target encoders → UDP, honouring the receivers' ``Set/Period`` and ``Set/Req``."""
+hub → per-target encoders → UDP, honouring the receivers' ``Set/Period`` and ``Set/Req``.
+
+Each datagram is handled inside a fault boundary: an unexpected exception is counted
+(``stream_filter_internal_errors_total{component="vmc-source"}``), that source's decoder and its
+performer's frame assembly are reset, and the next datagram is handled as usual. Messages the filters do
+not own are forwarded as they came — one datagram out per datagram in, however many such messages it
+bundles."""
 
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ from protocols.vmc.codec import (
 )
 
 from ..errors import DecodeError
+from ..faults import Faults
 from ..hub import Hub
 from ..logs import RateLimitedLog
 from ..performer import Performer
@@ -35,8 +42,10 @@ Address = tuple[str, int]
 class VmcSource:
     """Datagrams from the listeners become frames for the hub."""
 
-    def __init__(self, hub: Hub, settings: dict[str, Any], log: RateLimitedLog, sink: VmcSink | None = None) -> None:
+    def __init__(self, hub: Hub, settings: dict[str, Any], log: RateLimitedLog, sink: VmcSink | None = None,
+                 faults: Faults | None = None) -> None:
         self.hub = hub
+        self.faults = faults or hub.faults
         self.settings = settings
         self.log = log
         self.sink = sink
@@ -48,7 +57,9 @@ class VmcSource:
         self.refused = 0  # datagrams from sources outside vmc.allow
         self.allow = set(settings.get("allow") or ())
         self.timeout_s = float(settings["frame_timeout_ms"]) / 1000.0
+        self.max_curves = int(settings.get("max_blendshapes", 128))
         self._pids: dict[tuple[int, Address], str] = {}
+        hub.on_gone.append(self.forget)
 
     async def start(self) -> None:
         s = self.settings
@@ -78,9 +89,31 @@ class VmcSource:
         return names.get(str(port)) or f"vmc-{port}"
 
     async def run(self, listener: UdpListener) -> None:
+        port = listener.port
         async for batch in listener:
             for addr, data, t in batch:
-                self.handle(listener.port, addr, data, t)
+                try:
+                    self.handle(port, addr, data, t)
+                except Exception as e:  # the fault boundary: this source starts over, the rest goes on
+                    self.faults.record("vmc-source", e, f"from {addr[0]}:{addr[1]}")
+                    self._reset(port, addr)
+
+    def _reset(self, port: int, addr: Address) -> None:
+        self._decoders.pop(addr, None)
+        pid = self._pids.get((port, addr))
+        if pid is not None:
+            self._assemblers.pop(pid, None)
+            p = self.hub.performers.get(pid)
+            if p is not None:
+                p.reset()
+
+    def forget(self, performer: Performer) -> None:
+        """The performer is gone: its frame assembly (and the sources' decoders) go too, so a spray of
+        source ports (``performer_by = "address"``) leaves nothing behind."""
+        if self._assemblers.pop(performer.pid, None) is not None:
+            for key in [k for k, v in self._pids.items() if v == performer.pid]:
+                del self._pids[key]
+                self._decoders.pop(key[1], None)
 
     def _decoder(self, addr: Address) -> VmcDecoder:
         dec = self._decoders.get(addr)
@@ -109,27 +142,49 @@ class VmcSource:
             self.log.warn(f"vmc {addr[0]}:{addr[1]}", "message dropped", dg.rejected[0][1])
         asm = self._assemblers.get(pid)
         if asm is None:
-            asm = self._assemblers[pid] = FrameAssembler(self.timeout_s)
+            asm = self._assemblers[pid] = FrameAssembler(self.timeout_s, self.hub.stale_s, self.max_curves)
         if self.sink is not None and not dg.fast:
-            for op in dg.ops:
-                if op.kind == PASS:
-                    self.sink.passthrough(pid, op.raw)
-        late = asm.late
+            passed = [op.raw for op in dg.ops if op.kind == PASS]
+            if passed:
+                # one datagram out per datagram in: all of it when it held nothing else, else one bundle
+                self.sink.passthrough(pid, data if len(passed) == len(dg.ops) else osc.encode_bundle(passed))
+        before = (asm.late, asm.invalid, asm.bad_time, asm.dropped_curves)
         for af in asm.feed(dg, now):
             self._ingest(pid, asm, af, now)
-        if asm.late != late:
-            self.hub.count(pid, "late", asm.late - late)
-            self.log.warn(f"vmc {addr[0]}:{addr[1]}", "late frame", "/VMC/Ext/T did not advance; frame dropped")
+        if (asm.late, asm.invalid, asm.bad_time, asm.dropped_curves) != before:
+            self._count_assembly(pid, addr, asm, before)
+
+    def _count_assembly(self, pid: str, addr: Address, asm: FrameAssembler, before: tuple[int, int, int, int]) -> None:
+        late, invalid, bad_time, curves = (a - b for a, b in zip(
+            (asm.late, asm.invalid, asm.bad_time, asm.dropped_curves), before, strict=True))
+        src = f"vmc {addr[0]}:{addr[1]}"
+        if late:
+            self.hub.count(pid, "late", late)
+            self.log.warn(src, "late frame", "/VMC/Ext/T did not advance; frame dropped")
+        if invalid:  # the frame itself was dropped and counted by the performer
+            self.log.warn(src, "invalid pose", "NaN, infinity or a non-unit quaternion; frame dropped and the "
+                          "values taken out of the held state")
+        if bad_time:
+            self.hub.count(pid, "malformed", bad_time)
+            self.log.warn(src, "bad time", "/VMC/Ext/T is not a plausible time; ignored (arrival time used)")
+        if curves:
+            self.hub.count(pid, "malformed", curves)
+            self.log.warn(src, "too many blend shapes",
+                          f"more than {asm.max_curves} names (vmc.max_blendshapes); the new ones are ignored")
 
     def _ingest(self, pid: str, asm: FrameAssembler, af: Any, now: float) -> None:
-        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout,
+        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout, restart=af.restart,
                         extras={"sent": af.sent, "wire_names": asm.wire_names, "curve_names": asm.curve_names,
                                 "status": asm.status})
 
     def tick(self, now: float) -> None:
-        for pid, asm in self._assemblers.items():
-            for af in asm.poll(now):
-                self._ingest(pid, asm, af, now)
+        for pid, asm in list(self._assemblers.items()):
+            try:
+                for af in asm.poll(now):
+                    self._ingest(pid, asm, af, now)
+            except Exception as e:
+                self.faults.record("vmc-source", e, f"performer {pid} (timeout close)")
+                self._assemblers.pop(pid, None)
 
     def close(self) -> None:
         for lst in self.listeners:
@@ -185,16 +240,24 @@ class VmcSink:
     def gone(self, performer: Performer) -> None:
         pass
 
-    def frames(self, performer: Performer, frames: list[Frame]) -> None:
+    def reset(self, performer: Performer) -> None:
+        for tg in self._targets.values():
+            if tg.last is not None and tg.last[0] is performer:
+                tg.last = None
+
+    def frames(self, performer: Performer, frames: list[Frame], seqs: list[int]) -> None:
         targets = self.targets_for(performer.pid)
         if not targets:
             return
         ex = performer.extras
         for f in frames:
+            j = f.layout.n_joints
             sent = ex.get("sent")
-            if sent is None or len(sent) != f.layout.n_joints:
-                sent = ex["sent"] = np.ones(f.layout.n_joints, dtype=bool)
-            names = ex.get("wire_names") or list(f.layout.skeleton.names)
+            if sent is None or len(sent) != j:
+                sent = np.ones(j, dtype=bool)  # a source that does not say: every joint
+            names = ex.get("wire_names")
+            if names is None or len(names) != j:
+                names = f.layout.skeleton.names  # the wire names describe another layout (or none were given)
             t_rel = f.time - (performer.started or 0.0)
             status = tuple(ex.get("status") or (1, 3, 0, 1))
             for addr in targets:

@@ -1,10 +1,15 @@
 """WebSocket ingest (performers pushing frames), subscribers (engines receiving stylised frames, or the raw
 input for A/B views) and the control endpoint.
 
-Backpressure policy for subscribers: every client has a latest-frame slot per performer. The hub drops
-the newest encoded frame into the slot and returns; the client's own task sends what the slots hold
-when its socket can take it. A slow client therefore skips frames (counted) and never delays the
-pipeline or another client, and its memory is one frame per performer.
+Backpressure policy for subscribers: every client has a short queue per performer (:data:`SLOT_FRAMES`
+encoded frames). The hub drops each new frame into it and returns; the client's own task sends what the
+queues hold when its socket can take it. A client that keeps up gets every frame — several frames that
+come out of the pipeline at once included — and a slow one skips the oldest (counted), never delaying the
+pipeline or another client; its memory is a few frames per performer.
+
+Ingest orders frames by ``seq`` with a stream epoch (:mod:`stream_filter.epoch`): a sender that starts
+counting again from 0 is a restart, not a flood of late frames. Every message is handled inside a fault
+boundary: an unexpected exception is counted and closes that connection (1011), nothing else.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import contextlib
 import math
 import socket
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,13 +39,19 @@ from protocols.ws.codec import (
 )
 
 from ..control import Controller
+from ..epoch import RESTART_BACK_FRAMES, Order, Verdict
 from ..errors import DecodeError
 from ..hub import Hub
 from ..logs import RateLimitedLog
 from ..performer import Performer
 from ..pose import Frame, Layout
 
-__all__ = ["WsIngest", "Subscribers", "Client", "ControlEndpoint"]
+__all__ = ["WsIngest", "Subscribers", "Client", "ControlEndpoint", "SLOT_FRAMES", "MAX_COMMAND_BYTES"]
+
+#: frames a subscriber's queue holds per performer before the oldest is skipped
+SLOT_FRAMES = 8
+#: a control command is a small JSON object; anything bigger is refused before it is parsed
+MAX_COMMAND_BYTES = 64 * 1024
 
 
 class WsIngest:
@@ -61,6 +73,14 @@ class WsIngest:
     async def handle(self, conn: ServerConnection, query: dict[str, list[str]]) -> None:
         src = f"ws {conn.remote_address[0]}:{conn.remote_address[1]}" if conn.remote_address else "ws"
         self.connections += 1
+        try:
+            await self._connection(conn, src)
+        except Exception as e:  # the fault boundary: this connection ends, nothing else
+            self.hub.faults.record("ws-ingest", e, src)
+            with contextlib.suppress(Exception):
+                await conn.close(1011, "internal error")
+
+    async def _connection(self, conn: ServerConnection, src: str) -> None:
         try:
             try:
                 first = await asyncio.wait_for(conn.recv(), self.hello_timeout)
@@ -85,10 +105,8 @@ class WsIngest:
         pid = hello.performer
         layout = Layout(hello.skeleton)
         new_layout = True
-        last_seq = -1
-        p = self.hub.performer(pid, "ws", hello.fps)
-        p.extras.pop("sent", None)
-        p.extras["wire_names"] = list(hello.skeleton.names)
+        order = Order(RESTART_BACK_FRAMES, self.hub.stale_s)
+        self.hub.performer(pid, "ws", hello.fps, self.clock())  # known (and ageing) from its hello on
         async for raw in conn:
             now = self.clock()
             try:
@@ -97,26 +115,26 @@ class WsIngest:
                     if msg.performer != pid:
                         raise DecodeError("a connection carries one performer", 0)
                     layout, new_layout, hello = Layout(msg.skeleton), True, msg
-                    p.extras["wire_names"] = list(msg.skeleton.names)
                     continue
                 assert isinstance(msg, FrameMessage)
                 if msg.performer != pid:
                     raise DecodeError(f"frame for {msg.performer!r} on {pid!r}'s connection", 0)
-                if msg.seq <= last_seq:
-                    p.counters.late += 1
-                    self.log.warn(src, "late frame", f"seq {msg.seq} after {last_seq}; dropped")
-                    continue
-                last_seq = msg.seq
                 frame = frame_from_message(msg, layout)
+                if not math.isfinite(frame.time):
+                    raise DecodeError("t must be a finite number of seconds", 0)
             except DecodeError as e:
                 self.malformed += 1
-                p.counters.malformed += 1
+                self.hub.count(pid, "malformed")
                 if self.log.warn(src, "malformed message", str(e)):
                     await self._error(conn, str(e))
                 continue
-            if not all(math.isfinite(v) for v in (frame.time,)):
+            verdict = order.check(msg.seq, now)
+            if verdict is Verdict.LATE:
+                self.hub.count(pid, "late")
+                self.log.warn(src, "late frame", f"seq {msg.seq} after {order.last:.0f}; dropped")
                 continue
-            self.hub.ingest(pid, "ws", frame, now, new_layout=new_layout, fps=hello.fps, seq=msg.seq)
+            self.hub.ingest(pid, "ws", frame, now, new_layout=new_layout, fps=hello.fps, seq=msg.seq,
+                            restart=verdict is Verdict.RESTART)
             new_layout = False
 
 
@@ -129,7 +147,7 @@ class Client:
     raw: bool = False  # the input as received, not the stylised output
     greeted: dict[str, Layout | None] = field(default_factory=dict)  # raw clients: layout of the last hello
     hellos: dict[str, bytes] = field(default_factory=dict)
-    slots: dict[str, bytes] = field(default_factory=dict)
+    slots: dict[str, deque[bytes]] = field(default_factory=dict)
     event: asyncio.Event = field(default_factory=asyncio.Event)
     sent: int = 0
     skipped: int = 0
@@ -139,9 +157,12 @@ class Client:
         return self.performers is None or pid in self.performers
 
     def offer(self, pid: str, msg: bytes) -> None:
-        if pid in self.slots:
-            self.skipped += 1
-        self.slots[pid] = msg
+        q = self.slots.get(pid)
+        if q is None:
+            q = self.slots[pid] = deque(maxlen=SLOT_FRAMES)
+        elif len(q) == SLOT_FRAMES:
+            self.skipped += 1  # the oldest goes: latest wins for a client that cannot keep up
+        q.append(msg)
         self.event.set()
 
     def offer_hello(self, pid: str, msg: bytes) -> None:
@@ -210,24 +231,28 @@ class Subscribers:
                     js = encode_frame_json(pid, performer.last_seq, frame)
                 c.offer(pid, js)
 
-    def frames(self, performer: Performer, frames: list[Frame]) -> None:
+    def frames(self, performer: Performer, frames: list[Frame], seqs: list[int]) -> None:
         if not self.clients or not frames:
             return
-        f = frames[-1]  # latest wins: only the newest frame of a batch can matter to a subscriber
-        seq = performer.out_seqs[-1] if len(performer.out_seqs) == len(frames) else performer.counters.frames_out - 1
-        js: bytes | None = None
-        bn: bytes | None = None
-        for c in self.clients:
-            if not c.wants(performer.pid):
-                continue
-            if c.binary:
-                if bn is None:
-                    bn = encode_frame_binary(performer.pid, seq, f)
-                c.offer(performer.pid, bn)
-            else:
-                if js is None:
-                    js = encode_frame_json(performer.pid, seq, f)
-                c.offer(performer.pid, js)
+        pid = performer.pid
+        for f, seq in zip(frames[-SLOT_FRAMES:], seqs[-SLOT_FRAMES:], strict=True):
+            js: bytes | None = None
+            bn: bytes | None = None
+            for c in self.clients:
+                if not c.wants(pid):
+                    continue
+                if c.binary:
+                    if bn is None:
+                        bn = encode_frame_binary(pid, seq, f)
+                    c.offer(pid, bn)
+                else:
+                    if js is None:
+                        js = encode_frame_json(pid, seq, f)
+                    c.offer(pid, js)
+
+    def reset(self, performer: Performer) -> None:
+        for c in (*self.clients, *self.raw_clients):
+            c.slots.pop(performer.pid, None)
 
     def gone(self, performer: Performer) -> None:
         msg = orjson.dumps({"v": 1, "type": "gone", "performer": performer.pid})
@@ -318,9 +343,13 @@ class Subscribers:
             slots, c.slots = c.slots, {}
             for m in hellos.values():
                 await c.conn.send(m, text=m[:1] == b"{")  # JSON as text frames, without a decode copy
-            for m in slots.values():
-                await c.conn.send(m, text=m[:1] == b"{")
-            c.sent += len(slots)
+            for q in slots.values():
+                if c.min_interval and len(q) > 1:  # a client that asked for a lower rate wants the latest
+                    c.skipped += len(q) - 1
+                    q = deque((q[-1],))
+                for m in q:
+                    await c.conn.send(m, text=m[:1] == b"{")
+                c.sent += len(q)
             c.last_send = self.clock()
 
     def stats(self) -> dict[str, int]:
@@ -347,15 +376,25 @@ class ControlEndpoint:
         try:
             async for raw in conn:
                 msg_id: Any = None
-                try:
-                    msg = orjson.loads(raw)
-                except orjson.JSONDecodeError as e:
-                    self.controller.reject("ws", src, f"not JSON: {e}")
-                    reply: dict[str, Any] = {"ok": False, "error": f"not JSON: {e}"}
+                reply: dict[str, Any]
+                if len(raw) > MAX_COMMAND_BYTES:
+                    why = f"a command of {len(raw)} bytes: at most {MAX_COMMAND_BYTES}"
+                    self.controller.reject("ws", src, why)
+                    reply = {"ok": False, "error": why}
                 else:
-                    if isinstance(msg, dict):
-                        msg_id = msg.pop("id", None)
-                    reply = self.controller.handle("ws", src, msg)
+                    try:
+                        msg = orjson.loads(raw)
+                    except orjson.JSONDecodeError as e:
+                        self.controller.reject("ws", src, f"not JSON: {e}")
+                        reply = {"ok": False, "error": f"not JSON: {e}"}
+                    else:
+                        if isinstance(msg, dict):
+                            msg_id = msg.pop("id", None)
+                        try:
+                            reply = self.controller.handle("ws", src, msg)
+                        except Exception as e:  # the fault boundary: this command fails, nothing else
+                            self.controller.hub.faults.record("control", e, f"ws {src}")
+                            reply = {"ok": False, "error": "internal error (logged)"}
                 await conn.send(orjson.dumps({"v": 1, "type": "result", "id": msg_id, **reply}).decode())
         except ConnectionClosed:
             pass

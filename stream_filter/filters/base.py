@@ -74,16 +74,15 @@ def increment_taps(mask: F64, past: int) -> F64:
     future-1``. On rotations, ``w(i) = log(q_i⁻¹ q_{i+1})`` and the filtered orientation is
     ``q(t) · exp(sum_k b[k] w(t+k))``: coordinate-invariant, unit by construction, and equal to the scalar
     filter on the angle for a single-axis rotation.
+
+    Linear in the taps: the sums are one prefix and one suffix sum (a mask sized by a bogus stream rate
+    must cost its length, not its square).
     """
-    future = len(mask) - 1 - past
-    b = np.empty(past + future)
-    m = np.arange(-past, future + 1)
-    for idx, k in enumerate(range(-past, future)):
-        if k >= 0:
-            b[idx] = mask[m > k].sum()
-        else:
-            b[idx] = -mask[m <= k].sum()
-    return b
+    m = np.asarray(mask, dtype=np.float64)
+    k = np.arange(-past, len(m) - 1 - past)
+    prefix = np.cumsum(m)[:-1]  # sum(mask[:i + 1]) for i = 0 .. K-2
+    suffix = np.cumsum(m[::-1])[::-1][1:]  # sum(mask[i + 1:])
+    return np.where(k >= 0, suffix, -prefix)
 
 
 class Increments:
