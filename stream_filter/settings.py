@@ -5,13 +5,14 @@ have a token."""
 
 from __future__ import annotations
 
+import ipaddress
 from collections.abc import Callable, Mapping
 from typing import Any
 
 from .config import register_check, register_section
 from .errors import ConfigError, ConfigErrors
 
-__all__ = ["parse_endpoint", "SECTIONS", "is_loopback", "check_access", "MIN_TOKEN"]
+__all__ = ["parse_endpoint", "SECTIONS", "is_loopback", "host_name", "check_access", "MIN_TOKEN"]
 
 MIN_TOKEN = 8
 
@@ -37,7 +38,35 @@ def parse_endpoint(text: str, default_host: str, key: str) -> tuple[str, int]:
 
 
 def is_loopback(host: str) -> bool:
-    return host in ("localhost", "::1") or host.startswith("127.")
+    """Whether ``host`` (an address or a name, brackets optional) can only ever mean this machine: an
+    address in ``127.0.0.0/8`` or ``::1`` (also IPv4-mapped, ``::ffff:127.0.0.1``), or the name
+    ``localhost``. Decided by :mod:`ipaddress`, never by a prefix: ``127.evil.example`` is a name anyone
+    can point anywhere."""
+    name = host_name(host)
+    if name == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False
+
+
+def host_name(host: str) -> str:
+    """The canonical spelling of a host for comparisons: lower case, without IPv6 brackets or one trailing
+    dot (``localhost.`` is ``localhost`` to DNS), an IP address in its compressed form, an IPv4-mapped IPv6
+    address as the IPv4 address it is (``[::ffff:7f00:1]`` is ``127.0.0.1``)."""
+    name = host.strip().lower()
+    if name.startswith("[") and name.endswith("]"):
+        name = name[1:-1]
+    if name.endswith(".") and not name.endswith(".."):
+        name = name[:-1]
+    try:
+        addr = ipaddress.ip_address(name)
+    except ValueError:
+        return name
+    if isinstance(addr, ipaddress.IPv6Address) and addr.ipv4_mapped is not None:
+        return str(addr.ipv4_mapped)
+    return str(addr)
 
 
 def _hosts(v: Any, key: str) -> Any:
@@ -75,6 +104,14 @@ def _choice(*choices: str) -> Callable[[Any, str], Any]:
 def _string(v: Any, key: str) -> Any:
     if not isinstance(v, str):
         raise ConfigError(key, v, "a string")
+    return v
+
+
+def _token(v: Any, key: str) -> Any:
+    """A secret: whatever is wrong with it, the error shows its type and length, never the value (a number
+    given on a command line is still somebody's token)."""
+    if not isinstance(v, str):
+        raise ConfigError(key, f"<hidden {type(v).__name__}>", f"a string of at least {MIN_TOKEN} characters")
     return v
 
 
@@ -180,7 +217,7 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         "send_buffer": (65536, _number(0, 64 * 1024 * 1024, integer=True)),
         # shared secret for /ws/control, /ws/ingest and /ws/subscribe; $STREAM_FILTER_TOKEN overrides it.
         # Required whenever anything binds beyond loopback (check_access).
-        "token": ("", _string),
+        "token": ("", _token),
         # web pages from other origins allowed to use the WebSocket routes (the page served here always is)
         "origins": ([], _origins),
     },
@@ -210,7 +247,9 @@ def _validator(name: str) -> Callable[[Mapping[str, Any], str], dict[str, Any]]:
         errors: list[ConfigError] = []
         for k, v in table.items():
             if k not in spec:
-                errors.append(ConfigError(f"{name}.{k}", v, f"[{name}] has " + ", ".join(spec)))
+                # a misspelt secret (``http.Token``) is still a secret
+                shown = "<hidden>" if "token" in k.lower() else v
+                errors.append(ConfigError(f"{name}.{k}", shown, f"[{name}] has " + ", ".join(spec)))
                 continue
             try:
                 out[k] = spec[k][1](v, f"{name}.{k}")

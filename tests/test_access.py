@@ -158,3 +158,49 @@ async def test_pages_from_other_sites_cannot_use_the_websockets() -> None:
         assert svc.access.refused == {"origin": 3, "token": 0}
     with pytest.raises(ConfigError, match=r"http\.origins"):
         load_config(extra={"http": {"origins": ["console.example"]}})
+
+@pytest.mark.parametrize("value", ["12345678901", "1234567.891", "true", '["abcdefgh1234"]', '{k = "abcdefgh1234"}',
+                                   "2024-01-02T03:04:05"])
+def test_a_token_of_any_type_is_never_echoed(value: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--set http.token=12345678901`` is TOML for an integer: the error printed it."""
+    monkeypatch.delenv("STREAM_FILTER_TOKEN", raising=False)
+    with pytest.raises(ConfigError) as e:
+        load_config(sets=[f"http.token={value}"])
+    shown = str(e.value)
+    assert e.value.key == "http.token" and "a string" in shown
+    for secret in ("12345678901", "1234567.891", "abcdefgh1234", "2024", "true", "True"):
+        assert secret not in shown and secret not in repr(e.value.value), shown
+    r = subprocess.run([EXE, "check-config", "--set", f"http.token={value}"], capture_output=True, text=True,
+                       timeout=60, env={"PATH": "/usr/bin:/bin"})
+    assert r.returncode == 2 and "http.token" in r.stderr
+    assert not any(s in r.stdout + r.stderr for s in ("12345678901", "1234567.891", "abcdefgh1234", "2024"))
+
+
+def test_a_misspelt_token_key_is_not_echoed_either() -> None:
+    with pytest.raises(ConfigError) as e:
+        load_config(sets=["http.Token=abcdefgh1234", "http.tokens=abcdefgh1234"])
+    assert "http.Token" in str(e.value) and "http.tokens" in str(e.value) and "abcdefgh1234" not in str(e.value)
+
+
+@pytest.mark.parametrize("host, loopback", [
+    ("127.0.0.1", True), ("127.255.255.254", True), ("::1", True), ("[::1]", True), ("::ffff:127.0.0.1", True),
+    ("localhost", True), ("localhost.", True),
+    ("127.evil.example", False), ("127.0.0.1.evil.example", False), ("localhost.evil.example", False),
+    ("0.0.0.0", False), ("::", False), ("128.0.0.1", False), ("::ffff:10.0.0.1", False), ("", False),
+    ("192.168.1.20", False), ("127", False),
+])
+def test_loopback_is_decided_by_address_not_by_prefix(host: str, loopback: bool) -> None:
+    from stream_filter.settings import is_loopback
+
+    assert is_loopback(host) is loopback
+
+
+def test_check_config_needs_a_token_for_a_name_that_merely_starts_with_127(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("STREAM_FILTER_TOKEN", raising=False)
+    with pytest.raises(ConfigError) as e:
+        load_config(extra={"vmc": {"listen": ["127.evil.example:39541"]}})
+    assert e.value.key == "http.token" and "vmc.listen binds 127.evil.example:39541" in str(e.value)
+    r = subprocess.run([EXE, "check-config", "--set", "http.listen=127.evil.example:8765"], capture_output=True,
+                       text=True, timeout=60, env={"PATH": "/usr/bin:/bin"})
+    assert r.returncode == 2 and "http.listen binds 127.evil.example:8765, beyond loopback" in r.stderr
+
