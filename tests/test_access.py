@@ -204,3 +204,93 @@ def test_check_config_needs_a_token_for_a_name_that_merely_starts_with_127(monke
                        text=True, timeout=60, env={"PATH": "/usr/bin:/bin"})
     assert r.returncode == 2 and "http.listen binds 127.evil.example:8765, beyond loopback" in r.stderr
 
+
+# -- the log: bad input from a spray of ports or hosts ------------------------------------------------------
+class _Lines(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__()
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def _rate_limited(max_keys: int = 4096) -> tuple[object, _Lines, list[float]]:
+    from stream_filter.logs import RateLimitedLog
+
+    logger = logging.getLogger(f"test.ratelimit.{id(object())}")
+    logger.propagate = False
+    lines = _Lines()
+    logger.addHandler(lines)
+    now = [0.0]
+    return RateLimitedLog(logger, interval=5.0, clock=lambda: now[0], max_keys=max_keys), lines, now
+
+
+def test_rate_limits_count_per_host_not_per_port() -> None:
+    log, lines, now = _rate_limited()
+    for port in range(40000, 40100):
+        log.warn(f"vmc 192.0.2.7:{port}", "malformed datagram", "packet length 3 is not a multiple of 4")  # type: ignore[attr-defined]
+    assert lines.lines == ["vmc 192.0.2.7:40000: malformed datagram: packet length 3 is not a multiple of 4"]
+    now[0] = 5.0
+    log.warn("vmc 192.0.2.7:41000", "malformed datagram", "again")  # type: ignore[attr-defined]
+    assert lines.lines[-1] == "vmc 192.0.2.7:41000: malformed datagram: again (and 99 more in the last 5 s)"
+    # every transport's spelling of a source: the port goes, the host and the transport stay
+    lines.lines.clear()
+    for src in ("vmc [::1]:1", "vmc [::1]:2", "vmc ::1:3", "ws 127.0.0.1:1", "ws 127.0.0.1:2", "osc 192.0.2.9:9",
+                "osc 192.0.2.9:10", "mqtt sf/alice/raw", "mqtt sf/bob/raw", "vmc 192.0.2.8:1", "http 127.0.0.1:5",
+                "http 127.0.0.1:6"):
+        log.warn(src, "kind", "x")  # type: ignore[attr-defined]
+    assert [line.rsplit(": kind: ", 1)[0] for line in lines.lines] == [
+        "vmc [::1]:1", "ws 127.0.0.1:1", "osc 192.0.2.9:9", "mqtt sf/alice/raw", "mqtt sf/bob/raw",
+        "vmc 192.0.2.8:1", "http 127.0.0.1:5"]
+
+
+def test_a_line_is_bounded_whatever_the_peer_sent() -> None:
+    log, lines, _ = _rate_limited()
+    log.warn("vmc 192.0.2.7:1", "message dropped", "/VMC/Ext/Bone/Pos needs ,sfffffff, got ," + "T" * 60000)  # type: ignore[attr-defined]
+    log.warn("ws 192.0.2.7:2", "bad hello", "name \x1b[2J\r\nforged line")  # type: ignore[attr-defined]
+    assert len(lines.lines[0]) < 500 and "more characters" in lines.lines[0]
+    assert "\x1b" not in lines.lines[1] and "\n" not in lines.lines[1] and "\\x1b[2J\\x0d\\x0aforged" in lines.lines[1]
+
+
+def test_the_key_table_stays_bounded_under_a_spray_of_hosts() -> None:
+    log, lines, now = _rate_limited(max_keys=64)
+    # one host logged, then held back: its count survives the spray
+    log.warn("vmc 198.51.100.1:1", "malformed datagram", "x")  # type: ignore[attr-defined]
+    log.warn("vmc 198.51.100.1:2", "malformed datagram", "x")  # type: ignore[attr-defined]
+    for i in range(20000):
+        log.warn(f"vmc 10.{i >> 16 & 255}.{i >> 8 & 255}.{i & 255}:9", "malformed datagram", "x")  # type: ignore[attr-defined]
+    assert len(log._last) <= 64  # type: ignore[attr-defined]
+    # a line per fresh key until the table is full, then one line for all the others in the interval
+    assert len(lines.lines) == 64 + 1 and "64 sources are already being rate-limited" in lines.lines[-1]
+    # the interval over: stale keys make room, oldest first (the overflow's count is reported)
+    now[0] = 6.0
+    log.warn("vmc 203.0.113.5:1", "malformed datagram", "x")  # type: ignore[attr-defined]
+    assert lines.lines[-1] == "vmc 203.0.113.5:1: malformed datagram: x"
+    log.warn("vmc 198.51.100.1:3", "malformed datagram", "x")  # type: ignore[attr-defined]
+    assert len(log._last) <= 64  # type: ignore[attr-defined]
+
+
+async def test_a_spray_of_malformed_datagrams_from_many_ports_writes_one_short_line(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """100 datagrams from 100 ports, each carrying a 29,000-tag message, wrote 2.9 MB of log."""
+    import socket
+
+    from protocols.vmc import osc
+
+    caplog.set_level(logging.INFO)
+    tags = b"," + b"T" * 29000
+    bad = osc.encode_message("/VMC/Ext/Bone/Pos").replace(b",\x00\x00\x00", tags + b"\x00" * (4 - len(tags) % 4))
+    async with running_service("neutral") as svc:
+        to = svc.endpoints["vmc_in"][0]
+        for _ in range(100):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.bind(("127.0.0.1", 0))
+                s.sendto(bad, to)
+        deadline = asyncio.get_running_loop().time() + 5
+        while svc.vmc_source.stats()["rejected"] + svc.vmc_source.stats()["malformed"] < 100:
+            assert asyncio.get_running_loop().time() < deadline, svc.vmc_source.stats()
+            await asyncio.sleep(0.02)
+    lines = [r.getMessage() for r in caplog.records if r.name == "stream_filter.input"]
+    assert len(lines) == 1 and len(lines[0]) < 500, lines[:2]
+
