@@ -90,7 +90,7 @@ class Service:
         self.control_ws = ControlEndpoint(self.controller)
         control_cfg = config.section("control")
         self.osc_control = OscControl(self.controller, dict(control_cfg)) if control_cfg["osc_listen"] else None
-        self.access = Access(http_cfg["token"], http_cfg["origins"], self.log)
+        self.access = Access(http_cfg["token"], http_cfg["origins"], self.log, http_cfg["hosts"])
         self.http: HttpWsServer | None = None
         self.mqtt: MqttBridge | None = None
         mqtt_cfg = config.section("mqtt")
@@ -161,10 +161,18 @@ class Service:
         return 200, found[0], found[1], SECURITY_HEADERS
 
     # -- access ---------------------------------------------------------------------------------------
-    def _authorize(self, connection: Any, request: Any, query: Any) -> tuple[int, str] | None:
+    @staticmethod
+    def _source(connection: Any) -> str:
         peer = connection.remote_address
-        src = f"http {peer[0]}:{peer[1]}" if peer else "http"
-        return self.access.check(src, request.path.split("?", 1)[0], request.headers, query)
+        return f"http {peer[0]}:{peer[1]}" if peer else "http"
+
+    def _admit(self, connection: Any, request: Any) -> tuple[int, str] | None:
+        local = connection.local_address
+        return self.access.admit(self._source(connection), request.path.split("?", 1)[0], request.headers,
+                                 local[0] if local else None)
+
+    def _authorize(self, connection: Any, request: Any, query: Any) -> tuple[int, str] | None:
+        return self.access.check(self._source(connection), request.path.split("?", 1)[0], request.headers, query)
 
     def _session(self, request: Any, query: Any) -> HttpResult:
         """For the page: is a token needed, and is the one it holds (Authorization header) right?"""
@@ -249,7 +257,7 @@ class Service:
                 http_routes = {"/healthz": self._healthz, "/metrics": self._metrics, "/api/session": self._session,
                                "/": self._static, "/static/": self._static, **self.extra_http}
                 self.http = await HttpWsServer(host, port, routes, http_routes, max_size=http_cfg["max_message"],
-                                               authorize=self._authorize).start()
+                                               authorize=self._authorize, admit=self._admit).start()
 
             binds.append(("http.listen", http, f"{host}:{port}"))
         return binds

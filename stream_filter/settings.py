@@ -115,6 +115,34 @@ def _token(v: Any, key: str) -> Any:
     return v
 
 
+def _server_names(v: Any, key: str) -> Any:
+    """Host names (or addresses) the HTTP service may be reached by, besides loopback: a ``Host`` header
+    naming anything else is refused (DNS rebinding). No scheme, port, path or wildcard."""
+    items = [v] if isinstance(v, str) else v
+    allowed = 'a list of host names or addresses, e.g. ["show.example", "192.168.1.20"] (no scheme or port)'
+    if not isinstance(items, list):
+        raise ConfigError(key, v, allowed)
+    out = []
+    for x in items:
+        name = host_name(x) if isinstance(x, str) else ""
+        if not _valid_server_name(name):
+            raise ConfigError(key, x, allowed)
+        out.append(name)
+    return out
+
+
+def _valid_server_name(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+        return True
+    except ValueError:
+        pass
+    labels = name.split(".")
+    return 0 < len(name) <= 253 and all(
+        0 < len(label) <= 63 and label[0] != "-" and label[-1] != "-"
+        and all(c.isascii() and (c.isalnum() or c in "-_") for c in label) for label in labels)
+
+
 def _origins(v: Any, key: str) -> Any:
     items = [v] if isinstance(v, str) else v
     if not isinstance(items, list) or not all(
@@ -220,6 +248,9 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         "token": ("", _token),
         # web pages from other origins allowed to use the WebSocket routes (the page served here always is)
         "origins": ([], _origins),
+        # names this service may be reached by besides loopback (the Host header; DNS rebinding). A request
+        # naming any other host is refused with 421 on every route.
+        "hosts": ([], _server_names),
     },
     "control": {
         # OSC control surface (TouchOSC, QLab, Companion): /stream_filter/<performer|*>/<filter>/<param>

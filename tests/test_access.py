@@ -74,7 +74,7 @@ async def test_with_a_token_requests_without_it_are_refused() -> None:
             with pytest.raises(InvalidStatus):
                 async with connect(base + path, additional_headers={"Authorization": "Bearer nope-nope-nope"}):
                     pass
-        assert svc.access.refused == {"origin": 0, "token": 12}
+        assert svc.access.refused == {"header": 0, "host": 0, "origin": 0, "token": 12}
         # with it: as a query parameter (browsers) or a bearer header (everything else)
         async with connect(f"{base}/ws/control?token={TOKEN}") as ws:
             await ws.send(json.dumps({"id": 1, "op": "list"}))
@@ -155,9 +155,10 @@ async def test_pages_from_other_sites_cannot_use_the_websockets() -> None:
             async with connect(f"ws://{host}:{port}/ws/control", origin=origin) as ws:  # type: ignore[arg-type]
                 await ws.send(json.dumps({"id": 1, "op": "list"}))
                 assert json.loads(await asyncio.wait_for(ws.recv(), 5))["ok"]
-        assert svc.access.refused == {"origin": 3, "token": 0}
+        assert svc.access.refused == {"header": 0, "host": 0, "origin": 3, "token": 0}
     with pytest.raises(ConfigError, match=r"http\.origins"):
         load_config(extra={"http": {"origins": ["console.example"]}})
+
 
 @pytest.mark.parametrize("value", ["12345678901", "1234567.891", "true", '["abcdefgh1234"]', '{k = "abcdefgh1234"}',
                                    "2024-01-02T03:04:05"])
