@@ -295,3 +295,209 @@ async def test_a_spray_of_malformed_datagrams_from_many_ports_writes_one_short_l
     lines = [r.getMessage() for r in caplog.records if r.name == "stream_filter.input"]
     assert len(lines) == 1 and len(lines[0]) < 500, lines[:2]
 
+
+# -- the VMC sender: bound where its targets are reached from, answering only them -----------------------
+def _local_address(family: int, probe: str) -> str | None:
+    """This machine's address on the route to ``probe`` (no packet is sent), if it has one beyond loopback."""
+    import ipaddress
+    import socket
+
+    with socket.socket(family, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect((probe, 9))
+        except OSError:
+            return None
+        addr = str(s.getsockname()[0])
+    return None if ipaddress.ip_address(addr).is_loopback else addr
+
+
+async def _stream(svc: object, count: int, t0: float = 0.0) -> None:
+    import math
+    import socket
+
+    from protocols.vmc import osc
+    from protocols.vmc.codec import BLEND_APPLY, BONE, TIME
+
+    to = svc.endpoints["vmc_in"][0]  # type: ignore[attr-defined]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for i in range(count):
+            s.sendto(osc.encode_bundle([
+                osc.encode_message(TIME, [t0 + i / 60]),
+                osc.encode_message(BONE, ["Hips", 0.0, 1.0, 0.0, 0.0, math.sin(i / 20), 0.0, math.cos(i / 20)]),
+                osc.encode_message(BLEND_APPLY)]), to)
+            await asyncio.sleep(1 / 120)
+
+
+def _bone_frames(datagrams: list[tuple[bytes, tuple[str, int]]]) -> tuple[int, int]:
+    from netutil import StrictReceiver
+
+    strict = StrictReceiver()
+    for d, _ in datagrams:
+        strict.feed(d)
+    return len(strict.frames), sum(1 for f in strict.frames if "Hips" in f)
+
+
+async def test_the_vmc_sender_binds_loopback_when_its_targets_are_loopback(caplog: pytest.LogCaptureFixture) -> None:
+    """Bound to 0.0.0.0, the sender's port was open to the network: whatever another host sent it was
+    received and decoded (and logged). Bound to loopback, nothing is there for another host to reach."""
+    import socket
+
+    from netutil import UdpReceiver
+
+    from protocols.vmc import osc
+    from protocols.vmc.codec import SET_REQ
+
+    caplog.set_level(logging.INFO)
+    rx = UdpReceiver().start()
+    try:
+        async with running_service("neutral", targets=[rx.addr], sets=("chain=[]",)) as svc:
+            await _stream(svc, 10)
+            await rx.wait_for(10)
+            port = rx.datagrams[-1][1][1]
+            lan = _local_address(socket.AF_INET, "192.0.2.1") or _local_address(socket.AF_INET, "10.255.255.1")
+            if lan is None:
+                pytest.skip("no address beyond loopback to send from")
+            # another host's view: the sender's port at this machine's LAN address
+            await asyncio.sleep(0.2)
+            before = len(rx.datagrams)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+                stranger.bind((lan, 0))
+                for _ in range(3):
+                    stranger.sendto(osc.encode_message(SET_REQ), (lan, port))
+                    stranger.sendto(b"\x00not osc", (lan, port))
+            await asyncio.sleep(0.3)
+            assert not [r.getMessage() for r in caplog.records if lan in r.getMessage()]  # nothing arrived
+            assert len(rx.datagrams) == before
+            bound = svc.vmc_sink.sender.local_addresses
+            assert bound and all(h == "127.0.0.1" for h, _ in bound), bound
+            assert svc.vmc_sink.refused == 0
+    finally:
+        rx.close()
+
+
+async def test_only_target_hosts_may_talk_back(caplog: pytest.LogCaptureFixture) -> None:
+    """127.0.0.2 reaches a socket bound to 127.0.0.1 — it is loopback, but it is not the target: what it
+    sends is refused before any decoding (counted, one line), and changes nothing."""
+    import socket
+
+    from netutil import UdpReceiver
+
+    from protocols.vmc import osc
+    from protocols.vmc.codec import SET_PERIOD, SET_REQ
+
+    caplog.set_level(logging.INFO)
+    rx = UdpReceiver().start()
+    try:
+        async with running_service("neutral", targets=[rx.addr], sets=("chain=[]",)) as svc:
+            await _stream(svc, 10)
+            await rx.wait_for(10)
+            relay = rx.datagrams[-1][1]
+            await asyncio.sleep(0.2)
+            before_stranger = len(rx.datagrams)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger:
+                stranger.bind(("127.0.0.2", 0))
+                stranger.sendto(osc.encode_message(SET_PERIOD, [1, 1, 1000, 1, 1, 1]), relay)  # bones: never
+                stranger.sendto(osc.encode_message(SET_REQ), relay)
+                for _ in range(5):
+                    stranger.sendto(b"\x00garbage", relay)
+            await asyncio.sleep(0.3)
+            stranger_lines = [r.getMessage() for r in caplog.records if "127.0.0.2" in r.getMessage()]
+            assert len(stranger_lines) == 1 and stranger_lines[0].startswith("vmc reply 127.0.0.2:"), stranger_lines
+            assert ": refused: not from a VMC target" in stranger_lines[0]  # not decoded: not "malformed"
+            resent = before = len(rx.datagrams)
+            await _stream(svc, 20, t0=1.0)
+            await asyncio.sleep(0.3)
+            frames, with_bones = _bone_frames(rx.datagrams[before:])
+            assert frames >= 19 and with_bones == frames  # the period did not change
+            assert resent == before_stranger  # and nothing was resent
+            assert svc.vmc_sink.refused == 7
+            # the target itself still may (from any port of its host)
+            before = len(rx.datagrams)
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as target_host:
+                target_host.bind(("127.0.0.1", 0))
+                target_host.sendto(osc.encode_message(SET_REQ), relay)
+            await rx.wait_for(before + 1, 5)
+            assert _bone_frames(rx.datagrams[before:])[1] >= 1
+    finally:
+        rx.close()
+
+
+async def test_a_target_given_by_name_is_answered_by_its_address() -> None:
+    """``localhost:PORT`` is sent to 127.0.0.1, so its Set/Period comes from 127.0.0.1: matching the
+    reply's address against the configured *name* ignored every receiver configured by name."""
+    from netutil import UdpReceiver
+
+    from protocols.vmc import osc
+    from protocols.vmc.codec import SET_PERIOD
+
+    rx = UdpReceiver().start()
+    try:
+        async with running_service("neutral", targets=[f"localhost:{rx.port}"], sets=("chain=[]",)) as svc:
+            await _stream(svc, 10)
+            await rx.wait_for(10)
+            rx.reply(osc.encode_message(SET_PERIOD, [1, 1, 3, 1, 1, 1]), rx.datagrams[-1][1])
+            await asyncio.sleep(0.2)
+            before = len(rx.datagrams)
+            await _stream(svc, 30, t0=1.0)
+            await asyncio.sleep(0.3)
+            frames, with_bones = _bone_frames(rx.datagrams[before:])
+            assert frames >= 29 and 8 <= with_bones <= 12
+    finally:
+        rx.close()
+
+
+async def test_targets_behind_different_interfaces_get_a_socket_each() -> None:
+    import socket
+
+    from netutil import UdpReceiver
+
+    lan = _local_address(socket.AF_INET, "192.0.2.1") or _local_address(socket.AF_INET, "10.255.255.1")
+    if lan is None:
+        pytest.skip("no address beyond loopback")
+    rx = UdpReceiver().start()
+    far = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    far.bind((lan, 0))
+    far.settimeout(5)
+    try:
+        far_addr = f"{lan}:{far.getsockname()[1]}"
+        async with running_service("neutral", targets=[rx.addr, far_addr], sets=("chain=[]",)) as svc:
+            bound = sorted(h for h, _ in svc.vmc_sink.sender.local_addresses)
+            assert bound == sorted(["127.0.0.1", lan]), bound
+            await _stream(svc, 20)
+            await rx.wait_for(5)
+            _, src = await asyncio.to_thread(far.recvfrom, 65536)
+            assert src[0] == lan and rx.datagrams[-1][1][0] == "127.0.0.1"
+            assert src[1] != rx.datagrams[-1][1][1]  # two sockets
+    finally:
+        rx.close()
+        far.close()
+
+
+async def test_an_ipv6_loopback_target_is_sent_from_ipv6_loopback() -> None:
+    import socket
+
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6")
+    rx = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("::1", 0))
+    except OSError:
+        rx.close()
+        pytest.skip("no IPv6 loopback")
+    rx.settimeout(5)
+    try:
+        async with running_service("neutral", targets=[f"[::1]:{rx.getsockname()[1]}"], sets=("chain=[]",)) as svc:
+            assert [h for h, _ in svc.vmc_sink.sender.local_addresses] == ["::1"]
+            await _stream(svc, 20)
+            _, src = await asyncio.to_thread(rx.recvfrom, 65536)
+            assert src[0] == "::1"
+    finally:
+        rx.close()
+
+
+async def test_a_target_that_does_not_resolve_is_an_error_naming_the_setting() -> None:
+    from stream_filter.errors import UsageError
+
+    with pytest.raises(UsageError, match=r"no-such-host\.invalid:39539 \(vmc\.targets\)"):
+        async with running_service("neutral", targets=["no-such-host.invalid:39539"]):
+            pass

@@ -10,11 +10,14 @@ raised (``SO_RCVBUF``) because on this kind of VM loss under host stalls is set 
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import socket
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
+
+from stream_filter.errors import UsageError
 
 __all__ = ["UdpListener", "UdpSender", "TokenBucket", "ListenerStats", "set_rcvbuf"]
 
@@ -159,17 +162,83 @@ class UdpListener:
 
 
 class UdpSender:
-    """One socket sending to any address; what comes back to it (a receiver's ``Set/Period`` or
-    ``Set/Req``) is handed to ``on_reply``."""
+    """Sends datagrams; what comes back to its sockets (a receiver's ``Set/Period`` or ``Set/Req``) is handed
+    to ``on_reply`` with the sender's address.
 
-    def __init__(self, on_reply: Callable[[bytes, Address], None] | None = None, host: str = "0.0.0.0") -> None:
+    Two ways to bind:
+
+    * ``UdpSender(host="0.0.0.0")`` (the default, for tools such as ``replay``): one socket bound to
+      ``host``, sending anywhere.
+    * ``UdpSender(destinations={addr: key})`` (the relay's sink): every destination is resolved once at
+      :meth:`start` and sent from a socket bound to the local address it is reached from — loopback for a
+      loopback destination, else the address of the interface the routing table picks for it (a connected
+      UDP socket's ``getsockname``: the kernel chooses, no packet is sent) — one socket per distinct local
+      address. Nothing is bound to the wildcard while a route exists, so only what can reach those
+      addresses can talk back at all; :attr:`peers` holds the destination hosts, so that the owner can
+      ignore everybody else. ``key`` names the setting a destination came from, for errors.
+      A destination that is not declared is not sent to (counted in :attr:`errors`).
+    """
+
+    def __init__(self, on_reply: Callable[[bytes, Address], None] | None = None, host: str = "0.0.0.0",
+                 destinations: Mapping[Address, str] | None = None) -> None:
         self.on_reply = on_reply
         self.host = host
+        self.destinations = dict(destinations) if destinations is not None else None
         self.sent = 0
         self.errors = 0
-        self._transport: asyncio.DatagramTransport | None = None
+        self.peers: set[str] = set()  # the destinations' addresses, as ipaddress spells them
+        self.unrouted: list[Address] = []  # destinations without a route at start: sent from the wildcard
+        self._transports: list[asyncio.DatagramTransport] = []
+        self._default: asyncio.DatagramTransport | None = None
+        self._routes: dict[Address, tuple[asyncio.DatagramTransport, Any]] = {}
 
     async def start(self) -> UdpSender:
+        if self.destinations is None:
+            self._default = await self._open(socket.AF_INET6 if ":" in self.host else socket.AF_INET,
+                                             (self.host, 0))
+            return self
+        loop = asyncio.get_running_loop()
+        by_local: dict[tuple[int, str], asyncio.DatagramTransport] = {}
+        for dest, key in self.destinations.items():
+            family, sockaddr = await self._resolve(loop, dest, key)
+            local = self._local_for(family, sockaddr)
+            if local is None:
+                self.unrouted.append(dest)
+                local = "::" if family == socket.AF_INET6 else "0.0.0.0"
+            transport = by_local.get((family, local))
+            if transport is None:
+                transport = by_local[(family, local)] = await self._open(family, (local, 0))
+            self._routes[dest] = (transport, sockaddr)
+            self.peers.add(_canonical(sockaddr[0]))
+        return self
+
+    @staticmethod
+    async def _resolve(loop: asyncio.AbstractEventLoop, dest: Address, key: str) -> tuple[int, Any]:
+        """The destination's first address, IPv4 preferred (what an IPv4 socket reached before)."""
+        host, port = dest
+        try:
+            infos = await loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        except OSError as e:
+            raise UsageError(f"cannot send VMC to {host}:{port} ({key}): {e.strerror or e}") from None
+        infos = [i for i in infos if i[0] in (socket.AF_INET, socket.AF_INET6)]
+        if not infos:
+            raise UsageError(f"cannot send VMC to {host}:{port} ({key}): no IPv4 or IPv6 address")
+        infos.sort(key=lambda i: i[0] != socket.AF_INET)
+        return int(infos[0][0]), infos[0][4]
+
+    @staticmethod
+    def _local_for(family: int, sockaddr: Any) -> str | None:
+        """The local address the kernel would send from to ``sockaddr``; ``None`` without a route."""
+        if ipaddress.ip_address(sockaddr[0].split("%", 1)[0]).is_loopback:
+            return "::1" if family == socket.AF_INET6 else "127.0.0.1"
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.connect(sockaddr)  # UDP: picks a route and a source address, sends nothing
+            except OSError:
+                return None
+            return str(probe.getsockname()[0])
+
+    async def _open(self, family: int, local: tuple[str, int]) -> asyncio.DatagramTransport:
         loop = asyncio.get_running_loop()
         owner = self
 
@@ -181,24 +250,67 @@ class UdpSender:
             def error_received(self, exc: Exception) -> None:  # ICMP port unreachable on loopback
                 owner.errors += 1
 
-        transport, _ = await loop.create_datagram_endpoint(Reply, local_addr=(self.host, 0))
-        self._transport = transport
-        return self
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.bind(local)
+            sock.setblocking(False)
+            transport, _ = await loop.create_datagram_endpoint(Reply, sock=sock)
+        except BaseException:
+            sock.close()
+            raise
+        self._transports.append(transport)
+        return transport
 
     @property
     def port(self) -> int:
-        assert self._transport is not None
-        return int(self._transport.get_extra_info("sockname")[1])
+        return self.local_addresses[0][1]
+
+    @property
+    def local_addresses(self) -> list[Address]:
+        """Where each socket is bound (and so where receivers' replies go)."""
+        out = []
+        for t in self._transports:
+            name = t.get_extra_info("sockname")
+            out.append((str(name[0]), int(name[1])))
+        return out
+
+    def destinations_of(self, addr: Address) -> list[Address]:
+        """The declared destinations a datagram from ``addr`` comes from: the one at that address and port,
+        else every one on that host (receivers often answer from another port); empty for a stranger."""
+        host = _canonical(addr[0])
+        if host not in self.peers:
+            return []
+        exact = [d for d, (_, to) in self._routes.items() if _canonical(to[0]) == host and to[1] == addr[1]]
+        return exact or [d for d, (_, to) in self._routes.items() if _canonical(to[0]) == host]
 
     def send(self, data: Any, addr: Address) -> None:
-        if self._transport is None or self._transport.is_closing():
+        route = self._routes.get(addr)
+        if route is not None:
+            transport, to = route
+        elif self._default is not None:
+            transport, to = self._default, addr
+        else:  # not a declared destination
+            self.errors += 1
+            return
+        if transport.is_closing():
             return
         try:
-            self._transport.sendto(data, addr)
+            transport.sendto(data, to)
             self.sent += 1
         except OSError:
             self.errors += 1
 
     def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
+        for t in self._transports:
+            t.close()
+
+
+def _canonical(host: str) -> str:
+    """An address as :mod:`ipaddress` spells it (IPv4-mapped IPv6 as IPv4), to compare senders with."""
+    try:
+        addr = ipaddress.ip_address(host.split("%", 1)[0])
+    except ValueError:
+        return host
+    if isinstance(addr, ipaddress.IPv6Address) and addr.ipv4_mapped is not None:
+        addr = addr.ipv4_mapped
+    return str(addr)

@@ -160,15 +160,22 @@ class VmcSink:
     def __init__(self, settings: dict[str, Any], log: RateLimitedLog) -> None:
         self.settings = settings
         self.log = log
-        self.sender = UdpSender(self._reply)
         self.default_targets: list[Address] = list(settings["targets"])
         self.routes: dict[str, list[Address]] = dict(settings["routes"])
+        # sent from the local address each target is reached from (loopback for loopback), never the wildcard
+        destinations = {a: "vmc.targets" for a in self.default_targets}
+        for pid, addrs in self.routes.items():
+            destinations.update({a: f"vmc.routes.{pid}" for a in addrs if a not in destinations})
+        self.sender = UdpSender(self._reply, destinations=destinations)
         self._targets: dict[Address, _Target] = {}
         self.opts = EncoderOptions(settings["bundling"], settings["max_datagram"], settings["ok_every"])
         self.passed = 0
+        self.refused = 0  # datagrams to the sender from hosts that are not targets: ignored
 
     async def start(self) -> None:
         await self.sender.start()
+        for host, port in self.sender.unrouted:
+            self.log.warn(f"vmc out {host}:{port}", "no route", "sending from the wildcard address until restarted")
 
     def targets_for(self, pid: str) -> list[Address]:
         return self.routes.get(pid, self.default_targets)
@@ -221,14 +228,20 @@ class VmcSink:
             self.passed += 1
 
     def _reply(self, data: bytes, addr: Address) -> None:
-        """A receiver talking back: Set/Period divisors or a Set/Req resend."""
+        """A receiver talking back: Set/Period divisors or a Set/Req resend — from a target's host only
+        (anyone who can reach the sender's address could send one)."""
+        senders = self.sender.destinations_of(addr)
+        if not senders:
+            self.refused += 1
+            self.log.warn(f"vmc reply {addr[0]}:{addr[1]}", "refused", "not from a VMC target; ignored")
+            return
         try:
             packet = osc.decode(data)
         except DecodeError as e:
             self.log.warn(f"vmc reply {addr[0]}:{addr[1]}", "malformed datagram", str(e))
             return
         for m in osc.iter_messages(packet.root):
-            hits = [a for a in self._targets if a == addr] or [a for a in self._targets if a[0] == addr[0]]
+            hits = [a for a in senders if a in self._targets]
             if m.address == SET_PERIOD and m.tags == "iiiiii":
                 for a in hits:
                     self._targets[a].period = [max(1, int(x)) for x in m.args]
