@@ -198,16 +198,20 @@ class UdpSender:
                                              (self.host, 0))
             return self
         loop = asyncio.get_running_loop()
-        by_local: dict[tuple[int, str], asyncio.DatagramTransport] = {}
+        by_local: dict[tuple[Any, ...], asyncio.DatagramTransport] = {}
         for dest, key in self.destinations.items():
             family, sockaddr = await self._resolve(loop, dest, key)
             local = self._local_for(family, sockaddr)
             if local is None:
                 self.unrouted.append(dest)
-                local = "::" if family == socket.AF_INET6 else "0.0.0.0"
-            transport = by_local.get((family, local))
+                local = ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0)
+            transport = by_local.get(local)
             if transport is None:
-                transport = by_local[(family, local)] = await self._open(family, (local, 0))
+                try:
+                    transport = by_local[local] = await self._open(family, local)
+                except OSError as e:
+                    raise UsageError(f"cannot send VMC to {dest[0]}:{dest[1]} ({key}): cannot bind {local[0]}: "
+                                     f"{e.strerror or e}") from None
             self._routes[dest] = (transport, sockaddr)
             self.peers.add(_canonical(sockaddr[0]))
         return self
@@ -227,18 +231,20 @@ class UdpSender:
         return int(infos[0][0]), infos[0][4]
 
     @staticmethod
-    def _local_for(family: int, sockaddr: Any) -> str | None:
-        """The local address the kernel would send from to ``sockaddr``; ``None`` without a route."""
+    def _local_for(family: int, sockaddr: Any) -> tuple[Any, ...] | None:
+        """Where to bind to send to ``sockaddr`` (port 0; an IPv6 link-local address keeps its scope): the
+        local address the kernel would send from. ``None`` without a route."""
         if ipaddress.ip_address(sockaddr[0].split("%", 1)[0]).is_loopback:
-            return "::1" if family == socket.AF_INET6 else "127.0.0.1"
+            return ("::1", 0) if family == socket.AF_INET6 else ("127.0.0.1", 0)
         with socket.socket(family, socket.SOCK_DGRAM) as probe:
             try:
                 probe.connect(sockaddr)  # UDP: picks a route and a source address, sends nothing
             except OSError:
                 return None
-            return str(probe.getsockname()[0])
+            name = probe.getsockname()
+        return (str(name[0]), 0, *name[2:])
 
-    async def _open(self, family: int, local: tuple[str, int]) -> asyncio.DatagramTransport:
+    async def _open(self, family: int, local: tuple[Any, ...]) -> asyncio.DatagramTransport:
         loop = asyncio.get_running_loop()
         owner = self
 
