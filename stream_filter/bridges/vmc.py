@@ -204,7 +204,7 @@ class _Target:
     # Set/Period divisors: status, root, bone, blend, camera, devices (VMC protocol)
     period: list[int] = field(default_factory=lambda: [1, 1, 1, 1, 1, 1])
     count: int = 0
-    last: tuple[Performer, Frame] | None = None
+    last: tuple[Performer, Frame, Any, Any, float, tuple[int, ...]] | None = None  # what went out last (Set/Req)
 
 
 class VmcSink:
@@ -212,18 +212,26 @@ class VmcSink:
 
     name = "vmc"
 
-    def __init__(self, settings: dict[str, Any], log: RateLimitedLog) -> None:
+    def __init__(self, settings: dict[str, Any], log: RateLimitedLog, faults: Faults | None = None) -> None:
         self.settings = settings
         self.log = log
-        self.sender = UdpSender(self._reply)
+        self.faults = faults
         self.default_targets: list[Address] = list(settings["targets"])
         self.routes: dict[str, list[Address]] = dict(settings["routes"])
+        # sent from the local address each target is reached from (loopback for loopback), never the wildcard
+        destinations = {a: "vmc.targets" for a in self.default_targets}
+        for pid, addrs in self.routes.items():
+            destinations.update({a: f"vmc.routes.{pid}" for a in addrs if a not in destinations})
+        self.sender = UdpSender(self._reply, destinations=destinations)
         self._targets: dict[Address, _Target] = {}
         self.opts = EncoderOptions(settings["bundling"], settings["max_datagram"], settings["ok_every"])
         self.passed = 0
+        self.refused = 0  # datagrams to the sender from hosts that are not targets: ignored
 
     async def start(self) -> None:
         await self.sender.start()
+        for host, port in self.sender.unrouted:
+            self.log.warn(f"vmc out {host}:{port}", "no route", "sending from the wildcard address until restarted")
 
     def targets_for(self, pid: str) -> list[Address]:
         return self.routes.get(pid, self.default_targets)
@@ -275,7 +283,7 @@ class VmcSink:
         )
         for d in dgs:
             self.sender.send(d, addr)
-        tg.last = (performer, f)
+        tg.last = (performer, f, sent, names, t_rel, status)
 
     def passthrough(self, pid: str, raw: bytes) -> None:
         """A message the filters do not own (camera, devices, /VMC/Thru/...), forwarded unchanged."""
@@ -284,14 +292,28 @@ class VmcSink:
             self.passed += 1
 
     def _reply(self, data: bytes, addr: Address) -> None:
-        """A receiver talking back: Set/Period divisors or a Set/Req resend."""
+        """A receiver talking back: Set/Period divisors or a Set/Req resend — from a target's host only
+        (anyone who can reach the sender's address could send one). A fault boundary: it runs in the
+        socket's callback, where an exception would be lost to the event loop's handler."""
+        try:
+            self._handle_reply(data, addr)
+        except Exception as e:
+            if self.faults is not None:
+                self.faults.record("vmc-reply", e, f"from {addr[0]}:{addr[1]}")
+
+    def _handle_reply(self, data: bytes, addr: Address) -> None:
+        senders = self.sender.destinations_of(addr)
+        if not senders:
+            self.refused += 1
+            self.log.warn(f"vmc reply {addr[0]}:{addr[1]}", "refused", "not from a VMC target; ignored")
+            return
         try:
             packet = osc.decode(data)
         except DecodeError as e:
             self.log.warn(f"vmc reply {addr[0]}:{addr[1]}", "malformed datagram", str(e))
             return
         for m in osc.iter_messages(packet.root):
-            hits = [a for a in self._targets if a == addr] or [a for a in self._targets if a[0] == addr[0]]
+            hits = [a for a in senders if a in self._targets]
             if m.address == SET_PERIOD and m.tags == "iiiiii":
                 for a in hits:
                     self._targets[a].period = [max(1, int(x)) for x in m.args]
@@ -299,10 +321,7 @@ class VmcSink:
                 for a in hits:
                     tg = self._targets[a]
                     if tg.last is not None:
-                        perf, f = tg.last
-                        ex = perf.extras
-                        self._send(tg, a, perf, f, ex["sent"], ex.get("wire_names") or list(f.layout.skeleton.names),
-                                   f.time - (perf.started or 0.0), tuple(ex.get("status") or (1, 3, 0, 1)), True)
+                        self._send(tg, a, *tg.last, True)
 
     def close(self) -> None:
         self.sender.close()
