@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean docs deps
+.PHONY: demo test bench lint clean docs deps soak
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python 3.11+ is needed (set PYTHON=...)")'
@@ -35,6 +35,10 @@ deps:
 
 test: lint deps
 	$(BIN)/pytest
+
+# 10 minutes: 8 performers and 4 subscribers; memory slope and frames in = frames out (not part of make test)
+soak: $(STAMP)
+	$(BIN)/python tests/soak.py --minutes 10
 
 bench: $(STAMP)
 	$(BIN)/stream-filter bench --json bench-results.json

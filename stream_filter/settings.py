@@ -222,6 +222,9 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         # 48 chunked performers
         "rcvbuf": (16 * 1024 * 1024, _number(0, 256 * 1024 * 1024, integer=True)),
         "allow": ([], _hosts),  # empty: any source; else only these hosts may send VMC (UDP has no token)
+        # blend-shape names a performer may have (ARKit's 52 and VRM's presets fit): a sender inventing
+        # names would otherwise grow every frame and rebuild the pipeline at each new one
+        "max_blendshapes": (128, _number(0, 1024, integer=True)),
     },
     "mqtt": {
         "broker": ("", _optional_endpoint("127.0.0.1")),  # HOST:PORT; empty: MQTT off
