@@ -1,0 +1,547 @@
+"""Humanoid role mapping: which joint of a skeleton is the pelvis, a knee, a wrist, ... on any rig.
+
+The motion-quality measures (``../shared/docs/QUALITY-MEASURES.md``) speak of body parts — forearm points,
+the torso polyline, thighs, feet — so they need the semantic joints of whatever skeleton a take uses.
+:func:`map_rig` finds them once per skeleton (per-joint Python at mapping time; the measures themselves
+are vectorised over frames):
+
+* **Names first, where they are unambiguous.** :func:`~stream_filter.weights.split_side` and
+  :func:`~stream_filter.weights.body_part` read CMU/MotionBuilder (``LeftUpLeg``, ``LHipJoint``), Unity
+  ``HumanBodyBones`` and VRM (``LeftUpperLeg``, ``leftLowerArm``), 3ds Max Biped (``Bip01 L Calf``) and
+  3ds Max/Biovision (``LeftHip``, ``LeftKnee``, ``LeftCollar``), Blender/Rigify (``thigh.L``, ``shin.L``,
+  ``upper_arm.R``) and ``_l``/``_r`` suffixes. Only the limb ends (hand, foot), the head, neck and pelvis
+  are taken from names alone.
+* **The hierarchy for the rest.** From each hand (foot) the mapper walks up towards the spine and groups
+  the joints by rest position (zero-length joints such as CMU's ``LHipJoint`` share their parent's;
+  twist/roll helpers are part of their bone): the next position above the wrist is the elbow, then the
+  shoulder, then the clavicle if the arm has one; above the ankle the knee, then the hip. Names confirm
+  and settle what position alone cannot: ``LeftShoulder`` is the clavicle under CMU's and Unity's
+  naming but the upper arm under a ``LeftCollar``; a run of joints all named forearm is one bone.
+  Bone lengths must be plausible (upper and lower limb within a factor of 3 of each other).
+* **Sides** come from names; where a rig has none, from the rest pose: which side of the body a limb is
+  on, with the skeleton's handedness (``convention``: Unity is left-handed, BVH right-handed) and its
+  forward direction (where the toes point; else the convention's +Z).
+* **End points** (the hand's end, the toe end, the head's end) are joints where the rig has them (the
+  middle or farthest finger knuckle, a ``toe_end``/``Toe0Nub``/``HeadTop_End`` joint) and are otherwise
+  extrapolated rigidly from the last joint (:class:`EndPoint`): the hand by 0.4 forearm lengths along
+  the forearm, the toe by half the foot bone, forward, the head by the neck-to-head length.
+
+A rig that cannot be mapped is never guessed at: :attr:`Rig.missing` names every role not found,
+:meth:`Rig.lacks` says what a measure needs that the rig does not have, and :attr:`Rig.notes` says why.
+The rest pose is the skeleton's offsets with identity rotations, so every joint's rest frame is aligned
+with the world's and a rest-pose vector is valid as a local offset of any joint.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .pose import Skeleton
+from .weights import body_part, is_twist, split_side
+
+__all__ = [
+    "SIDES",
+    "ARM_ROLES",
+    "LEG_ROLES",
+    "CENTRE_ROLES",
+    "OPTIONAL_ROLES",
+    "FEATURES",
+    "EndPoint",
+    "Rig",
+    "map_rig",
+    "rest_positions",
+]
+
+F64 = NDArray[np.float64]
+
+SIDES: Final = ("left", "right")
+ARM_ROLES: Final = ("clavicle", "upper_arm", "forearm", "hand", "hand_end")
+LEG_ROLES: Final = ("thigh", "shin", "foot", "toe", "toe_end")
+CENTRE_ROLES: Final = ("pelvis", "neck", "head", "head_end")
+#: roles a rig may lack without losing a measure (the CMU clavicle is a zero-length joint; Unity's toes
+#: are optional bones; a missing toe end is extrapolated when the toe exists)
+OPTIONAL_ROLES: Final = frozenset(f"{s}_{r}" for s in SIDES for r in ("clavicle", "toe", "toe_end"))
+
+LEG_LENGTH_M: Final = 0.85  # QUALITY-MEASURES.md: s = (hip→ankle length) / 0.85 m
+
+
+def _both(*roles: str) -> tuple[str, ...]:
+    return tuple(f"{s}_{r}" for s in SIDES for r in roles)
+
+
+#: what each measure needs (roles per QUALITY-MEASURES.md "Points")
+FEATURES: Final[Mapping[str, tuple[str, ...]]] = {
+    "scale": _both("thigh", "shin", "foot"),
+    "torso_contact": ("pelvis", "neck", *_both("forearm", "hand", "hand_end")),
+    "thigh_contact": _both("hand", "hand_end", "thigh", "shin"),
+    "hinges": _both("thigh", "shin", "foot", "upper_arm", "forearm", "hand"),
+    "ankles_crossed": ("pelvis", *_both("foot")),
+    "heading": ("pelvis",),
+    "feet": _both("foot"),
+    "lag": ("pelvis", "head_end", *_both("hand", "foot")),
+    "amplitude": ("pelvis", "head_end", *_both("hand")),
+}
+
+_ARM_RANK: Final = {"hand": 0, "forearm": 1, "upper_arm": 2, "clavicle": 3}
+_LEG_RANK: Final = {"foot": 0, "shin": 1, "thigh": 2, "hip_side": 3}
+
+
+@dataclass(frozen=True, eq=False)
+class EndPoint:
+    """A point rigidly attached to ``joint``: its world position is ``p_joint + R_joint · offset``
+    (``offset`` in skeleton units, in the joint's local frame). ``how`` is ``"joint"`` (the point is a
+    joint of the rig, ``offset`` zero) or ``"extrapolated"``."""
+
+    joint: int
+    offset: F64
+    how: str
+
+
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """The semantic joints of one skeleton (see the module docstring).
+
+    ``roles`` maps role names — ``pelvis``, ``neck``, ``head`` and ``left_``/``right_`` + ``clavicle``,
+    ``upper_arm`` (the shoulder joint), ``forearm`` (elbow), ``hand`` (wrist), ``thigh`` (hip), ``shin``
+    (knee), ``foot`` (ankle), ``toe`` — to joint indices; ``ends`` holds ``head_end``, ``*_hand_end`` and
+    ``*_toe_end``. ``spine`` is the torso polyline's joints, pelvis to neck. ``up``, ``forward`` and
+    ``left`` are unit world vectors of the rest pose (forward and left horizontal). ``leg_length_m`` is
+    the mean hip→knee→ankle length in metres (NaN when the legs are missing).
+    """
+
+    skeleton: Skeleton
+    roles: Mapping[str, int]
+    ends: Mapping[str, EndPoint]
+    spine: tuple[int, ...]
+    missing: tuple[str, ...]
+    sides_from: str
+    up: F64
+    forward: F64
+    left: F64
+    leg_length_m: float
+    notes: tuple[str, ...] = field(default=())
+
+    def __getitem__(self, role: str) -> int:
+        return self.roles[role]
+
+    def __contains__(self, role: object) -> bool:
+        return role in self.roles or role in self.ends
+
+    def point(self, role: str) -> EndPoint:
+        """Any role as a point: a joint role is its joint with a zero offset."""
+        if role in self.ends:
+            return self.ends[role]
+        return EndPoint(self.roles[role], np.zeros(3), "joint")
+
+    def lacks(self, *roles: str) -> tuple[str, ...]:
+        """Which of ``roles`` this rig does not have (empty when it has them all)."""
+        return tuple(r for r in roles if r not in self)
+
+    def lacks_for(self, feature: str) -> tuple[str, ...]:
+        """Roles the measure ``feature`` (a key of :data:`FEATURES`) needs and this rig lacks."""
+        return self.lacks(*FEATURES[feature])
+
+    @property
+    def complete(self) -> bool:
+        """Every role but the optional ones (clavicles, toes, toe ends) was found."""
+        return all(r in OPTIONAL_ROLES for r in self.missing)
+
+    @property
+    def scale(self) -> float:
+        """``s`` of QUALITY-MEASURES.md: leg length over 0.85 m (1.0 when the legs are missing)."""
+        return self.leg_length_m / LEG_LENGTH_M if math.isfinite(self.leg_length_m) else 1.0
+
+    def name(self, role: str) -> str:
+        """The joint name a role maps to (``"-"`` when missing), end points as ``joint+offset``."""
+        if role in self.roles:
+            return self.skeleton.names[self.roles[role]]
+        if role in self.ends:
+            e = self.ends[role]
+            base = self.skeleton.names[e.joint]
+            return base if e.how == "joint" else f"{base}+{e.how}"
+        return "-"
+
+    def describe(self) -> str:
+        """One line per body part: the mapping as names, the missing roles and the notes."""
+        lines = [
+            "centre: " + ", ".join(f"{r}={self.name(r)}" for r in CENTRE_ROLES),
+            "spine: " + " > ".join(self.skeleton.names[j] for j in self.spine),
+        ]
+        for s in SIDES:
+            lines.append(f"{s} arm: " + ", ".join(f"{r}={self.name(f'{s}_{r}')}" for r in ARM_ROLES))
+            lines.append(f"{s} leg: " + ", ".join(f"{r}={self.name(f'{s}_{r}')}" for r in LEG_ROLES))
+        lines.append(f"sides from {self.sides_from}; s = {self.scale:.3f}")
+        if self.missing:
+            lines.append("missing: " + ", ".join(self.missing))
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def rest_positions(sk: Skeleton) -> F64:
+    """World positions ``(J, 3)`` of the rest pose (identity rotations, rest offsets), skeleton units."""
+    world = np.zeros((sk.n_joints, 3))
+    for i, p in enumerate(sk.parents):
+        world[i] = sk.offsets[i] + (world[p] if p >= 0 else 0.0)
+    return world
+
+
+def _unit(v: F64) -> F64 | None:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-12 else None
+
+
+class _Mapper:
+    """The state of one mapping run (see :func:`map_rig`)."""
+
+    def __init__(self, sk: Skeleton) -> None:
+        self.sk = sk
+        self.n = sk.n_joints
+        self.P = rest_positions(sk)
+        self.eps = 1e-9 * max(1.0, float(np.ptp(self.P, axis=0).max()) if self.n > 1 else 1.0)
+        parsed = [split_side(n) for n in sk.names]
+        self.side = [s for s, _ in parsed]
+        self.stem = [t for _, t in parsed]
+        self.part = [body_part(n) for n in sk.names]
+        self.twist = [is_twist(n) for n in sk.names]
+        self.children: list[list[int]] = [[] for _ in range(self.n)]
+        for i, p in enumerate(sk.parents):
+            if p >= 0:
+                self.children[p].append(i)
+        self.depth = [0] * self.n
+        for i, p in enumerate(sk.parents):
+            if p >= 0:
+                self.depth[i] = self.depth[p] + 1
+        up = np.zeros(3)
+        up[sk.up_axis] = 1.0
+        self.up = up
+        self.left_handed = sk.convention == "unity"
+        self.roles: dict[str, int] = {}
+        self.ends: dict[str, EndPoint] = {}
+        self.notes: list[str] = []
+
+    # hierarchy helpers --------------------------------------------------------------------------------
+    def ancestors(self, j: int) -> list[int]:
+        out = []
+        p = self.sk.parents[j]
+        while p >= 0:
+            out.append(p)
+            p = self.sk.parents[p]
+        return out
+
+    def is_ancestor_or_self(self, a: int, b: int) -> bool:
+        return a == b or a in self.ancestors(b)
+
+    def lca(self, joints: Sequence[int]) -> int | None:
+        common: set[int] | None = None
+        for j in joints:
+            chain = {j, *self.ancestors(j)}
+            common = chain if common is None else common & chain
+        if not common:
+            return None
+        return max(common, key=lambda k: self.depth[k])
+
+    def same_place(self, a: int, b: int) -> bool:
+        return float(np.linalg.norm(self.P[a] - self.P[b])) <= self.eps
+
+    def horizontal(self, v: F64) -> F64:
+        return v - self.up * float(v @ self.up)
+
+    def name(self, j: int) -> str:
+        return self.sk.names[j]
+
+    # names --------------------------------------------------------------------------------------------
+    def named(self, part: str, side: str | None = None, *, sided: bool | None = None) -> list[int]:
+        """Joints whose name says ``part`` (and ``side``), shallowest first."""
+        out = [j for j in range(self.n) if self.part[j] == part and not self.twist[j]
+               and (side is None or self.side[j] == side)
+               and (sided is None or (self.side[j] is not None) == sided)]
+        return sorted(out, key=lambda j: (self.depth[j], j))
+
+    # geometry ------------------------------------------------------------------------------------------
+    def forward_from(self, feet: Sequence[int]) -> F64:
+        """Rest forward: where the toes point (the first joint below each foot with a length), else +Z
+        of the convention."""
+        dirs = []
+        for f in feet:
+            toe = self.first_distinct_below(f)
+            if toe is not None:
+                h = _unit(self.horizontal(self.P[toe] - self.P[f]))
+                if h is not None:
+                    dirs.append(h)
+        fwd = _unit(np.sum(dirs, axis=0)) if dirs else None
+        if fwd is None:  # the conventions' facing: +Z for Y-up (BVH, Unity), -Y for Z-up (Blender)
+            fwd = np.array([0.0, -1.0, 0.0]) if self.sk.up_axis == 2 else np.array([0.0, 0.0, 1.0])
+            fwd = _unit(self.horizontal(fwd))
+            if fwd is None:
+                fwd = _unit(self.horizontal(np.array([1.0, 0.0, 0.0])))
+            assert fwd is not None
+        return fwd
+
+    def left_from(self, forward: F64) -> F64:
+        left = np.cross(self.up, forward)
+        return -left if self.left_handed else left
+
+    def first_distinct_below(self, j: int, prefer: Sequence[str] = ()) -> int | None:
+        """The nearest joints below ``j`` that are not at ``j``'s position (through zero-length joints and
+        twist helpers); the one whose name says one of ``prefer``, else the farthest."""
+        found: list[int] = []
+        stack = [c for c in self.children[j]]
+        while stack:
+            c = stack.pop()
+            if self.same_place(c, j):
+                stack.extend(self.children[c])
+            else:
+                found.append(c)
+        if not found:
+            return None
+        for part in prefer:
+            hits = [c for c in found if self.part[c] == part]
+            if hits:
+                return max(hits, key=lambda c: float(np.linalg.norm(self.P[c] - self.P[j])))
+        return max(found, key=lambda c: float(np.linalg.norm(self.P[c] - self.P[j])))
+
+    # limbs ---------------------------------------------------------------------------------------------
+    def limb_groups(self, end: int, stop: set[int]) -> list[list[int]]:
+        """From a limb's end joint up to (not into) ``stop`` — the spine — the joints grouped by rest
+        position, deepest first; twist helpers left out."""
+        path = [end] + [a for a in self.ancestors(end)]
+        cut = next((k for k, a in enumerate(path) if a in stop), len(path))
+        path = [j for j in path[:cut] if j == end or not self.twist[j]]
+        groups: list[list[int]] = []
+        for j in path:
+            if groups and self.same_place(groups[-1][-1], j):
+                groups[-1].append(j)
+            else:
+                groups.append([j])
+        return groups
+
+    def group_part(self, g: list[int]) -> str | None:
+        parts = [self.part[j] for j in g if self.part[j] is not None]
+        return parts[0] if parts else None
+
+    def pick(self, groups: list[list[int]], start: int, role: str, rank: Mapping[str, int]) -> tuple[int, int] | None:
+        """The group for ``role`` at or above ``groups[start]``: skip groups named for a part below it,
+        take the first compatible one (named for it, ``shoulder`` for either arm part above the forearm,
+        or unnamed), and of a run of groups all named for it the top one. Returns (joint, group index)."""
+        k = start
+        while k < len(groups):
+            part = self.group_part(groups[k])
+            if part in rank and rank[part] < rank[role]:
+                k += 1
+                continue
+            ok = part is None or part == role or (part == "shoulder" and role in ("upper_arm", "clavicle"))
+            if not ok:
+                return None
+            while part == role and k + 1 < len(groups) and self.group_part(groups[k + 1]) == role:
+                k += 1
+            return groups[k][0], k
+        return None
+
+    def map_limb(self, side: str, end: int, kind: str, stop: set[int]) -> None:
+        groups = self.limb_groups(end, stop)
+        if kind == "arm":
+            rank, order = _ARM_RANK, ("forearm", "upper_arm", "clavicle")
+            first = "hand"
+        else:
+            rank, order = _LEG_RANK, ("shin", "thigh")
+            first = "foot"
+        found = {first: end}
+        k = 1
+        for role in order:
+            got = self.pick(groups, k, role, rank)
+            if got is None:
+                break
+            found[role], k = got[0], got[1] + 1
+        mid, top = ("forearm", "upper_arm") if kind == "arm" else ("shin", "thigh")
+        if mid not in found or top not in found:
+            self.notes.append(f"{side} {kind}: no {mid if mid not in found else top} above "
+                              f"{self.name(end)} (joints up to the spine: "
+                              f"{', '.join(self.name(g[0]) for g in groups) or 'none'})")
+            return
+        lo = float(np.linalg.norm(self.P[end] - self.P[found[mid]]))
+        hi = float(np.linalg.norm(self.P[found[mid]] - self.P[found[top]]))
+        if lo <= self.eps or hi <= self.eps or not (1 / 3 <= lo / hi <= 3):
+            self.notes.append(f"{side} {kind}: implausible bone lengths {self.name(found[top])} "
+                              f"{hi:.3g}, {self.name(found[mid])} {lo:.3g} (units): not mapped")
+            return
+        for role, j in found.items():
+            self.roles[f"{side}_{role}"] = j
+            if self.part[j] not in (None, role) and not (self.part[j] == "shoulder" and role in ("upper_arm", "clavicle")):
+                self.notes.append(f"{side}_{role} is {self.name(j)}, whose name says {self.part[j]}")
+
+    # end points ----------------------------------------------------------------------------------------
+    def hand_end(self, side: str) -> None:
+        hand, fore = self.roles.get(f"{side}_hand"), self.roles.get(f"{side}_forearm")
+        if hand is None or fore is None:
+            return
+        along = self.P[hand] - self.P[fore]
+        cands = []
+        stack = [c for c in self.children[hand]]
+        while stack:  # the knuckles: first joint with a length on each branch, thumbs left out
+            c = stack.pop()
+            if self.twist[c] or self._thumb(c):
+                continue
+            if self.same_place(c, hand):
+                stack.extend(self.children[c])
+            else:
+                cands.append(c)
+        middle = [c for c in cands if "middle" in self.stem[c] or self.stem[c].startswith("finger2")]
+        if middle:
+            j = middle[0]
+        elif cands:
+            j = max(cands, key=lambda c: float((self.P[c] - self.P[hand]) @ along))
+        else:
+            self.ends[f"{side}_hand_end"] = EndPoint(hand, 0.4 * along, "extrapolated")
+            return
+        self.ends[f"{side}_hand_end"] = EndPoint(j, np.zeros(3), "joint")
+
+    def _thumb(self, j: int) -> bool:
+        s = self.stem[j]
+        return "thumb" in s or "pollex" in s or s.startswith("finger0")
+
+    def toe(self, side: str) -> None:
+        foot = self.roles.get(f"{side}_foot")
+        if foot is None:
+            return
+        toe = self.first_distinct_below(foot, prefer=("toe",))
+        if toe is None or self.part[toe] in ("heel", "finger"):
+            return
+        self.roles[f"{side}_toe"] = toe
+        end = self.first_distinct_below(toe, prefer=("toe_end", "toe"))
+        if end is not None:
+            self.ends[f"{side}_toe_end"] = EndPoint(end, np.zeros(3), "joint")
+            return
+        bone = self.P[toe] - self.P[foot]
+        ahead = _unit(self.horizontal(bone))
+        if ahead is not None:
+            self.ends[f"{side}_toe_end"] = EndPoint(toe, 0.5 * float(np.linalg.norm(bone)) * ahead, "extrapolated")
+
+    def head_end(self) -> None:
+        head = self.roles.get("head")
+        if head is None:
+            return
+        named = [c for c in range(self.n) if self.part[c] == "head_end" and head in self.ancestors(c)]
+        if named:
+            self.ends["head_end"] = EndPoint(min(named, key=lambda c: self.depth[c]), np.zeros(3), "joint")
+            return
+        below = [a for a in self.ancestors(head) if not self.same_place(a, head)]
+        v = self.P[head] - self.P[below[0]] if below else self.up * 0.1 / self.sk.unit_m
+        if float(np.linalg.norm(v)) <= self.eps:
+            v = self.up * 0.1 / self.sk.unit_m
+        self.ends["head_end"] = EndPoint(head, np.array(v, dtype=np.float64), "extrapolated")
+
+    # the whole run -------------------------------------------------------------------------------------
+    def run(self) -> Rig:
+        sk = self.sk
+        # head and neck (names)
+        heads = self.named("head", sided=False)
+        head = heads[0] if heads else None
+        if head is not None:
+            self.roles["head"] = head
+            necks = [a for a in self.ancestors(head) if self.part[a] == "neck" and self.side[a] is None]
+            if necks:
+                self.roles["neck"] = necks[-1]  # the shallowest: the neck's base
+            else:
+                below = [a for a in self.ancestors(head) if not self.same_place(a, head)]
+                if below:
+                    self.roles["neck"] = below[0]
+                    self.notes.append(f"no neck by name: the head's parent {self.name(below[0])} ends the torso")
+        else:
+            self.notes.append("no head by name")
+        spine_top = self.roles.get("neck", head)
+        stop = set() if spine_top is None else {spine_top, *self.ancestors(spine_top)}
+
+        # limb ends: names, then geometry for the sides names do not give
+        ends: dict[tuple[str, str], int] = {}
+        sides_from = "names"
+        feet_all = self.named("foot")
+        forward = self.forward_from(feet_all[:2] if len(feet_all) >= 2 else feet_all)
+        left = self.left_from(forward)
+        for part in ("hand", "foot"):
+            for s in SIDES:
+                c = [j for j in self.named(part, s) if j not in stop]
+                if c:
+                    ends[(s, part)] = c[0]
+            if (SIDES[0], part) not in ends or (SIDES[1], part) not in ends:
+                loose = [j for j in self.named(part, sided=False) if j not in stop]
+                taken = [ends[(s, part)] for s in SIDES if (s, part) in ends]
+                pool = taken + loose
+                if len(pool) >= 2:
+                    a, b = pool[0], pool[1]
+                    la, lb = float(self.P[a] @ left), float(self.P[b] @ left)
+                    if abs(la - lb) > self.eps:
+                        ends[("left", part)], ends[("right", part)] = (a, b) if la > lb else (b, a)
+                        sides_from = "geometry"
+                        self.notes.append(f"{part}s have no side in their names: left is "
+                                          f"{self.name(ends[('left', part)])} by the rest pose")
+            for s in SIDES:
+                if (s, part) not in ends:
+                    self.notes.append(f"no {s} {part} by name")
+        # names against geometry
+        for part in ("hand", "foot"):
+            if ("left", part) in ends and ("right", part) in ends:
+                d = float((self.P[ends[("left", part)]] - self.P[ends[("right", part)]]) @ left)
+                if d < 0:
+                    self.notes.append(f"the left {part} ({self.name(ends[('left', part)])}) is on the right "
+                                      f"in the rest pose ({'left' if self.left_handed else 'right'}-handed "
+                                      f"{sk.convention} frame, facing the toes): names kept")
+
+        # limbs up to the spine
+        for (s, part), j in sorted(ends.items()):
+            self.map_limb(s, j, "arm" if part == "hand" else "leg", stop)
+
+        # pelvis: the deepest pelvis-named common ancestor of both hips and the neck, else the hips' parent
+        thighs = [self.roles[f"{s}_thigh"] for s in SIDES if f"{s}_thigh" in self.roles]
+        need = thighs + ([spine_top] if spine_top is not None else [])
+        pelvis = None
+        if need:
+            named = [j for j in self.named("pelvis", sided=False)
+                     if all(self.is_ancestor_or_self(j, k) for k in need)]
+            if named:
+                pelvis = max(named, key=lambda j: self.depth[j])
+            elif len(thighs) == 2:
+                pelvis = self.lca(need)
+                if pelvis is not None:
+                    self.notes.append(f"no pelvis by name: the legs' common parent {self.name(pelvis)}")
+        if pelvis is not None:
+            self.roles["pelvis"] = pelvis
+        spine: tuple[int, ...] = ()
+        if pelvis is not None and spine_top is not None and self.is_ancestor_or_self(pelvis, spine_top):
+            chain = [spine_top] + self.ancestors(spine_top)
+            spine = tuple(reversed(chain[: chain.index(pelvis) + 1]))
+        elif pelvis is not None and spine_top is not None:
+            self.notes.append(f"the neck {self.name(spine_top)} is not below the pelvis {self.name(pelvis)}")
+            self.roles.pop("neck", None)
+
+        # the rest pose's left: from the hips where the rig has both (the names' sides), else geometry
+        if len(thighs) == 2:
+            lat = _unit(self.horizontal(self.P[self.roles["left_thigh"]] - self.P[self.roles["right_thigh"]]))
+            if lat is not None:
+                left = lat
+        for s in SIDES:
+            self.toe(s)
+            self.hand_end(s)
+        self.head_end()
+
+        leg = []
+        for s in SIDES:
+            if all(f"{s}_{r}" in self.roles for r in ("thigh", "shin", "foot")):
+                t, k, a = (self.roles[f"{s}_{r}"] for r in ("thigh", "shin", "foot"))
+                leg.append(float(np.linalg.norm(self.P[k] - self.P[t]) + np.linalg.norm(self.P[a] - self.P[k])))
+        leg_m = float(np.mean(leg)) * sk.unit_m if leg else math.nan
+
+        wanted = [*CENTRE_ROLES] + [f"{s}_{r}" for s in SIDES for r in (*ARM_ROLES, *LEG_ROLES)]
+        missing = tuple(r for r in wanted if r not in self.roles and r not in self.ends)
+        return Rig(sk, dict(self.roles), dict(self.ends), spine, missing, sides_from, self.up.copy(),
+                   forward, left, leg_m, tuple(self.notes))
+
+
+def map_rig(skeleton: Skeleton) -> Rig:
+    """Find the semantic joints of a humanoid skeleton (see the module docstring)."""
+    return _Mapper(skeleton).run()

@@ -1,0 +1,241 @@
+"""The CMU takes on other rigs: Blender/Rigify-named and 3ds Max-named skeletons with the same world motion.
+
+``blender_rig(clip)`` and ``max_rig(clip, style)`` rename the joints, re-root the hierarchy, change the
+units and — the point — change the **rest pose: arms hang down instead of the CMU T-pose**. Every
+joint's rest frame is rotated where needed (``A``, constant per joint), offsets are re-expressed
+(``offset' = A_parent⁻¹ · offset``) and so are the local rotations (``q' = W'_parent⁻¹ ⊗ W ⊗ A``, from the
+original world rotations ``W``), so the world motion is the original's exactly (the tests check 1e-9).
+Stylising these clips therefore shows whether a filter is body-safe on a rig that is not CMU's: the same
+take, another rest pose, other names, other units.
+
+* ``blender_rig``: metres, a static ``root`` bone at the origin and the ``pelvis`` carrying position
+  channels (BVH position channels on a non-root joint), ``thigh.L``, ``shin.L``, ``upper_arm.L``, …,
+  CMU's zero-length hip bones kept as ``pelvis.L``/``pelvis.R``; channel order XYZ.
+* ``max_rig(clip, "biped")``: centimetres, a ``Bip01`` root carrying the translation and the heading
+  (yaw) and ``Bip01 Pelvis`` the rest of the hips' rotation, ``Bip01 L Thigh``, ``Bip01 L Calf``, …,
+  the dead CMU hip joints folded away; channel order ZXY.
+* ``max_rig(clip, "classic")``: inches, the 3ds Max/Biovision names (``LeftHip``, ``LeftKnee``,
+  ``LeftAnkle``, ``LeftCollar``, ``LeftShoulder`` = the upper arm, ``LeftElbow``, ``LeftWrist``).
+
+``rig_frames(frames, cmu_clip, style)`` carries any output of the CMU skeleton (a stylised take) over to
+the same rig, so measures can be compared across rigs on identical world motion.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from stream_filter import quat as Q
+from stream_filter.bvh import BvhClip
+from stream_filter.metrics import forward_kinematics
+from stream_filter.pose import FrameBlock, Layout, Skeleton
+
+__all__ = ["blender_rig", "max_rig", "rig_clip", "rig_frames", "RIG_STYLES", "ARMS_DOWN_DEG", "BLENDER_NAMES",
+           "BIPED_NAMES", "CLASSIC_NAMES", "yaw_about"]
+
+ARMS_DOWN_DEG = 80.0  # the new rest pose: arms rotated this far down from the T-pose
+
+_SIDED = {
+    # CMU (left; right by Left->Right, L->R) -> (blender, biped, classic)
+    "LHipJoint": ("pelvis.L", None, None),
+    "LeftUpLeg": ("thigh.L", "Bip01 L Thigh", "LeftHip"),
+    "LeftLeg": ("shin.L", "Bip01 L Calf", "LeftKnee"),
+    "LeftFoot": ("foot.L", "Bip01 L Foot", "LeftAnkle"),
+    "LeftToeBase": ("toe.L", "Bip01 L Toe0", "LeftToe"),
+    "LeftShoulder": ("shoulder.L", "Bip01 L Clavicle", "LeftCollar"),
+    "LeftArm": ("upper_arm.L", "Bip01 L UpperArm", "LeftShoulder"),
+    "LeftForeArm": ("forearm.L", "Bip01 L Forearm", "LeftElbow"),
+    "LeftHand": ("hand.L", "Bip01 L Hand", "LeftWrist"),
+    "LeftFingerBase": ("palm.L", "Bip01 L Finger1", "LeftPalm"),
+    "LeftHandIndex1": ("f_index.01.L", "Bip01 L Finger11", "LeftIndex1"),
+    "LThumb": ("thumb.01.L", "Bip01 L Finger0", "LeftThumb1"),
+}
+_CENTRE = {
+    "Hips": ("pelvis", "Bip01 Pelvis", "Hips"),
+    "LowerBack": ("spine", "Bip01 Spine", "Chest"),
+    "Spine": ("spine.001", "Bip01 Spine1", "Chest2"),
+    "Spine1": ("spine.002", "Bip01 Spine2", "Chest3"),
+    "Neck": ("neck", "Bip01 Neck", "Neck"),
+    "Neck1": ("neck.001", "Bip01 Neck1", "Neck2"),
+    "Head": ("head", "Bip01 Head", "Head"),
+}
+
+
+def _right(cmu: str, new: str | None) -> tuple[str, str | None]:
+    rc = cmu.replace("Left", "Right", 1) if cmu.startswith("Left") else "R" + cmu[1:]
+    if new is None:
+        return rc, None
+    for a, b in ((".L", ".R"), (" L ", " R "), ("Left", "Right")):
+        if a in new:
+            return rc, new.replace(a, b)
+    raise AssertionError(new)
+
+
+def _table(k: int) -> dict[str, str | None]:
+    out: dict[str, str | None] = {c: v[k] for c, v in _CENTRE.items()}
+    for c, v in _SIDED.items():
+        out[c] = v[k]
+        rc, rn = _right(c, v[k])
+        out[rc] = rn
+    return out
+
+
+BLENDER_NAMES = _table(0)
+BIPED_NAMES = _table(1)
+CLASSIC_NAMES = _table(2)
+
+
+def yaw_about(q: np.ndarray, up: int = 1) -> np.ndarray:
+    """The twist of ``q`` about the ``up`` axis (swing-twist decomposition), as quaternions."""
+    t = np.zeros_like(q)
+    t[..., up] = q[..., up]
+    t[..., 3] = q[..., 3]
+    return t / np.linalg.norm(t, axis=-1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class _Joint:
+    name: str
+    source: str | None  # CMU joint, or None for a new root
+    parent: int
+
+
+def _rest_change(sk: Skeleton, degrees: float) -> np.ndarray:
+    """``A`` per CMU joint: the rotation from the new rest frame to the old one (identity outside the
+    arms; ``D⁻¹`` on each arm from the upper arm down, ``D`` turning the T-pose arm down about +Z)."""
+    a = np.zeros((sk.n_joints, 4))
+    a[:, 3] = 1.0
+    for side, sign in (("Left", -1.0), ("Right", 1.0)):
+        d = Q.from_axis_angle(np.array([0.0, 0.0, 1.0]), np.radians(sign * degrees))
+        top = sk.index[f"{side}Arm"]
+        for j in range(sk.n_joints):
+            k = j
+            while k >= 0 and k != top:
+                k = sk.parents[k]
+            if k == top:
+                a[j] = Q.conj(d)
+    return a
+
+
+def _convert(clip: BvhClip, table: Mapping[str, str | None], *, root: str, unit_m: float,
+             order: str, fold: bool) -> BvhClip:
+    src = clip.skeleton
+    k = src.unit_m / unit_m  # source units -> new units
+    pos, rot = forward_kinematics(clip.frames)  # world motion of the take (source units)
+    a = _rest_change(src, ARMS_DOWN_DEG)
+    t = len(clip.frames)
+
+    # the new joint list: a new root (or none), then every CMU joint not folded, parents first
+    joints: list[_Joint] = []
+    new_of: dict[int, int] = {}
+    if root == "static" or root == "yaw":
+        joints.append(_Joint("root" if root == "static" else "Bip01", None, -1))
+    for j, name in enumerate(src.names):
+        new = table[name]
+        p = src.parents[j]
+        while p >= 0 and p not in new_of:
+            p = src.parents[p]
+        if new is None:
+            if not fold:
+                raise AssertionError(name)
+            assert np.allclose(src.offsets[j], 0.0), name  # only zero-length (dead) joints fold away
+            continue
+        parent = new_of[p] if p >= 0 else (0 if joints else -1)
+        new_of[j] = len(joints)
+        joints.append(_Joint(new, name, parent))
+    n = len(joints)
+
+    # world rotations and positions of the new joints; rest offsets in the new rest frames
+    w = np.zeros((t, n, 4))
+    x = np.zeros((t, n, 3))
+    offsets = np.zeros((n, 3))
+    rest = np.zeros((src.n_joints, 3))
+    for j, p in enumerate(src.parents):
+        rest[j] = src.offsets[j] + (rest[p] if p >= 0 else 0.0)
+    hips = src.index["Hips"]
+    for i, jt in enumerate(joints):
+        if jt.source is None:
+            w[:, i] = yaw_about(rot[:, hips], src.up_axis) if root == "yaw" else Q.IDENTITY
+            x[:, i] = pos[:, hips] if root == "yaw" else 0.0
+            continue
+        o = src.index[jt.source]
+        w[:, i] = Q.mul(rot[:, o], np.broadcast_to(a[o], (t, 4)))
+        x[:, i] = pos[:, o]
+        q = joints[jt.parent] if jt.parent >= 0 else None
+        if q is not None and q.source is not None:
+            po = src.index[q.source]
+            offsets[i] = Q.rotate(Q.conj(a[po]), (rest[o] - rest[po]) * k)
+    parents = tuple(jt.parent for jt in joints)
+    local = w.copy()
+    for i, p in enumerate(parents):
+        if p >= 0:
+            local[:, i] = Q.mul(Q.conj(w[:, p]), w[:, i])
+    local, _ = Q.continuous(local)
+
+    has_pos = root == "static"
+    names = tuple(jt.name for jt in joints)
+    sk = Skeleton(names, parents, offsets, (), has_pos, unit_m, src.up_axis, "bvh")
+    lay = Layout(sk)
+    root_tr = x[:, 0] * k
+    lp = None
+    if has_pos:
+        lp = np.broadcast_to(offsets, (t, n, 3)).copy()
+        pelvis = new_of[hips]
+        lp[:, pelvis] = Q.rotate(Q.conj(w[:, 0]), x[:, pelvis] - x[:, 0]) * k
+    frames = FrameBlock.from_arrays(lay, clip.frames.time, root_tr, local, lp)
+
+    rot_ch = tuple(f"{c}rotation" for c in order)
+    xyz = ("Xposition", "Yposition", "Zposition")
+    channels = []
+    for i in range(n):
+        positioned = i == 0 or (has_pos and i == new_of[hips])
+        channels.append((xyz if positioned else ()) + rot_ch)
+    ends = []
+    for parent, off in clip.end_sites:
+        if parent in new_of:
+            ends.append((new_of[parent], tuple(float(v) for v in Q.rotate(Q.conj(a[parent]),
+                                                                        np.asarray(off) * k))))
+    shell = BvhClip(sk, tuple(channels), tuple(ends), clip.frame_time, clip.frame_time_text,  # type: ignore[arg-type]
+                    np.zeros((t, sum(len(c) for c in channels))), frames, clip.newline)
+    return shell.with_frames(frames)
+
+
+_STYLES: dict[str, tuple[Mapping[str, str | None], str, float, str, bool]] = {
+    # style: (names, root, unit_m, rotation order, fold the dead hip joints)
+    "blender": (BLENDER_NAMES, "static", 1.0, "XYZ", False),
+    "biped": (BIPED_NAMES, "yaw", 0.01, "ZXY", True),
+    "classic": (CLASSIC_NAMES, "none", 0.0254, "ZYX", True),
+}
+RIG_STYLES = tuple(_STYLES)
+
+
+def rig_clip(clip: BvhClip, style: str) -> BvhClip:
+    """The CMU take on the rig ``style`` (one of :data:`RIG_STYLES`), arms down."""
+    if style not in _STYLES:
+        raise ValueError(f"style must be one of {RIG_STYLES}, not {style!r}")
+    names, root, unit_m, order, fold = _STYLES[style]
+    return _convert(clip, names, root=root, unit_m=unit_m, order=order, fold=fold)
+
+
+def blender_rig(clip: BvhClip) -> BvhClip:
+    """The CMU take on a Blender/Rigify-named rig, arms down, metres, a static ``root``."""
+    return rig_clip(clip, "blender")
+
+
+def max_rig(clip: BvhClip, style: str = "biped") -> BvhClip:
+    """The CMU take on a 3ds Max rig, arms down: ``"biped"`` (``Bip01 …``, centimetres, ``Bip01`` carries
+    the heading) or ``"classic"`` (``LeftHip``/``LeftKnee``/``LeftAnkle``, inches)."""
+    if style not in ("biped", "classic"):
+        raise ValueError(f"style must be 'biped' or 'classic', not {style!r}")
+    return rig_clip(clip, style)
+
+
+def rig_frames(frames: FrameBlock, cmu: BvhClip, style: str) -> FrameBlock:
+    """Frames of the CMU skeleton of ``cmu`` (e.g. a stylised output of it) carried over to the rig
+    ``style``: the same world motion on that rig, frame for frame."""
+    shell = BvhClip(cmu.skeleton, cmu.channels, cmu.end_sites, cmu.frame_time, cmu.frame_time_text,
+                    np.zeros((len(frames), cmu.motion.shape[1])), frames, cmu.newline)
+    return rig_clip(shell, style).frames
