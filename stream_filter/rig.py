@@ -332,7 +332,7 @@ class _Mapper:
         k = start
         while k < len(groups):
             part = self.group_part(groups[k])
-            if part in rank and rank[part] < rank[role]:
+            if part is not None and part in rank and rank[part] < rank[role]:
                 k += 1
                 continue
             ok = part is None or part == role or (part == "shoulder" and role in ("upper_arm", "clavicle"))
@@ -345,12 +345,11 @@ class _Mapper:
 
     def map_limb(self, side: str, end: int, kind: str, stop: set[int]) -> None:
         groups = self.limb_groups(end, stop)
+        order: tuple[str, ...]
         if kind == "arm":
-            rank, order = _ARM_RANK, ("forearm", "upper_arm", "clavicle")
-            first = "hand"
+            rank, order, first = _ARM_RANK, ("forearm", "upper_arm", "clavicle"), "hand"
         else:
-            rank, order = _LEG_RANK, ("shin", "thigh")
-            first = "foot"
+            rank, order, first = _LEG_RANK, ("shin", "thigh"), "foot"
         found = {first: end}
         k = 1
         for role in order:
@@ -372,7 +371,8 @@ class _Mapper:
             return
         for role, j in found.items():
             self.roles[f"{side}_{role}"] = j
-            if self.part[j] not in (None, role) and not (self.part[j] == "shoulder" and role in ("upper_arm", "clavicle")):
+            shoulder = self.part[j] == "shoulder" and role in ("upper_arm", "clavicle")
+            if self.part[j] not in (None, role) and not shoulder:
                 self.notes.append(f"{side}_{role} is {self.name(j)}, whose name says {self.part[j]}")
 
     # end points ----------------------------------------------------------------------------------------
@@ -513,7 +513,7 @@ class _Mapper:
             self.roles["pelvis"] = pelvis
         spine: tuple[int, ...] = ()
         if pelvis is not None and spine_top is not None and self.is_ancestor_or_self(pelvis, spine_top):
-            chain = [spine_top] + self.ancestors(spine_top)
+            chain = [spine_top, *self.ancestors(spine_top)]
             spine = tuple(reversed(chain[: chain.index(pelvis) + 1]))
         elif pelvis is not None and spine_top is not None:
             self.notes.append(f"the neck {self.name(spine_top)} is not below the pelvis {self.name(pelvis)}")

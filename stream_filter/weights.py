@@ -98,7 +98,7 @@ def body_part(name: str) -> str | None:
         return "shin"
     if any(w in s for w in ("forearm", "lowerarm", "elbow", "loarm")):
         return "forearm"
-    if any(w in s for w in ("upperarm", "uparm")) or s.endswith("arm") and s != "armature":
+    if any(w in s for w in ("upperarm", "uparm")) or (s.endswith("arm") and s != "armature"):
         return "upper_arm"
     if "clavicle" in s or "collar" in s:
         return "clavicle"
