@@ -133,7 +133,6 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 def _cmd_apply(args: argparse.Namespace) -> int:
     from .bvh import read_bvh, write_bvh
-    from .metrics import quality_report
     from .offline import apply_clip
 
     cfg = load_config(args.config, args.preset, args.sets)
@@ -157,9 +156,9 @@ def _cmd_apply(args: argparse.Namespace) -> int:
     print(f"{args.input} -> {args.output}: {out.n_frames} frames, look-ahead {result.lookahead_ms:.1f} ms, "
           f"{elapsed:.2f} s ({speed:.0f}x real time)")
     if args.report:
-        start = 1 if result.passed_first else 0
-        rep = quality_report(clip.frames[start:], out.frames[start:], clip.fps, result.lookahead_ms)
-        print(rep.format())
+        from .quality import apply_report
+
+        print(apply_report(clip, out, result, chain))
     return 0
 
 

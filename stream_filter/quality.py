@@ -1,36 +1,73 @@
-"""Motion quality of every preset on every CMU clip: the table in ``docs/QUALITY.md``.
+"""Motion quality of every preset on every CMU clip: the tables in ``docs/QUALITY.md``.
 
-``python -m stream_filter.quality --write docs/QUALITY.md`` rewrites the table (``make docs``); the test
-suite recomputes it and checks the document still says the same, so the numbers in the docs are always
-the code's.
+``python -m stream_filter.quality --write docs/QUALITY.md`` rewrites the tables (``make docs``); the test
+suite recomputes them and checks the document still says the same, so the numbers in the docs are always
+the code's. Every measure is the one of ``../shared/docs/QUALITY-MEASURES.md``
+(:func:`stream_filter.metrics.body_report`), and every cell that fails the pass rule is marked.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Final
 
-from .bvh import read_bvh
-from .config import load_config
+from .bvh import BvhClip, read_bvh
+from .config import ChainConfig, load_config
 from .docgen import replace_block
-from .metrics import bone_length_error, foot_skate, forward_kinematics, jitter
-from .offline import apply_clip
+from .metrics import BodyReport, body_reference, criteria_failed, passes, quality_report, stylises
+from .offline import ApplyResult, apply_clip
 
-__all__ = ["QualityRow", "quality_rows", "markdown_table", "PRESETS"]
+__all__ = ["QualityRow", "quality_rows", "markdown_table", "PRESETS", "UNEVEN_TERRAIN", "STYLISING",
+           "longest_hold", "apply_report"]
 
 PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos")
+#: presets that must also stylise (QUALITY-MEASURES.md: wrist amplitude >= x1.3, head >= x1.5)
+STYLISING: Final = frozenset({"cartoony"})
+#: clips without a flat floor, left out of the foot measures. None of the shared clips: the mocap README
+#: names none, and the one whose title could suggest it (cmu_01_01, "playground - forward jumps") has its
+#: planted feet at one height across the take, as flat as the walks.
+UNEVEN_TERRAIN: Final[frozenset[str]] = frozenset()
+
+
+def longest_hold(chain: ChainConfig, fps: float) -> int:
+    """The longest pose hold, in frames, of a stepped chain (``timing.mode = "steps"``), else 1: the
+    factor on the pass rule's heading-jump allowance. Same arithmetic as the timing filter."""
+    timing = chain.filters.get("timing", {})
+    if "timing" not in chain.order or timing.get("mode") != "steps":
+        return 1
+    base = float(timing.get("base_fps", 0.0)) or fps
+    return max(round(int(timing["steps"]) * fps / base), 1)
 
 
 @dataclass(frozen=True)
 class QualityRow:
     clip: str
     preset: str
-    bone_error: float
-    skate_in: float
-    skate_out: float
-    jitter_ratio: float
+    report: BodyReport
+    hold: int
+    failures: tuple[str, ...]
+    shortfalls: tuple[str, ...]  # stylising presets: wrist/head amplitude below the goal
+
+    # the figures the older table had (and tests read)
+    @property
+    def bone_error(self) -> float:
+        return self.report.bone_error.output
+
+    @property
+    def skate_in(self) -> float:
+        return self.report.skate.input
+
+    @property
+    def skate_out(self) -> float:
+        return self.report.skate.output
+
+    @property
+    def jitter_ratio(self) -> float:
+        return self.report.jitter_ratio
 
 
 def quality_rows(paths: Iterable[Path], presets: Iterable[str] = PRESETS) -> list[QualityRow]:
@@ -38,40 +75,100 @@ def quality_rows(paths: Iterable[Path], presets: Iterable[str] = PRESETS) -> lis
     presets = tuple(presets)
     for path in paths:
         clip = read_bvh(path)
-        sk = clip.skeleton
-        frames_in = clip.frames[1:]  # measured without the synthetic T-pose frame (data README)
-        pos_in = forward_kinematics(frames_in)[0]
-        skate_in = foot_skate(pos_in, sk, clip.fps)
-        jit_in = jitter(pos_in, clip.fps, sk.unit_m)
+        ref = body_reference(clip.frames, clip.fps, feet=path.stem not in UNEVEN_TERRAIN)  # once per clip
         for preset in presets:
-            out, _ = apply_clip(clip, load_config(preset=preset).chain)
-            frames_out = out.frames[1:]
-            pos_out = forward_kinematics(frames_out)[0]
-            rows.append(QualityRow(
-                clip=path.stem,
-                preset=preset,
-                bone_error=bone_length_error(frames_out, pos_out),
-                skate_in=skate_in,
-                skate_out=foot_skate(pos_out, sk, clip.fps),
-                jitter_ratio=jitter(pos_out, clip.fps, sk.unit_m) / jit_in,
-            ))
+            chain = load_config(preset=preset).chain
+            out, result = apply_clip(clip, chain)
+            rep = ref.report(out.frames, result.lookahead_ms)
+            hold = longest_hold(chain, clip.fps)
+            rows.append(QualityRow(path.stem, preset, rep, hold, tuple(passes(rep, hold)),
+                                   tuple(stylises(rep)) if preset in STYLISING else ()))
     return rows
 
 
+def apply_report(clip: BvhClip, out: BvhClip, result: ApplyResult, chain: ChainConfig) -> str:
+    """What ``apply --report`` prints: the run, the bone-length error, and every measure of
+    QUALITY-MEASURES.md with input against output, flagging what fails the pass rule."""
+    start = 1 if result.passed_first else 0
+    old = quality_report(clip.frames[start:], out.frames[start:], clip.fps, result.lookahead_ms)
+    rep = body_reference(clip.frames, clip.fps).report(out.frames, result.lookahead_ms)
+    head = old.format().splitlines()[:2]  # frames, fps, look-ahead; rotation change
+    bone = f"{'bone-length error (max, relative)':<44} {rep.bone_error.input:>10.2e} {rep.bone_error.output:>10.2e}"
+    body = rep.format(longest_hold(chain, clip.fps)).splitlines()
+    return "\n".join([*head, body[0], bone, *body[1:]])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# the tables
+def _cell(p_in: float, p_out: float, fmt: str, failed: bool, scale: float = 1.0) -> str:
+    if math.isnan(p_out):
+        return "—"
+    text = format(p_out * scale, fmt)
+    if p_in and not math.isnan(p_in) and format(p_in * scale, fmt) != format(0.0, fmt):
+        text = f"{format(p_in * scale, fmt)}→{text}"
+    return f"**{text}** ✗" if failed else text
+
+
+def _failed(row: QualityRow) -> set[str]:
+    return set(criteria_failed(row.report, row.hold))
+
+
+_BODY: Final = (
+    ("torso_contact", "torso contact", ".3f", 1.0),
+    ("torso_depth_m", "depth cm", ".1f", 100.0),
+    ("thigh_contact", "opposite thigh", ".3f", 1.0),
+    ("hyperextension", "hyper-extension", ".3f", 1.0),
+    ("fold_over", "fold-over", ".3f", 1.0),
+    ("ankles_crossed", "ankles crossed", ".3f", 1.0),
+    ("heading_error_deg", "heading error °", ".1f", 1.0),
+    ("heading_jump_deg", "heading jump °", ".1f", 1.0),
+)
+_FEET: Final = (
+    ("foot_contact", "contact", ".3f", 1.0),
+    ("skate", "skate", ".3f", 1.0),
+    ("floating", "floating", ".3f", 1.0),
+    ("stance_lift_m", "stance lift cm", ".1f", 100.0),
+    ("floor_penetration", "floor pen.", ".3f", 1.0),
+)
+
+
+def _verdict(row: QualityRow) -> str:
+    text = "pass" if not row.failures else f"**FAIL {len(row.failures)}**"
+    if row.shortfalls:
+        text += ", **amplitude short**"
+    return text
+
+
 def markdown_table(rows: list[QualityRow]) -> str:
-    lines = [
-        "| clip | preset | bone-length error | foot skate in | foot skate out | jitter out/in |",
-        "|---|---|---:|---:|---:|---:|",
-    ]
+    """Two tables (body; feet, time and amount), one row per clip × preset. A cell shows the output's
+    value, ``input→output`` where the input's is not zero; ``**…** ✗`` fails the pass rule."""
+    head = "| clip | preset | " + " | ".join(label for _, label, _, _ in _BODY) + " | bone-length error | verdict |"
+    body = [head, "|---|---|" + "---:|" * (len(_BODY) + 1) + "---|"]
     for r in rows:
-        lines.append(f"| {r.clip} | {r.preset} | {r.bone_error:.1e} | {r.skate_in:.3f} | {r.skate_out:.3f} | "
-                     f"{r.jitter_ratio:.2f} |")
-    return "\n".join(lines)
+        bad = _failed(r)
+        cells = [_cell(getattr(r.report, k).input, getattr(r.report, k).output, fmt, k in bad, sc)
+                 for k, _, fmt, sc in _BODY]
+        hold = f" (×{r.hold})" if r.hold > 1 else ""
+        cells[-1] += hold
+        body.append(f"| {r.clip} | {r.preset} | " + " | ".join(cells) + f" | {r.bone_error:.1e} | {_verdict(r)} |")
+    feet = ["| clip | preset | " + " | ".join(label for _, label, _, _ in _FEET)
+            + " | jitter out/in | lag frames | wrist amplitude | head amplitude |",
+            "|---|---|" + "---:|" * (len(_FEET) + 4)]
+    for r in rows:
+        bad = _failed(r)
+        rep = r.report
+        cells = [_cell(getattr(rep, k).input, getattr(rep, k).output, fmt, k in bad, sc) for k, _, fmt, sc in _FEET]
+        short = {s.split()[0] for s in r.shortfalls}
+        amp = [f"**×{v:.2f}** ✗" if part in short else f"×{v:.2f}"
+               for part, v in (("wrist", rep.wrist_amplitude), ("head", rep.head_amplitude))]
+        feet.append(f"| {r.clip} | {r.preset} | " + " | ".join(cells)
+                    + f" | {rep.jitter_ratio:.2f} | {rep.lag_frames.output:.0f} | {amp[0]} | {amp[1]} |")
+    return "\n".join(["**Body**", "", *body, "", "**Feet, timing and amount**", "", *feet])
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m stream_filter.quality [--write DOC] [MOCAP_DIR]``: print the table, or rewrite the
-    generated block of ``DOC`` (docs/QUALITY.md) with it."""
+    """``python -m stream_filter.quality [--write DOC] [MOCAP_DIR]``: print the tables, or rewrite the
+    generated block of ``DOC`` (docs/QUALITY.md) with them."""
     args = list(sys.argv[1:] if argv is None else argv)
     write = None
     if args[:1] == ["--write"]:
