@@ -293,7 +293,7 @@ THIGH_CONTACT_M: Final = 0.07  # self-contact, thigh: within 0.07·s of the oppo
 FOOT_CONTACT_M: Final = 0.05  # contact: within 0.05·s of the input's lowest height of that point
 SKATE_M: Final = 0.025  # skate: more than 2.5 cm ...
 SKATE_S: Final = 1.0 / 30.0  # ... per 1/30 s horizontally
-FLOOR_M: Final = 0.02  # floor penetration: more than 2 cm below the input's floor
+FLOOR_M: Final = 0.02  # floor penetration: more than 2 cm below the input's floor (its lowest foot point)
 HYPER_DEG: Final = -10.0
 FOLD_DEG: Final = 150.0
 FOLD_MARGIN_DEG: Final = 10.0
@@ -653,7 +653,7 @@ class BodyReference:
             planted = int(fc_in.sum())
             floating = Pair(0.0, float((fc_in & ~fc_out).sum() / planted) if planted else 0.0)
             lift = Pair(0.0, float((h_out - h_in)[c_in].mean()) if c_in.any() else 0.0)
-            below = self.floor - FLOOR_M * self.s
+            below = float(self.floor.min()) - FLOOR_M * self.s  # the input's floor: its lowest foot point
             floor = Pair(float((h_in < below).any(axis=1).mean()), float((h_out < below).any(axis=1).mean()))
 
         jit = Pair(jitter(k_in.pos, self.fps), jitter(k.pos, self.fps))

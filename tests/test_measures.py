@@ -219,6 +219,23 @@ def test_a_foot_lifted_during_stance_floats_and_a_sunk_one_penetrates() -> None:
     assert r.stance_lift_m.output == pytest.approx(-(0.03 * 20 + 0.01 * 20) / N, abs=1e-12)
 
 
+def test_floor_penetration_is_against_the_floor_not_each_points_lowest() -> None:
+    """The left ankle sinks 3 cm below its own lowest height but, the foot pitched toes-up 30°, no foot
+    point goes below the floor (the input's lowest foot point, the toes at y = 0); without the pitch the
+    toes go 3 cm under it."""
+    sk = humanoid_skeleton(has_positions=True)
+    root, rot = standing(sk)
+    pos = np.broadcast_to(sk.offsets, (N, sk.n_joints, 3)).copy()
+    x_in = block(root, rot, sk, pos.copy())
+    pos[:40, I["LeftFoot"], 1] -= 0.03
+    pitched = rot.copy()
+    pitched[:40, I["LeftFoot"]] = about("x", -30.0)
+    p = forward_kinematics(block(root, pitched, sk, pos))[0]
+    assert p[0, I["LeftFoot"], 1] == pytest.approx(0.03) and p[0, I["LeftToes"], 1] > 0.0
+    assert report(x_in, block(root, pitched, sk, pos)).floor_penetration.output == 0.0
+    assert report(x_in, block(root, rot, sk, pos)).floor_penetration.output == 0.5
+
+
 def test_one_foot_lifted_while_the_other_swings() -> None:
     """Right leg raised (45° at the hip) in the second half; the left foot, planted throughout, is lifted
     6 cm in the output's second half (its shin shortened through local positions): it floats on the 40
