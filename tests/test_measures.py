@@ -443,6 +443,16 @@ def test_identity_is_neutral_on_every_clip(path: Path) -> None:
     assert passes(r) == [] and passes(r, stepped_hold=10) == []
 
 
+def test_the_live_humanoid_is_measured_too() -> None:
+    """The 55-bone VMC humanoid (local positions per frame, blend shapes) through the cartoony chain."""
+    from helpers import run
+
+    x = SyntheticPerformer(fps=60.0).clip(8.0)
+    assert passes(report(x, x, 60.0)) == []
+    r = report(x, run(x, load_config(preset="cartoony").chain, 60.0), 60.0)
+    assert r.off == {} and r.torso_contact.input == 0.0 and r.wrist_amplitude > 1.0
+
+
 def test_the_measures_agree_on_every_rig() -> None:
     """The same world motion on another rig — other names, root, units and an arms-down rest pose — gives
     the same figures: the measures see the body, not the rig (a stylised output, so they are not zero)."""
