@@ -91,6 +91,7 @@ class _ServiceCollector(Collector):
                                    labels=["reason"])
         for reason in ("overflow", "oversize", "flood", "refused"):
             drop.add_metric([reason], vmc.get(reason, 0))
+        drop.add_metric(["reply_refused"], svc.vmc_sink.refused)  # Set/Period, Set/Req from non-targets
         yield drop
         bad = CounterMetricFamily("stream_filter_malformed", "Malformed input by transport (all sources)",
                                   labels=["transport"])
@@ -139,8 +140,8 @@ class _ServiceCollector(Collector):
         for (surface, outcome), n in sorted(svc.controller.stats.counts.items()):
             fam.add_metric([surface, outcome], n)
         yield fam
-        refused = CounterMetricFamily("stream_filter_http_refused", "WebSocket upgrades refused (no token, "
-                                      "wrong origin)", labels=["reason"])
+        refused = CounterMetricFamily("stream_filter_http_refused", "HTTP requests and WebSocket upgrades refused "
+                                      "(foreign Host, duplicated header, wrong origin, no token)", labels=["reason"])
         for reason, n in sorted(svc.access.refused.items()):
             refused.add_metric([reason], n)
         yield refused
