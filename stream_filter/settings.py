@@ -5,15 +5,19 @@ have a token."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 from .config import register_check, register_section
 from .errors import ConfigError, ConfigErrors
 
-__all__ = ["parse_endpoint", "SECTIONS", "is_loopback", "check_access", "MIN_TOKEN"]
+__all__ = ["parse_endpoint", "SECTIONS", "is_loopback", "check_access", "MIN_TOKEN", "MQTT_PASSWORD_ENV"]
 
 MIN_TOKEN = 8
+MQTT_PASSWORD_ENV = "STREAM_FILTER_MQTT_PASSWORD"
+HIDDEN = "<hidden>"  # what an error shows instead of a secret
 
 
 def parse_endpoint(text: str, default_host: str, key: str) -> tuple[str, int]:
@@ -124,6 +128,32 @@ def _table(value_check: Callable[[Any, str], Any]) -> Callable[[Any, str], Any]:
     return check
 
 
+def _secret(v: Any, key: str) -> Any:
+    if not isinstance(v, str):
+        raise ConfigError(key, HIDDEN, "a string")
+    return v
+
+
+def _pem_file(v: Any, key: str) -> Any:
+    """A PEM file (certificate, key or CA bundle) that exists and can be read; "" for none."""
+    if v == "":
+        return ""
+    if not isinstance(v, str):
+        raise ConfigError(key, v, "the path of a PEM file, or \"\" for none")
+    path = Path(v).expanduser()
+    try:
+        head = path.read_bytes()[:1 << 20]
+    except FileNotFoundError:
+        raise ConfigError(key, v, "an existing PEM file (there is no such file)") from None
+    except IsADirectoryError:
+        raise ConfigError(key, v, "a PEM file (this is a directory)") from None
+    except OSError as e:
+        raise ConfigError(key, v, f"a readable PEM file ({e.strerror or e})") from None
+    if b"-----BEGIN " not in head:
+        raise ConfigError(key, v, "a PEM file (it has no -----BEGIN line)")
+    return str(path)
+
+
 def _optional_endpoint(default_host: str) -> Callable[[Any, str], Any]:
     def check(v: Any, key: str) -> Any:
         if v in ("", None, False):
@@ -170,6 +200,18 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         "keepalive": (5, _number(1, 3600, integer=True)),
         "max_queue": (1024, _number(1, 1_000_000, integer=True)),
         "settle_s": (0.5, _number(0, 60)),
+        # membership (docs/MQTT.md): a node is online while its non-retained heartbeat is fresh
+        "heartbeat_s": (0.5, _number(0.05, 60)),
+        "node_timeout_s": (2.0, _number(0.1, 600)),
+        "max_nodes": (256, _number(1, 100_000, integer=True)),  # nodes remembered (a spray of ids is bounded)
+        # the broker's credentials; $STREAM_FILTER_MQTT_PASSWORD, when set, is the password (never logged)
+        "username": ("", _string),
+        "password": ("", _secret),
+        "tls": (False, _bool),
+        "ca_file": ("", _pem_file),  # "": the system's CAs
+        "cert_file": ("", _pem_file),  # a client certificate, with key_file
+        "key_file": ("", _pem_file),
+        "tls_insecure": (False, _bool),  # do not check that the certificate names the broker's host
     },
     "http": {
         "listen": ("127.0.0.1:8765", _optional_endpoint("127.0.0.1")),
@@ -223,6 +265,42 @@ def _validator(name: str) -> Callable[[Mapping[str, Any], str], dict[str, Any]]:
     return validate
 
 
+def _mqtt_validator(generic: Callable[[Mapping[str, Any], str], dict[str, Any]]
+                    ) -> Callable[[Mapping[str, Any], str], dict[str, Any]]:
+    """``[mqtt]``: the table's own keys, then the password from the environment and the rules across keys
+    (TLS options need ``tls``, a certificate its key, a password its user name, a timeout that outlasts a
+    missed heartbeat)."""
+
+    def validate(table: Mapping[str, Any], where: str) -> dict[str, Any]:
+        out = generic(table, where)
+        env = os.environ.get(MQTT_PASSWORD_ENV)
+        if env:  # secrets from the environment, never from a command line others can read in ps
+            out["password"] = env
+        errors: list[ConfigError] = []
+        if out["password"] and not out["username"]:
+            source = f" (from ${MQTT_PASSWORD_ENV})" if env else ""
+            errors.append(ConfigError("mqtt.username", "", f"a user name, because a password is set{source}"))
+        if not out["tls"]:
+            for k in ("ca_file", "cert_file", "key_file", "tls_insecure"):
+                if out[k]:
+                    errors.append(ConfigError("mqtt.tls", False, f"true, because mqtt.{k} is set (TLS options "
+                                              "need TLS)"))
+                    break
+        if bool(out["cert_file"]) != bool(out["key_file"]):
+            have, need = ("cert_file", "key_file") if out["cert_file"] else ("key_file", "cert_file")
+            errors.append(ConfigError(f"mqtt.{need}", "", f"a PEM file as well, because mqtt.{have} is set (a client "
+                                      "certificate and its key go together)"))
+        if out["node_timeout_s"] < 2 * out["heartbeat_s"]:
+            errors.append(ConfigError("mqtt.node_timeout_s", out["node_timeout_s"],
+                                      f"at least twice mqtt.heartbeat_s = {out['heartbeat_s']:g}, so that one late "
+                                      "heartbeat does not end a membership"))
+        if errors:
+            raise ConfigErrors(errors) if len(errors) > 1 else errors[0]
+        return out
+
+    return validate
+
+
 def check_access(sections: Mapping[str, Mapping[str, Any]]) -> list[ConfigError]:
     """The access rule across tables: binding beyond loopback needs a token (UDP and OSC consoles cannot
     carry one, so a non-loopback OSC control port also needs its allow-list of console hosts)."""
@@ -252,5 +330,6 @@ def check_access(sections: Mapping[str, Mapping[str, Any]]) -> list[ConfigError]
 
 
 for _name in SECTIONS:
-    register_section(_name, _validator(_name), _defaults(_name))
+    register_section(_name, _mqtt_validator(_validator(_name)) if _name == "mqtt" else _validator(_name),
+                     _defaults(_name))
 register_check(check_access)

@@ -7,8 +7,11 @@ import asyncio
 import json
 import os
 import signal
+import socket
+import struct
 import subprocess
 import sys
+import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -19,7 +22,7 @@ import paho.mqtt.client as paho
 import pytest
 from brokers import Broker
 from conftest import CLIP_FILES, MOCAP
-from netutil import running_service
+from netutil import EPHEMERAL, running_service
 
 from protocols.ws.codec import decode_message, encode_frame_binary, encode_hello
 from stream_filter.config import load_config
@@ -29,6 +32,8 @@ from stream_filter.replay import prepare
 pytestmark = pytest.mark.timeout(120)
 RUN = str(MOCAP / "cmu_09_01_run.bvh")
 EXE = str(Path(sys.executable).parent / "stream-filter")
+#: every wait in these tests scales by this (a loaded CI machine: STREAM_FILTER_TIMEOUT_FACTOR=3)
+FACTOR = float(os.environ.get("STREAM_FILTER_TIMEOUT_FACTOR", "1") or 1)
 
 
 class Peer:
@@ -36,6 +41,7 @@ class Peer:
 
     def __init__(self, port: int, topic: str = "stream-filter/#") -> None:
         self.messages: list[tuple[str, bytes, bool, dict[str, str]]] = []
+        self.times: list[float] = []  # when each message arrived (time.monotonic)
         self.c = paho.Client(paho.CallbackAPIVersion.VERSION2, protocol=paho.MQTTv5)
         self.c.on_message = self._on
         self.port = port
@@ -43,6 +49,7 @@ class Peer:
 
     def _on(self, c: Any, u: Any, m: Any) -> None:
         props = dict(getattr(m.properties, "UserProperty", []) or [])
+        self.times.append(time.monotonic())
         self.messages.append((m.topic, bytes(m.payload), bool(m.retain), props))
 
     def start(self) -> Peer:
@@ -66,12 +73,140 @@ def _mqtt(port: int, node: str = "n1", **kw: Any) -> dict[str, Any]:
     return {"mqtt": {"broker": f"127.0.0.1:{port}", "node_id": node, "settle_s": 0.1, **kw}}
 
 
-async def _wait(cond: Any, timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
+async def eventually(cond: Any, timeout: float, what: str) -> None:
+    """Poll ``cond`` until it is true, or fail after ``timeout`` (times FACTOR) seconds."""
+    deadline = time.monotonic() + timeout * FACTOR
     while not cond():
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
+            raise AssertionError(f"timed out after {timeout * FACTOR:g} s waiting for {what}")
         await asyncio.sleep(0.05)
+
+
+_wait = eventually
+
+
+class CliNode:
+    """``stream-filter run --mqtt`` as a subprocess (real signals: SIGTERM, SIGSTOP, SIGKILL), its output
+    read by a thread so that a chatty log never blocks it on a full pipe."""
+
+    def __init__(self, port: int, node: str, *args: str, preset: str = "subtle") -> None:
+        self.node = node
+        self.proc = subprocess.Popen(
+            [EXE, "run", "--preset", preset, "--mqtt", f"127.0.0.1:{port}", "--http", "off", *EPHEMERAL,
+             "--set", f"mqtt.node_id='{node}'", "--set", "vmc.targets=[]", *args],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    @property
+    def started(self) -> bool:
+        return any(line.startswith("stream-filter: ") and " mqtt " in line for line in self.lines)
+
+    def signal(self, sig: int) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+
+    def terminate(self, timeout: float = 10.0) -> float:
+        """SIGTERM, then wait; the seconds it took to exit (``inf`` if it had to be killed)."""
+        t0 = time.monotonic()
+        self.signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+            return float("inf")
+        finally:
+            self._reader.join(5)
+        return time.monotonic() - t0
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.signal(signal.SIGCONT)
+            self.proc.kill()
+        self.proc.wait(5)
+        self._reader.join(5)
+
+
+def _mqtt_string(s: str | bytes) -> bytes:
+    b = s.encode() if isinstance(s, str) else s
+    return struct.pack(">H", len(b)) + b
+
+
+def _mqtt_packet(kind: int, body: bytes) -> bytes:
+    n, length = len(body), b""
+    while True:  # the remaining length, 7 bits a byte (MQTT 3.1.1 §2.2.3)
+        n, digit = divmod(n, 128)
+        length += bytes([digit | (128 if n else 0)])
+        if not n:
+            return bytes([kind]) + length + body
+
+
+class Flooder:
+    """Raw frames for many performers as fast as the broker takes them: a thread writing MQTT 3.1.1 QoS 0
+    PUBLISH packets straight onto a TCP socket (written here, not through any client library), each frame
+    with its own increasing ``seq`` and time (patched into the binary frame's header, WEBSOCKET.md)."""
+
+    def __init__(self, port: int, pids: list[str], frames: Any, rate: float = 20_000.0, batch: int = 8) -> None:
+        self.port, self.pids, self.batch, self.rate = port, pids, batch, rate  # rate: frames/s, all performers
+        self.templates = {pid: [bytearray(encode_frame_binary(pid, 0, frames.frame(i))) for i in range(64)]
+                          for pid in pids}
+        self.sent = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self.sock: socket.socket | None = None
+
+    def start(self) -> Flooder:
+        self.sock = socket.create_connection(("127.0.0.1", self.port), timeout=5)
+        connect = _mqtt_string("MQTT") + bytes([4, 0x02]) + struct.pack(">H", 60) + _mqtt_string(f"flood-{self.port}")
+        self.sock.sendall(_mqtt_packet(0x10, connect))
+        assert self.sock.recv(4)[:1] == b"\x20"  # CONNACK
+        self.sock.settimeout(0.5)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        assert self.sock is not None
+        seq = 0
+        topics = {pid: _mqtt_string(f"stream-filter/{pid}/raw") for pid in self.pids}
+        t0 = time.monotonic()
+        while not self._stop.is_set():
+            ahead = t0 + self.sent / self.rate - time.monotonic()
+            if ahead > 0:
+                time.sleep(ahead)
+            out = []
+            for k in range(self.batch):
+                for pid in self.pids:
+                    buf = self.templates[pid][(seq + k) % 64]
+                    struct.pack_into("<Id", buf, 8, seq + k, (seq + k) / 120.0)
+                    out.append(_mqtt_packet(0x30, topics[pid] + bytes(buf)))
+            seq += self.batch
+            data = b"".join(out)
+            while data and not self._stop.is_set():
+                try:
+                    n = self.sock.send(data)
+                except TimeoutError:
+                    continue  # the broker is not reading (stopped): try again, or stop
+                except OSError:
+                    return  # the broker is gone
+                data = data[n:]
+            self.sent += len(out)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+        if self.sock is not None:
+            self.sock.close()
 
 
 async def _publish_take(peer: Peer, pid: str, frames: Any, fps: float, first: int = 0, count: int | None = None,

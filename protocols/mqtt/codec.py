@@ -8,6 +8,7 @@ Topics under a configurable prefix (default ``stream-filter``)::
     <prefix>/<performer>/config          retained: live parameter changes the service applies
     <prefix>/<performer>/config/status   retained: the service's answer to the last config message
     <prefix>/nodes/<node-id>/status      retained: online / offline (the Last Will), owned performers
+    <prefix>/nodes/<node-id>/heartbeat   not retained, expiring: the node is alive (membership is these)
 
 Frame payloads are the WebSocket schema's (``protocols.ws.codec``): binary by default, JSON on request.
 Performer ids and node ids must be valid single topic levels (no ``/``, ``+``, ``#``).
@@ -16,6 +17,7 @@ Performer ids and node ids must be valid single topic levels (no ``/``, ``+``, `
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -25,7 +27,8 @@ import orjson
 
 from stream_filter.errors import DecodeError
 
-__all__ = ["Topics", "rendezvous_owner", "status_payload", "parse_status", "valid_level", "NODES"]
+__all__ = ["Topics", "rendezvous_owner", "status_payload", "parse_status", "valid_level", "NODES", "Heartbeat",
+           "heartbeat_payload", "parse_heartbeat"]
 
 NODES: Final = "nodes"
 _LEVEL = re.compile(r"^[^/+#\x00]{1,128}$")
@@ -57,6 +60,9 @@ class Topics:
     def node_status(self, node: str) -> str:
         return f"{self.prefix}/{NODES}/{node}/status"
 
+    def node_heartbeat(self, node: str) -> str:
+        return f"{self.prefix}/{NODES}/{node}/heartbeat"
+
     @property
     def all_skeletons(self) -> str:
         return f"{self.prefix}/+/skeleton"
@@ -69,13 +75,17 @@ class Topics:
     def all_nodes(self) -> str:
         return f"{self.prefix}/{NODES}/+/status"
 
+    @property
+    def all_heartbeats(self) -> str:
+        return f"{self.prefix}/{NODES}/+/heartbeat"
+
     def parse(self, topic: str) -> tuple[str, str] | None:
-        """``(performer, kind)`` for performer topics, ``("node:<id>", "status")`` for node status."""
+        """``(performer, kind)`` for performer topics, ``("node:<id>", "status" | "heartbeat")`` for nodes."""
         if not topic.startswith(self.prefix + "/"):
             return None
         parts = topic[len(self.prefix) + 1 :].split("/")
-        if len(parts) == 3 and parts[0] == NODES and parts[2] == "status":
-            return f"node:{parts[1]}", "status"
+        if len(parts) == 3 and parts[0] == NODES and parts[2] in ("status", "heartbeat"):
+            return f"node:{parts[1]}", parts[2]
         if len(parts) == 2 and parts[1] in ("raw", "styled", "skeleton", "config"):
             return parts[0], parts[1]
         if len(parts) == 3 and parts[1:] == ["config", "status"]:
@@ -99,6 +109,10 @@ def rendezvous_owner(pid: str, nodes: Iterable[str]) -> str | None:
 
 
 def status_payload(node: str, state: str, performers: Iterable[str] = (), **extra: Any) -> bytes:
+    """The retained status: ``state`` online or offline (the Last Will says offline), the performers the
+    node owns, and ``session`` — the connection it describes, so that a late Last Will of an earlier
+    connection cannot end the membership of a later one. Display and Last Will only: a status never makes
+    a node a member (its heartbeats do)."""
     return orjson.dumps({"v": 1, "node": node, "state": state, "performers": sorted(performers), **extra})
 
 
@@ -109,4 +123,45 @@ def parse_status(payload: bytes) -> dict[str, Any]:
         raise DecodeError(f"status is not JSON: {e}", 0) from None
     if not isinstance(msg, dict) or msg.get("state") not in ("online", "offline"):
         raise DecodeError("status needs state online or offline", 0)
+    if not isinstance(msg.get("session", ""), str):
+        raise DecodeError("status session must be a string", 0)
     return msg
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """One heartbeat: the node, its connection's ``session``, a sequence number, the sender's own
+    monotonic clock ``t`` (meaningful to the sender only: it is how a node recognises its own echo), and
+    ``candidate``: whether the node takes its share of performers now (it takes raw input, and its own
+    heartbeats come back to it). A node that is not a candidate is alive but owns nothing."""
+
+    node: str
+    session: str
+    seq: int
+    t: float
+    candidate: bool = True
+
+
+def heartbeat_payload(node: str, session: str, seq: int, t: float, candidate: bool = True) -> bytes:
+    return orjson.dumps({"v": 1, "node": node, "session": session, "seq": seq, "t": round(t, 6),
+                         "candidate": bool(candidate)})
+
+
+def parse_heartbeat(payload: bytes) -> Heartbeat:
+    try:
+        msg = orjson.loads(payload)
+    except orjson.JSONDecodeError as e:
+        raise DecodeError(f"heartbeat is not JSON: {e}", 0) from None
+    if not isinstance(msg, dict) or msg.get("v") != 1:
+        raise DecodeError("a heartbeat is a JSON object with v = 1", 0)
+    node, session, seq, t = msg.get("node"), msg.get("session"), msg.get("seq"), msg.get("t")
+    if not isinstance(node, str) or not isinstance(session, str) or not session or len(session) > 64:
+        raise DecodeError("heartbeat needs node and session strings (session at most 64 characters)", 0)
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+        raise DecodeError("heartbeat seq must be a non-negative integer", 0)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+        raise DecodeError("heartbeat t must be a finite number", 0)
+    candidate = msg.get("candidate", True)
+    if not isinstance(candidate, bool):
+        raise DecodeError("heartbeat candidate must be true or false", 0)
+    return Heartbeat(node, session, seq, float(t), candidate)

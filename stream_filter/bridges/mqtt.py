@@ -2,20 +2,41 @@
 
 Theory of operation
 -------------------
-Every instance announces itself on ``<prefix>/nodes/<id>/status`` (retained ``online``; its Last Will,
-also retained, says ``offline``) and watches every node's status, so all instances know the same set of
-online nodes. Performers are discovered from their retained ``skeleton`` topic. Each performer is
-*owned* by exactly one online node — the rendezvous (highest-random-weight) hash winner — and only its
-owner subscribes to ``<prefix>/<performer>/raw``: all frames of a performer reach one instance, in
-order, which is what stateful look-ahead filters need (a shared subscription would deal consecutive
-frames of one performer to different instances). When a node's Last Will arrives, the survivors recompute
-and the performers it owned move to them; their pipelines warm up before emitting. When a node joins,
-it waits ``settle_s`` before taking its share, while the others drop theirs at once — a short gap
-rather than two instances emitting the same performer.
+**Membership is heartbeats.** Every instance publishes a small heartbeat on
+``<prefix>/nodes/<id>/heartbeat`` every ``heartbeat_s`` (QoS 0, not retained, expiring), and a node is a
+member while its last heartbeat arrived less than ``node_timeout_s`` ago (:class:`Membership`). Claiming
+membership therefore costs a live connection and a steady stream of messages; a retained message — once,
+by anyone — grants nothing, and stays nothing after restarts. The retained ``<prefix>/nodes/<id>/status``
+(``online`` with the owned performers; the Last Will and a clean stop say ``offline``) is for display and
+for the Last Will: an ``offline`` status ends a membership at once, but only if it names the *session*
+(the connection) of the node's live heartbeats, so a late Last Will of an earlier connection — or a
+forgery that does not know it — ends nothing. The table is bounded (``max_nodes``); oddities (a status
+claiming ``online`` with no heartbeat behind it, a retained heartbeat, an unknown session) are logged,
+rate-limited.
+
+**A node is its own member only while its own heartbeats come back** (each names its sequence number
+and send time, so an echo cannot be replayed or forged without seeing it first) *and* its own event loop
+keeps running: it counts itself out a heartbeat interval *before* the others would (``node_timeout_s −
+heartbeat_s``). A process that was stopped (SIGSTOP, a VM pause) sees on waking that its clock jumped
+and its echoes lapsed, and drops every performer — synchronously, on the first frame or tick it handles,
+before it processes the backlog the broker buffered for it — while the others, which stopped hearing
+it, have taken them over. It takes its share again like a new node. Node messages (heartbeats and
+statuses) are handled ahead of queued frames, so an overloaded node still hears its peers on time.
+
+**Ownership.** Performers are discovered from their retained ``skeleton`` topic. Each is *owned* by one
+member, the rendezvous (highest-random-weight) hash winner, and only its owner subscribes to
+``<prefix>/<performer>/raw``: all frames of a performer reach one instance, in order, which stateful
+look-ahead filters need (a shared subscription deals consecutive frames to different instances). A node
+that joins (or comes back) takes its share only after ``settle_s`` *and* after every node whose status
+says ``online`` has been heard (waiting at most two heartbeat intervals), while the others drop theirs
+as soon as its first heartbeat arrives — a short gap rather than two instances emitting one performer.
+A node emits styled frames only for the MQTT performers it owns now: the look-ahead a node flushes after
+giving a performer up is not published.
 
 Output is one message per performer-frame on ``<prefix>/<performer>/styled`` (QoS 0, message expiry
 ``expiry_s``, user property ``node`` = the emitting instance). While the broker is away, frames for it
-are dropped and counted; the other inputs and outputs carry on.
+are dropped and counted; the other inputs and outputs carry on. A stop is bounded (:meth:`goodbye` and
+the link's teardown), whatever the broker does.
 """
 
 from __future__ import annotations
@@ -24,15 +45,27 @@ import asyncio
 import contextlib
 import math
 import os
+import secrets
 import socket
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import orjson
 
-from protocols.mqtt.adapter import MqttLink, publish_properties
-from protocols.mqtt.codec import Topics, parse_status, rendezvous_owner, status_payload, valid_level
+from protocols.mqtt.adapter import MqttLink, TlsOptions, publish_properties
+from protocols.mqtt.codec import (
+    NODES,
+    Heartbeat,
+    Topics,
+    heartbeat_payload,
+    parse_heartbeat,
+    parse_status,
+    rendezvous_owner,
+    status_payload,
+    valid_level,
+)
 from protocols.ws.codec import (
     FrameMessage,
     Hello,
@@ -46,15 +79,113 @@ from protocols.ws.codec import (
 from .. import control
 from ..errors import ConfigError, DecodeError
 from ..hub import Hub
-from ..logs import RateLimitedLog
+from ..logs import RateLimitedLog, get_logger
 from ..performer import Performer
 from ..pose import Frame, Layout
 
-__all__ = ["MqttBridge", "default_node_id"]
+__all__ = ["MqttBridge", "Membership", "NodeInfo", "default_node_id"]
+
+info_log = get_logger("mqtt")
+#: on the way out: how long to wait for a rebalance in flight, then for the broker to take "offline"
+GOODBYE_LOCK_S = 0.2
+GOODBYE_PUBLISH_S = 0.3
+TIDY_S = 1.0  # how often the node table is pruned and its oddities reported
+FORGET_S = 60.0  # a node silent this long (and not a member) is forgotten
+OWN_BEATS = 32  # own heartbeats remembered, to recognise their echoes
 
 
 def default_node_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
+
+
+@dataclass
+class NodeInfo:
+    """What one node has told us. Times are ours (when its messages arrived)."""
+
+    beat_at: float = -math.inf  # its last heartbeat
+    session: str = ""  # the connection that heartbeat came from
+    candidate: bool = True  # it takes its share of performers (its last heartbeat said so)
+    state: str = ""  # its retained status: "online", "offline", or "" (none seen)
+    seen_at: float = -math.inf  # its last message of any kind
+
+
+class Membership:
+    """The other nodes, and which of them are members now — pure, time passed in.
+
+    A node is a member while its last heartbeat arrived less than ``timeout`` ago. A status never makes a
+    node a member; ``offline`` ends a membership at once when it names the session of the node's latest
+    heartbeat. At most ``max_nodes`` are remembered: a new node evicts the longest-silent non-member, and
+    when every entry is a live member it is refused (counted in :attr:`refused`)."""
+
+    def __init__(self, timeout: float, max_nodes: int) -> None:
+        self.timeout = timeout
+        self.max_nodes = max_nodes
+        self.nodes: dict[str, NodeInfo] = {}
+        self.refused = 0
+
+    def fresh(self, info: NodeInfo, now: float) -> bool:
+        return now - info.beat_at < self.timeout
+
+    def _entry(self, node: str, now: float) -> NodeInfo | None:
+        info = self.nodes.get(node)
+        if info is None:
+            if len(self.nodes) >= self.max_nodes:
+                idle = [n for n, i in self.nodes.items() if not self.fresh(i, now)]
+                if not idle:
+                    self.refused += 1
+                    return None
+                del self.nodes[min(idle, key=lambda n: self.nodes[n].seen_at)]
+            info = self.nodes[node] = NodeInfo()
+        info.seen_at = now
+        return info
+
+    def beat(self, node: str, session: str, now: float, candidate: bool = True) -> bool | None:
+        """A heartbeat arrived: whether the owners may have changed — the node just became a member, or
+        its candidacy flipped (``None``: refused, the table is full)."""
+        info = self._entry(node, now)
+        if info is None:
+            return None
+        changed = not self.fresh(info, now) or info.candidate != candidate
+        info.beat_at, info.session, info.candidate = now, session, candidate
+        return changed
+
+    def status(self, node: str, state: str, session: str, now: float) -> str:
+        """A status arrived: ``"left"`` when it ended a membership, ``"mismatch"`` when it said offline for
+        another session than the live heartbeats' (ignored), ``"full"`` when refused, else ``""``."""
+        info = self._entry(node, now)
+        if info is None:
+            return "full"
+        info.state = state
+        if state != "offline" or not self.fresh(info, now):
+            return ""
+        if session != info.session:
+            return "mismatch"
+        info.beat_at = -math.inf
+        return "left"
+
+    def online(self, now: float, candidates_only: bool = False) -> set[str]:
+        return {n for n, i in self.nodes.items() if self.fresh(i, now) and (i.candidate or not candidates_only)}
+
+    def claims(self, now: float) -> set[str]:
+        """Nodes whose status says online but whose heartbeat is not fresh: not heard yet, gone without a
+        Last Will, or never there (a forged or stale retained status)."""
+        return {n for n, i in self.nodes.items() if i.state == "online" and not self.fresh(i, now)}
+
+    def forget(self, now: float, silent_for: float) -> None:
+        for n in [n for n, i in self.nodes.items() if not self.fresh(i, now) and now - i.seen_at > silent_for]:
+            del self.nodes[n]
+
+
+def _tls(settings: dict[str, Any]) -> TlsOptions | None:
+    if not settings.get("tls"):
+        return None
+    return TlsOptions(settings["ca_file"] or None, settings["cert_file"] or None, settings["key_file"] or None,
+                      bool(settings["tls_insecure"]))
+
+
+def _retrieve(task: asyncio.Task[Any]) -> None:
+    if not task.cancelled():
+        task.exception()
 
 
 class MqttBridge:
@@ -71,34 +202,131 @@ class MqttBridge:
         if not valid_level(self.node):
             raise ConfigError("mqtt.node_id", self.node, "a topic level: no '/', '+', '#'")
         self.topics = Topics(settings["prefix"])
+        self.heartbeat_s = float(settings.get("heartbeat_s", 0.5))
+        self.node_timeout = float(settings.get("node_timeout_s", 2.0))
+        # a node counts itself out one heartbeat interval before the others would
+        self.self_timeout = self.node_timeout - self.heartbeat_s
+        self._token = secrets.token_hex(4)
+        self._incarnation = 0
+        self.session = ""  # this connection's: "<random>.<connection number>", named by heartbeats and statuses
         host, port = settings["broker"]
-        self.link = MqttLink(host, port, f"stream-filter-{self.node}",
-                             will=(self.topics.node_status(self.node), status_payload(self.node, "offline")),
-                             keepalive=settings["keepalive"], max_queue=settings["max_queue"])
+        self.link = MqttLink(host, port, f"stream-filter-{self.node}", will=self._will,
+                             keepalive=settings["keepalive"], max_queue=settings["max_queue"],
+                             username=settings.get("username") or None, password=settings.get("password") or None,
+                             tls=_tls(settings), urgent_prefix=f"{self.topics.prefix}/{NODES}/")
         self.link.on_connect.append(self._announce)
         self.props = publish_properties(settings["expiry_s"], {"node": self.node})
-        self.nodes: dict[str, bool] = {}  # node id -> online (from retained status topics)
+        self.beat_props = publish_properties(max(1, math.ceil(self.node_timeout)))
+        self.members = Membership(self.node_timeout, int(settings.get("max_nodes", 256)))
         self.hellos: dict[str, Hello] = {}  # performers discovered from their retained skeleton
+        self._hellos_version = 0
         self.layouts: dict[str, tuple[Layout, bool]] = {}  # pid -> (layout, layout changed since last frame)
-        self.owned: set[str] = set()
-        self.joined_at: float | None = None
+        self.owned: set[str] = set()  # performers this node processes and emits now
+        self.subscribed: set[str] = set()  # performers whose raw topic this node is subscribed to
+        # since when this node's heartbeats, saying it is a candidate, come back (None: they do not)
+        self.live_since: float | None = None
+        self._echo_at = -math.inf  # when the newest own heartbeat came back
+        self._echo_seq = 0
+        self._beat_seq = 0
+        self._sent: dict[int, tuple[str, float]] = {}  # recent own heartbeats: seq -> (session, t)
+        self._next_beat = -math.inf
+        self._next_tidy = -math.inf
+        self._last_tick: float | None = None
+        self._online_before: set[str] = set()
+        self._no_heartbeat_reported: set[str] = set()
+        self._want_key: tuple[frozenset[str], int] | None = None
+        self._rebalancer: asyncio.Task[None] | None = None
+        self._rebalance_due = False
+        self._want_set: set[str] = set()
         self.last_seq: dict[str, int] = {}
         self.malformed = 0
+        self.suppressed = 0  # styled frames not published: the performer is no longer this node's
         self.published_skeletons: set[str] = set()
         self._lock = asyncio.Lock()
         self._closing = False
 
     # -- membership and ownership ---------------------------------------------------------------------
-    def online_nodes(self) -> set[str]:
-        return {n for n, up in self.nodes.items() if up} | {self.node}
+    def _will(self) -> tuple[str, bytes]:
+        """Before every connection attempt: a new session, and the Last Will that names it."""
+        self._incarnation += 1
+        self.session = f"{self._token}.{self._incarnation}"
+        return self.topics.node_status(self.node), status_payload(self.node, "offline", session=self.session)
+
+    def reachable(self, now: float) -> bool:
+        """Whether this node's own heartbeats come back and its event loop has not stalled: whether the
+        others hear it."""
+        if now - self._echo_at > self.self_timeout:
+            return False
+        return self._last_tick is None or now - self._last_tick <= self.self_timeout
+
+    def self_live(self, now: float) -> bool:
+        """Whether this node is a member that takes its share: reachable, and its heartbeats have said so
+        (one of those has come back, so the others have heard it too)."""
+        return self.live_since is not None and self.reachable(now)
+
+    def _check_live(self, now: float) -> bool:
+        """:meth:`self_live`, and if it lapsed, give up what this node owns — at once, before anything else."""
+        if self.live_since is None:
+            return False
+        if self.reachable(now):
+            return True
+        self._lapse(now)
+        return False
+
+    def _lapse(self, now: float) -> None:
+        was = self.live_since is not None
+        self.live_since = None
+        self._next_beat = -math.inf  # say so now: the next heartbeat says "not a candidate"
+        if self.owned:
+            age = now - self._echo_at
+            self.log.warn(f"mqtt node {self.node}", "membership lapsed",
+                          f"its own heartbeats last came back {age:.1f} s ago (the process was stopped, its event "
+                          f"loop stalled, or its broker link is stalled or far behind): dropping its "
+                          f"{len(self.owned)} performers, which the other nodes take over; it takes its share "
+                          "again once its heartbeats come back")
+            self.owned = set()
+            self.link.drop_queued()  # frames queued for them are stale, and no longer ours to send
+        if was:
+            self._kick()
+
+    def online_nodes(self, now: float | None = None) -> set[str]:
+        """The members that may own performers: other nodes whose fresh heartbeats say they are
+        candidates, and this node while :meth:`self_live`."""
+        now = self.clock() if now is None else now
+        nodes = self.members.online(now, candidates_only=True)
+        if self.self_live(now):
+            nodes.add(self.node)
+        return nodes
 
     def owner(self, pid: str) -> str | None:
         return rendezvous_owner(pid, self.online_nodes())
 
+    def settled(self, now: float) -> bool:
+        """Whether this node may take performers: a member for ``settle_s``, and every node whose status
+        says online heard from (or given two heartbeat intervals to be)."""
+        if not self.self_live(now):
+            return False
+        assert self.live_since is not None
+        waited = now - self.live_since
+        if waited < self.settings["settle_s"]:
+            return False
+        return waited >= 2 * self.heartbeat_s or not self.members.claims(now)
+
+    def _want(self, now: float) -> set[str]:
+        if not self.settings["input"] or not self.settled(now):
+            return set()
+        online = frozenset(self.online_nodes(now))
+        key = (online, self._hellos_version)
+        if key != self._want_key:  # rendezvous over every performer only when membership or performers change
+            self._want_key = key
+            self._want_set = {p for p in self.hellos if rendezvous_owner(p, online) == self.node}
+        return set(self._want_set)
+
     def _announce(self) -> list[tuple[str, bytes, bool]]:
         """What to say on every (re)connect: our status, and the skeletons of the performers we emit that
-        did not come from MQTT (a restarted broker without persistence has forgotten them)."""
-        self.joined_at = self.clock()
+        did not come from MQTT (a restarted broker without persistence has forgotten them). The first
+        heartbeat goes out at the next tick."""
+        self._next_beat = -math.inf
         out = [(self.topics.node_status(self.node), self._status(), True)]
         if self.settings["output"]:
             for p in self.hub.performers.values():
@@ -114,7 +342,24 @@ class MqttBridge:
         return encode_hello(p.pid, p.layout.skeleton, p.fps, p.lookahead_ms)
 
     def _status(self) -> bytes:
-        return status_payload(self.node, "online", self.owned, lookahead_ms=self.hub.config.chain.total_lookahead_ms())
+        return status_payload(self.node, "online", self.owned, lookahead_ms=self.hub.config.chain.total_lookahead_ms(),
+                              session=self.session)
+
+    def _kick(self) -> None:
+        """Rebalance soon, in its own task (so that neither the clock nor message handling waits on the
+        broker's answers); a kick during a rebalance runs another one after it."""
+        if self._closing or not self.settings["input"]:
+            return
+        self._rebalance_due = True
+        if self._rebalancer is None or self._rebalancer.done():
+            self._rebalancer = asyncio.create_task(self._rebalance_soon(), name="mqtt-rebalance")
+            self._rebalancer.add_done_callback(_retrieve)
+
+    async def _rebalance_soon(self) -> None:
+        while self._rebalance_due and not self._closing:
+            self._rebalance_due = False
+            if self.link.connected:
+                await self.rebalance()
 
     async def rebalance(self) -> None:
         """Take the performers this node owns now, drop the others (one rebalance at a time)."""
@@ -125,65 +370,177 @@ class MqttBridge:
                 await self._rebalance()
 
     async def _rebalance(self) -> None:
-        settled = self.joined_at is not None and self.clock() - self.joined_at >= self.settings["settle_s"]
-        want = {p for p in self.hellos if self.owner(p) == self.node} if settled else set()
-        for pid in sorted(want - self.owned):
-            await self.link.subscribe(self.topics.raw(pid))
-            self.last_seq.pop(pid, None)
-        for pid in sorted(self.owned - want):
+        before = set(self.owned)
+        want = self._want(self.clock())
+        self.owned &= want  # dropped at once: frames still on their way for them are ignored
+        for pid in sorted(self.subscribed - want):
+            self.subscribed.discard(pid)
             await self.link.unsubscribe(self.topics.raw(pid))
-        if want != self.owned:
-            self.owned = want
+        for pid in sorted(want - self.subscribed):
+            await self.link.subscribe(self.topics.raw(pid))
+            self.subscribed.add(pid)
+            self.last_seq.pop(pid, None)
+        # membership may have moved (or this node lapsed) while the broker answered
+        self.owned = want & self.subscribed & self._want(self.clock())
+        if self.owned != before:
             await self.link.publish_now(self.topics.node_status(self.node), self._status())
+
+    # -- the clock: heartbeats, expiry, rebalancing ------------------------------------------------------
+    async def _periodic(self) -> None:
+        period = min(0.1, self.heartbeat_s / 4)
+        while not self._closing:
+            await asyncio.sleep(period)
+            if not self._closing:
+                self.tick(self.clock())
+
+    def tick(self, now: float) -> None:
+        """The clock's work, never waiting: notice a stall, send the heartbeat that is due, follow
+        membership, and kick a rebalance."""
+        if self._last_tick is not None and now - self._last_tick > self.self_timeout:
+            self.log.warn(f"mqtt node {self.node}", "stalled",
+                          f"its clock jumped: the event loop did not run for {now - self._last_tick:.1f} s (the "
+                          "process was stopped, or starved)")
+            self._lapse(now)
+        self._last_tick = now
+        self._check_live(now)
+        if self.link.connected and now >= self._next_beat:
+            self._beat(now)
+        online = self.members.online(now)
+        if online != self._online_before:
+            for n in sorted(online - self._online_before):
+                info_log.info("mqtt: node %s is a member (heartbeats)", n)
+            for n in sorted(self._online_before - online):
+                info_log.info("mqtt: node %s is no longer a member", n)
+            self._online_before = online
+        if now >= self._next_tidy:
+            self._tidy(now)
+        self._kick()
+
+    def _beat(self, now: float) -> None:
+        self._beat_seq += 1
+        candidate = bool(self.settings["input"]) and self.reachable(now)
+        self._sent[self._beat_seq] = (self.session, now)
+        self._sent.pop(self._beat_seq - OWN_BEATS, None)
+        payload = heartbeat_payload(self.node, self.session, self._beat_seq, now, candidate=candidate)
+        self.link.publish_urgent(self.topics.node_heartbeat(self.node), payload, self.beat_props)
+        self._next_beat = max(self._next_beat + self.heartbeat_s, now + self.heartbeat_s / 2)
+
+    def _tidy(self, now: float) -> None:
+        self._next_tidy = now + TIDY_S
+        self.members.forget(now, max(FORGET_S, 10 * self.node_timeout))
+        claims = {n for n in self.members.claims(now) if now - self.members.nodes[n].seen_at >= self.node_timeout}
+        new = claims - self._no_heartbeat_reported
+        self._no_heartbeat_reported = claims
+        if new:
+            names = ", ".join(sorted(new)[:10]) + (", ..." if len(new) > 10 else "")
+            self.log.warn(f"mqtt {self.topics.prefix}/nodes", "no heartbeat",
+                          f"{len(new)} node(s) say online in their retained status but send no heartbeat, so they "
+                          f"are not members: {names}")
+
+    def _own_heartbeat(self, hb: Heartbeat, now: float) -> None:
+        """Our own heartbeat, back from the broker: proof that the others hear us."""
+        sent = self._sent.get(hb.seq)
+        if sent is None or sent[0] != hb.session or abs(sent[1] - hb.t) > 1e-3:
+            self.log.warn(f"mqtt {self.topics.node_heartbeat(self.node)}", "foreign heartbeat",
+                          "a heartbeat in this node's name that it did not send (is another instance using "
+                          f"node_id {self.node!r}?)")
+            return
+        if hb.seq <= self._echo_seq:
+            return  # a duplicate or a replay: only a newer heartbeat proves anything
+        was_reachable = self.reachable(now)
+        self._echo_seq = hb.seq
+        self._echo_at = now
+        if not hb.candidate or not self.settings["input"]:
+            if not was_reachable:
+                self._next_beat = -math.inf  # reachable again: say "candidate" at once
+            return
+        if self.live_since is None and self.reachable(now):
+            self.live_since = now  # the others have heard this node is a candidate: settle_s counts from here
+            self._kick()
+
+    def _node_message(self, node: str, kind: str, payload: bytes, retained: bool, topic: str) -> None:
+        now = self.clock()
+        if kind == "heartbeat":
+            if retained:
+                self.log.warn(f"mqtt {topic}", "retained heartbeat",
+                              "ignored: only live heartbeats count (clear it with an empty retained message)")
+                return
+            try:
+                hb = parse_heartbeat(payload)
+                if hb.node != node:
+                    raise DecodeError(f"heartbeat of {hb.node!r} on {node!r}'s topic", 0)
+            except DecodeError as e:
+                self.log.warn(f"mqtt {topic}", "bad heartbeat", str(e))
+                return
+            if node == self.node:
+                self._own_heartbeat(hb, now)
+                return
+            changed = self.members.beat(node, hb.session, now, hb.candidate)
+            if changed is None:
+                self.log.warn(f"mqtt {self.topics.prefix}/nodes", "node table full",
+                              f"node {node!r} not counted: {self.members.max_nodes} live nodes already "
+                              "(mqtt.max_nodes)")
+            elif changed:
+                self._kick()
+            return
+        if node == self.node:
+            return  # what others say about us (our own retained status or an old Last Will) changes nothing
+        try:
+            status = parse_status(payload) if payload else {"state": ""}  # empty: the retained status cleared
+        except DecodeError as e:
+            self.log.warn(f"mqtt {topic}", "bad status", str(e))
+            return
+        result = self.members.status(node, status["state"], str(status.get("session", "")), now)
+        if result == "left":
+            info_log.info("mqtt: node %s said offline (its Last Will or a clean stop)", node)
+            self._kick()
+        elif result == "mismatch":
+            self.log.warn(f"mqtt {topic}", "stale offline",
+                          "ignored: it names another session than the node's live heartbeats (a late Last Will "
+                          "of an earlier connection, or a forgery)")
+        elif result == "full":
+            self.log.warn(f"mqtt {self.topics.prefix}/nodes", "node table full",
+                          f"status of {node!r} not kept: {self.members.max_nodes} live nodes already (mqtt.max_nodes)")
 
     # -- incoming ------------------------------------------------------------------------------------------
     async def run(self) -> None:
-        for t in (self.topics.all_nodes, self.topics.all_skeletons, self.topics.all_configs):
-            await self.link.subscribe(t)
-        ticker = asyncio.create_task(self._periodic(), name="mqtt-rebalance")
+        for topic in (self.topics.all_nodes, self.topics.all_heartbeats, self.topics.all_skeletons,
+                      self.topics.all_configs):
+            await self.link.subscribe(topic)
+        ticker = asyncio.create_task(self._periodic(), name="mqtt-membership")
         try:
-            async for m in self.link.messages():
-                payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload or "").encode()
-                await self._handle(str(m.topic), bytes(payload))
+            async with contextlib.aclosing(self.link.messages()) as messages:
+                async for m in messages:
+                    payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload or "").encode()
+                    await self._handle(str(m.topic), bytes(payload), bool(m.retain))
         finally:
-            ticker.cancel()
+            self._closing = True
+            tasks = {t for t in (ticker, self._rebalancer) if t is not None}
+            for t in tasks:
+                t.cancel()
+                t.add_done_callback(_retrieve)
+            await asyncio.wait(tasks, timeout=0.1)  # they re-check _closing: never wait on their cancellation
 
-    async def _periodic(self) -> None:
-        while True:
-            await asyncio.sleep(0.25)
-            if self.link.connected:
-                await self.rebalance()
-
-    async def _handle(self, topic: str, payload: bytes) -> None:
+    async def _handle(self, topic: str, payload: bytes, retained: bool = False) -> None:
         parsed = self.topics.parse(topic)
         if parsed is None:
             return
         who, kind = parsed
         if who.startswith("node:"):
-            node = who[5:]
-            if node == self.node:
-                return
-            try:
-                status = parse_status(payload) if payload else {"state": "offline"}
-            except DecodeError as e:
-                self.log.warn(f"mqtt {topic}", "bad status", str(e))
-                return
-            up = status["state"] == "online"
-            if self.nodes.get(node) != up:
-                self.nodes[node] = up
-                await self.rebalance()
+            self._node_message(who[5:], kind, payload, retained, topic)
             return
         if kind == "raw":
             self._raw(who, payload)
         elif kind == "skeleton":
             self._skeleton(who, payload)
-            await self.rebalance()
+            self._kick()
         elif kind == "config":
             await self._config(who, payload)
 
     def _skeleton(self, pid: str, payload: bytes) -> None:
         if not payload:
-            self.hellos.pop(pid, None)  # retained message cleared: the performer is retired
+            if self.hellos.pop(pid, None) is not None:  # retained message cleared: the performer is retired
+                self._hellos_version += 1
             return
         try:
             msg = decode_message(payload)
@@ -197,6 +554,8 @@ class MqttBridge:
             return  # our own announcement of a performer from another source
         old = self.hellos.get(pid)
         self.hellos[pid] = msg
+        if old is None:
+            self._hellos_version += 1
         if old is None or old.skeleton.to_dict() != msg.skeleton.to_dict():
             self.layouts[pid] = (Layout(msg.skeleton), True)
 
@@ -204,7 +563,7 @@ class MqttBridge:
         now = self.clock()
         got = self.layouts.get(pid)
         hello = self.hellos.get(pid)
-        if got is None or hello is None or pid not in self.owned:
+        if got is None or hello is None or pid not in self.owned or not self._check_live(now):
             return
         layout, changed = got
         try:
@@ -228,6 +587,7 @@ class MqttBridge:
             return
         self.layouts[pid] = (layout, False)
         self.hub.ingest(pid, "mqtt", frame, now, new_layout=changed, fps=hello.fps, seq=msg.seq)
+
 
     async def _config(self, pid: str, payload: bytes) -> None:
         """A retained config message: validated whole, applied, answered on config/status."""
@@ -274,6 +634,9 @@ class MqttBridge:
     def frames(self, performer: Performer, frames: list[Frame]) -> None:
         if not self.settings["output"] or not frames or not valid_level(performer.pid):
             return
+        if performer.source == "mqtt" and (performer.pid not in self.owned or not self._check_live(self.clock())):
+            self.suppressed += len(frames)  # given up (its look-ahead flushing) or lapsed: another node emits it
+            return
         seqs = performer.out_seqs if len(performer.out_seqs) == len(frames) else [
             performer.counters.frames_out - len(frames) + i for i in range(len(frames))]
         topic = self.topics.styled(performer.pid)
@@ -287,20 +650,29 @@ class MqttBridge:
         pass
 
     async def goodbye(self) -> None:
-        """A clean stop: say offline ourselves (a clean disconnect does not fire the Last Will). No
-        subscription change is left in flight (a SUBACK for a cancelled call upsets the client)."""
+        """A clean stop, bounded (GOODBYE_LOCK_S + GOODBYE_PUBLISH_S, whatever the broker does): say
+        offline ourselves (a clean disconnect does not fire the Last Will). A subscription change in flight
+        is given a moment to finish, not waited for."""
         self._closing = True
-        async with self._lock:
-            pass
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.link.publish_now(self.topics.node_status(self.node),
-                                                         status_payload(self.node, "offline")), 2.0)
+        acquired: bool
+        try:
+            acquired = await asyncio.wait_for(self._lock.acquire(), GOODBYE_LOCK_S)
+        except TimeoutError:
+            acquired = False
+        if acquired:
+            self._lock.release()
+        await self.link.publish_now(self.topics.node_status(self.node),
+                                    status_payload(self.node, "offline", session=self.session),
+                                    timeout=GOODBYE_PUBLISH_S)
         self.link.stop()
 
     def stats(self) -> dict[str, Any]:
         st = self.link.stats
+        now = self.clock()
         return {"connected": self.link.connected, "node": self.node, "owned": sorted(self.owned),
-                "nodes_online": sorted(self.online_nodes()), "published": st.published,
+                "live": self.self_live(now), "nodes_online": sorted(self.online_nodes(now)),
+                "nodes_known": len(self.members.nodes), "published": st.published,
                 "dropped_offline": st.dropped_offline, "dropped_full": st.dropped_full,
-                "dropped_inbound": st.dropped_inbound,
-                "connects": st.connects, "disconnects": st.disconnects, "malformed": self.malformed}
+                "dropped_inbound": st.dropped_inbound, "publish_failed": st.publish_failed,
+                "suppressed": self.suppressed, "connects": st.connects, "disconnects": st.disconnects,
+                "connect_failures": st.connect_failures, "last_error": st.last_error, "malformed": self.malformed}
