@@ -38,6 +38,7 @@ from typing import Any
 import aiomqtt
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
+from paho.mqtt.subscribeoptions import SubscribeOptions
 
 from stream_filter.logs import RateLimitedLog
 
@@ -290,7 +291,7 @@ class MqttLink:
     connected: bool = False
 
     def __post_init__(self) -> None:
-        self._subs: set[str] = set()
+        self._subs: dict[str, bool] = {}  # topic -> retain-as-published
         self._client: aiomqtt.Client | None = None
         self._frames: deque[_Out] = deque()
         self._urgent: deque[_Out] = deque(maxlen=URGENT_MAX)
@@ -308,18 +309,26 @@ class MqttLink:
         return f"mqtt {self.host}:{self.port}"
 
     # -- subscriptions (kept across reconnects) --------------------------------------------------------
-    async def subscribe(self, topic: str) -> None:
-        self._subs.add(topic)
+    async def subscribe(self, topic: str, retain_as_published: bool = False) -> None:
+        """Subscribe at QoS 0, now and on every reconnect. ``retain_as_published`` keeps the retain flag
+        of messages published retained while subscribed (the broker clears it by default), so that a
+        retained message can be told from a live one."""
+        self._subs[topic] = retain_as_published
         client = self._client
         if client is not None and self.connected:
             try:
-                await client.subscribe(topic, qos=0, timeout=OP_TIMEOUT)
+                await self._subscribe(client, topic, retain_as_published)
             except aiomqtt.MqttError as e:
                 self._warn.warn(self.where, "subscribe failed", f"{topic}: {e}")
             _raise_swallowed_cancel()
 
+    @staticmethod
+    async def _subscribe(client: aiomqtt.Client, topic: str, retain_as_published: bool) -> None:
+        options = SubscribeOptions(qos=0, retainAsPublished=retain_as_published)
+        await client.subscribe(topic, options=options, timeout=OP_TIMEOUT)
+
     async def unsubscribe(self, topic: str) -> None:
-        self._subs.discard(topic)
+        self._subs.pop(topic, None)
         client = self._client
         if client is not None and self.connected:
             try:
@@ -439,7 +448,7 @@ class MqttLink:
                 backoff = 0.25
                 self._frames.clear()  # stale frames from before the outage
                 for topic in sorted(self._subs):
-                    await client.subscribe(topic, qos=0, timeout=OP_TIMEOUT)
+                    await self._subscribe(client, topic, self._subs[topic])
                     _raise_swallowed_cancel()
                 for hook in self.on_connect:
                     for topic, payload, retain in hook():

@@ -504,9 +504,9 @@ class MqttBridge:
 
     # -- incoming ------------------------------------------------------------------------------------------
     async def run(self) -> None:
-        for topic in (self.topics.all_nodes, self.topics.all_heartbeats, self.topics.all_skeletons,
-                      self.topics.all_configs):
+        for topic in (self.topics.all_nodes, self.topics.all_skeletons, self.topics.all_configs):
             await self.link.subscribe(topic)
+        await self.link.subscribe(self.topics.all_heartbeats, retain_as_published=True)  # retained: ignored
         ticker = asyncio.create_task(self._periodic(), name="mqtt-membership")
         try:
             async with contextlib.aclosing(self.link.messages()) as messages:
