@@ -272,6 +272,9 @@ def _mqtt_validator(generic: Callable[[Mapping[str, Any], str], dict[str, Any]]
     missed heartbeat)."""
 
     def validate(table: Mapping[str, Any], where: str) -> dict[str, Any]:
+        spec = SECTIONS["mqtt"]  # a misspelt password key must not have its value echoed either
+        table = {k: HIDDEN if k not in spec and ("pass" in k.lower() or "secret" in k.lower()) else v
+                 for k, v in table.items()}
         out = generic(table, where)
         env = os.environ.get(MQTT_PASSWORD_ENV)
         if env:  # secrets from the environment, never from a command line others can read in ps

@@ -432,6 +432,7 @@ class MqttLink:
             try:
                 await client.__aenter__()
             except aiomqtt.MqttError as e:
+                _abort(client)  # a refused or unanswered CONNECT may have left the socket open
                 self._cannot_connect(e, backoff)
                 await asyncio.sleep(backoff)
                 backoff = min(backoff * 2, self.max_backoff)
