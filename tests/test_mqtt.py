@@ -433,3 +433,41 @@ def test_the_client_libraries_overload_warning_is_counted_not_flooded() -> None:
     assert stats.dropped_inbound == 1000
     assert len(passed) == 2 and "inbound queue full" in passed[0] and "499 more" in passed[1]
     assert flt.filter(rec("some other warning"))  # everything else passes untouched
+
+
+def test_membership_is_fresh_heartbeats_bounded_and_ended_only_by_the_right_session() -> None:
+    from stream_filter.bridges.mqtt import Membership
+
+    m = Membership(timeout=2.0, max_nodes=3)
+    assert m.status("ghost", "online", "", 0.0) == "" and m.online(0.0) == set()  # a status grants nothing
+    assert m.claims(0.0) == {"ghost"}
+    assert m.beat("a", "s.1", 0.0) is True and m.beat("a", "s.1", 0.5) is False
+    assert m.beat("a", "s.1", 1.0, candidate=False) is True  # candidacy flipped: owners may change
+    assert m.online(1.0) == {"a"} and m.online(1.0, candidates_only=True) == set()
+    assert m.beat("a", "s.1", 1.5) is True and m.online(3.4) == {"a"} and m.online(3.5) == set()
+    assert m.beat("a", "s.2", 4.0) is True
+    assert m.status("a", "offline", "s.1", 4.1) == "mismatch" and m.online(4.1) == {"a"}  # an old Last Will
+    assert m.status("a", "offline", "s.2", 4.2) == "left" and m.online(4.2) == set()
+    assert m.beat("b", "x", 5.0) is True and m.beat("c", "x", 5.0) is True
+    # full of live nodes: a new one is refused; once one is silent, the longest-silent gives way
+    assert m.beat("d", "x", 5.1) is True and set(m.nodes) == {"b", "c", "d"}  # "ghost", then "a", gave way
+    assert m.beat("e", "x", 5.2) is None and m.refused == 1 and len(m.nodes) == 3
+    assert m.beat("e", "x", 7.15) is True and len(m.nodes) == 3
+    m.forget(100.0, silent_for=60.0)
+    assert m.nodes == {}
+
+
+def test_heartbeat_payloads_round_trip_and_bad_ones_raise_decode_errors() -> None:
+    from protocols.mqtt.codec import Topics, heartbeat_payload, parse_heartbeat, parse_status, status_payload
+    from stream_filter.errors import DecodeError
+
+    hb = parse_heartbeat(heartbeat_payload("a", "f00d.3", 7, 12.5, candidate=False))
+    assert (hb.node, hb.session, hb.seq, hb.t, hb.candidate) == ("a", "f00d.3", 7, 12.5, False)
+    assert parse_status(status_payload("a", "offline", session="f00d.3"))["session"] == "f00d.3"
+    assert Topics("p").parse("p/nodes/a/heartbeat") == ("node:a", "heartbeat")
+    for bad in (b"", b"[]", b'{"v": 1}', b'{"v": 1, "node": "a", "session": "", "seq": 1, "t": 0}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": -1, "t": 0}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": "now"}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "candidate": 1}'):
+        with pytest.raises(DecodeError):
+            parse_heartbeat(bad)

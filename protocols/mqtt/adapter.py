@@ -4,9 +4,7 @@
 exponential backoff, 0.25 s up to ``max_backoff``), re-subscribing and re-announcing after each one.
 Publishing never waits on the broker: :meth:`publish_nowait` puts the message in a bounded queue that a
 writer task drains, and while the broker is away frames are dropped and counted, never queued without
-bound (PROTOCOLS.md §4, STYLE.md §7). Heartbeats (:meth:`publish_urgent`) go ahead of queued frames,
-and incoming messages under ``urgent_prefix`` (node heartbeats and statuses) are handled ahead of the
-frames waiting in the inbound queue, and never refused for it being full (:func:`_inbound_queue`).
+bound (PROTOCOLS.md §4, STYLE.md §7). Heartbeats (:meth:`publish_urgent`) go ahead of queued frames.
 Nagle's algorithm is off on the client socket (TCP_NODELAY: 9–17 ms of latency otherwise, PROTOCOLS.md
 §6). Credentials and TLS are passed to aiomqtt as they are (:class:`TlsOptions`).
 
@@ -58,7 +56,6 @@ WRITER_GRACE = 0.1
 DISCONNECT_TIMEOUT = 0.4
 URGENT_MAX = 16  # heartbeats waiting to go out; older ones are worthless once a newer one is queued
 INBOUND_MAX = 4096  # frames waiting to be handled; more arrive while the relay is behind: dropped, counted
-INBOUND_URGENT_MAX = 1024  # node messages waiting (a burst of retained statuses on subscribe)
 
 
 class _ClientLog(logging.Filter):
@@ -154,49 +151,6 @@ class _Out:
     properties: Properties | None
 
 
-def _inbound_queue(urgent_prefix: str, stats: LinkStats) -> type[asyncio.Queue[aiomqtt.Message]]:
-    """aiomqtt's inbound queue (its ``queue_type``) with a lane ahead of the frames: messages whose topic
-    starts with ``urgent_prefix`` are handed out first and are not refused when the frames fill the queue
-    (an overloaded relay must still hear its peers' heartbeats on time). The lane is bounded too; its
-    oldest message gives way, counted in ``dropped_inbound``."""
-
-    class Inbound(asyncio.Queue[aiomqtt.Message]):
-        def _init(self, maxsize: int) -> None:
-            self._frames: deque[aiomqtt.Message] = deque()
-            self._lane: deque[aiomqtt.Message] = deque()
-            self._incoming_urgent = False
-
-        def put_nowait(self, item: aiomqtt.Message) -> None:
-            self._incoming_urgent = bool(urgent_prefix) and str(item.topic).startswith(urgent_prefix)
-            try:
-                super().put_nowait(item)
-            finally:
-                self._incoming_urgent = False
-
-        def full(self) -> bool:
-            return not self._incoming_urgent and 0 < self.maxsize <= len(self._frames)
-
-        def qsize(self) -> int:
-            return len(self._frames) + len(self._lane)
-
-        def empty(self) -> bool:
-            return not self._frames and not self._lane
-
-        def _put(self, item: aiomqtt.Message) -> None:
-            if not self._incoming_urgent:
-                self._frames.append(item)
-                return
-            if len(self._lane) >= INBOUND_URGENT_MAX:
-                self._lane.popleft()
-                stats.dropped_inbound += 1
-            self._lane.append(item)
-
-        def _get(self) -> aiomqtt.Message:
-            return self._lane.popleft() if self._lane else self._frames.popleft()
-
-    return Inbound
-
-
 def _raise_swallowed_cancel() -> None:
     """Re-raise a cancellation that ``asyncio.wait_for`` inside aiomqtt swallowed (the task still counts
     the request): the caller asked to stop, and must."""
@@ -285,7 +239,8 @@ class MqttLink:
     username: str | None = None
     password: str | None = None
     tls: TlsOptions | None = None
-    urgent_prefix: str = ""  # incoming topics handled ahead of frames (node heartbeats and statuses)
+    label: str = ""  # what this connection carries, for the log ("frames", "membership")
+    warn: RateLimitedLog | None = None  # shared by the links of one bridge: one line for one broker problem
     on_connect: list[Callable[[], list[tuple[str, bytes, bool]]]] = field(default_factory=list)
     stats: LinkStats = field(default_factory=LinkStats)
     connected: bool = False
@@ -298,7 +253,7 @@ class MqttLink:
         self._wake = asyncio.Event()
         self._stop = False
         self._connected_evt = asyncio.Event()
-        self._warn = RateLimitedLog(log, interval=5.0)
+        self._warn = self.warn if self.warn is not None else RateLimitedLog(log, interval=5.0)
         # aiomqtt's own log, with its per-message overload warning counted and rate-limited
         self._client_log = logging.getLogger(f"stream_filter.mqtt.client.{self.client_id}")
         if not any(isinstance(f, _ClientLog) for f in self._client_log.filters):
@@ -414,7 +369,6 @@ class MqttLink:
             tls_insecure=self.tls.insecure if self.tls is not None and self.tls.insecure else None,
             will=will, keepalive=self.keepalive, timeout=OP_TIMEOUT,
             socket_options=[(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)],
-            queue_type=_inbound_queue(self.urgent_prefix, self.stats),
             max_queued_incoming_messages=INBOUND_MAX, logger=self._client_log,
         )
         paho = _paho(client)
@@ -457,7 +411,7 @@ class MqttLink:
                         _raise_swallowed_cancel()
                 writer = asyncio.create_task(self._writer(client), name="mqtt-writer")
                 self._connected_evt.set()
-                log.info("%s: connected", self.where)
+                log.info("%s: connected%s", self.where, f" ({self.label})" if self.label else "")
                 async for message in client.messages:
                     self.stats.received += 1
                     yield message
@@ -466,7 +420,8 @@ class MqttLink:
             except aiomqtt.MqttError as e:
                 self.stats.disconnects += 1
                 self.stats.last_error = str(e)
-                log.warning("%s: connection lost (%s); reconnecting", self.where, e)
+                log.warning("%s: connection%s lost (%s); reconnecting", self.where,
+                            f" ({self.label})" if self.label else "", e)
             finally:
                 self.connected = False
                 self._client = None

@@ -20,8 +20,9 @@ keeps running: it counts itself out a heartbeat interval *before* the others wou
 heartbeat_s``). A process that was stopped (SIGSTOP, a VM pause) sees on waking that its clock jumped
 and its echoes lapsed, and drops every performer — synchronously, on the first frame or tick it handles,
 before it processes the backlog the broker buffered for it — while the others, which stopped hearing
-it, have taken them over. It takes its share again like a new node. Node messages (heartbeats and
-statuses) are handled ahead of queued frames, so an overloaded node still hears its peers on time.
+it, have taken them over. It takes its share again like a new node. Membership (heartbeats, statuses,
+the Last Will) travels on a connection of its own, so that a node whose frames queue up behind a flood
+still hears its peers and itself on time — overload is not death.
 
 **Ownership.** Performers are discovered from their retained ``skeleton`` topic. Each is *owned* by one
 member, the rendezvous (highest-random-weight) hash winner, and only its owner subscribes to
@@ -90,6 +91,8 @@ info_log = get_logger("mqtt")
 GOODBYE_LOCK_S = 0.2
 GOODBYE_PUBLISH_S = 0.3
 TIDY_S = 1.0  # how often the node table is pruned and its oddities reported
+CONTROL_QUEUE = 64  # messages waiting on the membership connection (heartbeats, statuses)
+CLOSE_S = 0.7  # the connections' own teardown (MqttLink: writer, then DISCONNECT), both at once
 FORGET_S = 60.0  # a node silent this long (and not a member) is forgotten
 OWN_BEATS = 32  # own heartbeats remembered, to recognise their echoes
 
@@ -210,11 +213,16 @@ class MqttBridge:
         self._incarnation = 0
         self.session = ""  # this connection's: "<random>.<connection number>", named by heartbeats and statuses
         host, port = settings["broker"]
-        self.link = MqttLink(host, port, f"stream-filter-{self.node}", will=self._will,
-                             keepalive=settings["keepalive"], max_queue=settings["max_queue"],
-                             username=settings.get("username") or None, password=settings.get("password") or None,
-                             tls=_tls(settings), urgent_prefix=f"{self.topics.prefix}/{NODES}/")
+        user, password, tls = settings.get("username") or None, settings.get("password") or None, _tls(settings)
+        # two connections: frames (which may queue up behind a flood) and membership (which must not)
+        self.link = MqttLink(host, port, f"stream-filter-{self.node}", keepalive=settings["keepalive"],
+                             max_queue=settings["max_queue"], username=user, password=password, tls=tls,
+                             label="frames", warn=log)
+        self.control = MqttLink(host, port, f"stream-filter-{self.node}.{NODES}", will=self._will,
+                                keepalive=settings["keepalive"], max_queue=CONTROL_QUEUE, username=user,
+                                password=password, tls=tls, label="membership", warn=log)
         self.link.on_connect.append(self._announce)
+        self.control.on_connect.append(self._announce_node)
         self.props = publish_properties(settings["expiry_s"], {"node": self.node})
         self.beat_props = publish_properties(max(1, math.ceil(self.node_timeout)))
         self.members = Membership(self.node_timeout, int(settings.get("max_nodes", 256)))
@@ -227,6 +235,8 @@ class MqttBridge:
         self.live_since: float | None = None
         self._echo_at = -math.inf  # when the newest own heartbeat came back
         self._echo_seq = 0
+        self._lapsed_at = -math.inf  # own heartbeats sent before this prove nothing any more
+        self._data_down_since: float | None = clock()  # the frames connection is down (None: up)
         self._beat_seq = 0
         self._sent: dict[int, tuple[str, float]] = {}  # recent own heartbeats: seq -> (session, t)
         self._next_beat = -math.inf
@@ -253,9 +263,11 @@ class MqttBridge:
         return self.topics.node_status(self.node), status_payload(self.node, "offline", session=self.session)
 
     def reachable(self, now: float) -> bool:
-        """Whether this node's own heartbeats come back and its event loop has not stalled: whether the
-        others hear it."""
+        """Whether this node's own heartbeats come back, its event loop has not stalled and its frames
+        connection is up: whether the others hear it, and it can serve what it owns."""
         if now - self._echo_at > self.self_timeout:
+            return False
+        if self._data_down_since is not None and now - self._data_down_since > self.self_timeout:
             return False
         return self._last_tick is None or now - self._last_tick <= self.self_timeout
 
@@ -276,12 +288,13 @@ class MqttBridge:
     def _lapse(self, now: float) -> None:
         was = self.live_since is not None
         self.live_since = None
+        self._lapsed_at = now
         self._next_beat = -math.inf  # say so now: the next heartbeat says "not a candidate"
         if self.owned:
             age = now - self._echo_at
             self.log.warn(f"mqtt node {self.node}", "membership lapsed",
                           f"its own heartbeats last came back {age:.1f} s ago (the process was stopped, its event "
-                          f"loop stalled, or its broker link is stalled or far behind): dropping its "
+                          f"loop stalled, or its broker connections are down or stalled): dropping its "
                           f"{len(self.owned)} performers, which the other nodes take over; it takes its share "
                           "again once its heartbeats come back")
             self.owned = set()
@@ -322,12 +335,16 @@ class MqttBridge:
             self._want_set = {p for p in self.hellos if rendezvous_owner(p, online) == self.node}
         return set(self._want_set)
 
-    def _announce(self) -> list[tuple[str, bytes, bool]]:
-        """What to say on every (re)connect: our status, and the skeletons of the performers we emit that
-        did not come from MQTT (a restarted broker without persistence has forgotten them). The first
-        heartbeat goes out at the next tick."""
+    def _announce_node(self) -> list[tuple[str, bytes, bool]]:
+        """On every (re)connect of the membership connection: our status; the first heartbeat goes out at
+        the next tick."""
         self._next_beat = -math.inf
-        out = [(self.topics.node_status(self.node), self._status(), True)]
+        return [(self.topics.node_status(self.node), self._status(), True)]
+
+    def _announce(self) -> list[tuple[str, bytes, bool]]:
+        """On every (re)connect of the frames connection: the skeletons of the performers we emit that
+        did not come from MQTT (a restarted broker without persistence has forgotten them)."""
+        out: list[tuple[str, bytes, bool]] = []
         if self.settings["output"]:
             for p in self.hub.performers.values():
                 msg = self._hello_payload(p)
@@ -383,7 +400,7 @@ class MqttBridge:
         # membership may have moved (or this node lapsed) while the broker answered
         self.owned = want & self.subscribed & self._want(self.clock())
         if self.owned != before:
-            await self.link.publish_now(self.topics.node_status(self.node), self._status())
+            await self.control.publish_now(self.topics.node_status(self.node), self._status())
 
     # -- the clock: heartbeats, expiry, rebalancing ------------------------------------------------------
     async def _periodic(self) -> None:
@@ -402,8 +419,12 @@ class MqttBridge:
                           "process was stopped, or starved)")
             self._lapse(now)
         self._last_tick = now
+        if self.link.connected:
+            self._data_down_since = None
+        elif self._data_down_since is None:
+            self._data_down_since = now
         self._check_live(now)
-        if self.link.connected and now >= self._next_beat:
+        if self.control.connected and now >= self._next_beat:
             self._beat(now)
         online = self.members.online(now)
         if online != self._online_before:
@@ -422,7 +443,7 @@ class MqttBridge:
         self._sent[self._beat_seq] = (self.session, now)
         self._sent.pop(self._beat_seq - OWN_BEATS, None)
         payload = heartbeat_payload(self.node, self.session, self._beat_seq, now, candidate=candidate)
-        self.link.publish_urgent(self.topics.node_heartbeat(self.node), payload, self.beat_props)
+        self.control.publish_urgent(self.topics.node_heartbeat(self.node), payload, self.beat_props)
         self._next_beat = max(self._next_beat + self.heartbeat_s, now + self.heartbeat_s / 2)
 
     def _tidy(self, now: float) -> None:
@@ -445,8 +466,8 @@ class MqttBridge:
                           "a heartbeat in this node's name that it did not send (is another instance using "
                           f"node_id {self.node!r}?)")
             return
-        if hb.seq <= self._echo_seq:
-            return  # a duplicate or a replay: only a newer heartbeat proves anything
+        if hb.seq <= self._echo_seq or sent[1] < self._lapsed_at:
+            return  # a duplicate, a replay, or sent before this node lapsed: it proves nothing now
         was_reachable = self.reachable(now)
         self._echo_seq = hb.seq
         self._echo_at = now
@@ -504,22 +525,35 @@ class MqttBridge:
 
     # -- incoming ------------------------------------------------------------------------------------------
     async def run(self) -> None:
-        for topic in (self.topics.all_nodes, self.topics.all_skeletons, self.topics.all_configs):
+        """Both connections, the clock and rebalancing, until cancelled (or :meth:`goodbye`); their
+        teardowns run at once, bounded (CLOSE_S)."""
+        for topic in (self.topics.all_skeletons, self.topics.all_configs):
             await self.link.subscribe(topic)
-        await self.link.subscribe(self.topics.all_heartbeats, retain_as_published=True)  # retained: ignored
-        ticker = asyncio.create_task(self._periodic(), name="mqtt-membership")
+        await self.control.subscribe(self.topics.all_nodes)
+        await self.control.subscribe(self.topics.all_heartbeats, retain_as_published=True)  # retained: ignored
+        consumers = {asyncio.create_task(self._consume(self.link), name="mqtt-frames"),
+                     asyncio.create_task(self._consume(self.control), name="mqtt-nodes")}
+        ticker = asyncio.create_task(self._periodic(), name="mqtt-clock")
         try:
-            async with contextlib.aclosing(self.link.messages()) as messages:
-                async for m in messages:
-                    payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload or "").encode()
-                    await self._handle(str(m.topic), bytes(payload), bool(m.retain))
+            done, _ = await asyncio.wait(consumers, return_when=asyncio.FIRST_COMPLETED)
+            for t in done:
+                t.result()  # a bug in handling, not bad input (that is counted and logged): let it be seen
         finally:
             self._closing = True
-            tasks = {t for t in (ticker, self._rebalancer) if t is not None}
+            self.link.stop()
+            self.control.stop()
+            tasks = {t for t in (*consumers, ticker, self._rebalancer) if t is not None and not t.done()}
             for t in tasks:
                 t.cancel()
                 t.add_done_callback(_retrieve)
-            await asyncio.wait(tasks, timeout=0.1)  # they re-check _closing: never wait on their cancellation
+            if tasks:  # they re-check _closing and tear down with timeouts: never wait on a cancellation
+                await asyncio.wait(tasks, timeout=CLOSE_S)
+
+    async def _consume(self, link: MqttLink) -> None:
+        async with contextlib.aclosing(link.messages()) as messages:
+            async for m in messages:
+                payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload or "").encode()
+                await self._handle(str(m.topic), bytes(payload), bool(m.retain))
 
     async def _handle(self, topic: str, payload: bytes, retained: bool = False) -> None:
         parsed = self.topics.parse(topic)
@@ -661,15 +695,17 @@ class MqttBridge:
             acquired = False
         if acquired:
             self._lock.release()
-        await self.link.publish_now(self.topics.node_status(self.node),
-                                    status_payload(self.node, "offline", session=self.session),
-                                    timeout=GOODBYE_PUBLISH_S)
+        await self.control.publish_now(self.topics.node_status(self.node),
+                                       status_payload(self.node, "offline", session=self.session),
+                                       timeout=GOODBYE_PUBLISH_S)
         self.link.stop()
+        self.control.stop()
 
     def stats(self) -> dict[str, Any]:
         st = self.link.stats
         now = self.clock()
-        return {"connected": self.link.connected, "node": self.node, "owned": sorted(self.owned),
+        return {"connected": self.link.connected, "nodes_connected": self.control.connected, "node": self.node,
+                "owned": sorted(self.owned),
                 "live": self.self_live(now), "nodes_online": sorted(self.online_nodes(now)),
                 "nodes_known": len(self.members.nodes), "published": st.published,
                 "dropped_offline": st.dropped_offline, "dropped_full": st.dropped_full,
