@@ -259,3 +259,66 @@ async def test_tls_refusals_keep_the_service_running_and_unready(
         assert not svc.mqtt.link.connected
         print(f"\n{case}: {svc.mqtt.link.stats.last_error}")
     assert "cannot connect" in caplog.text
+
+
+# -- the ACLs docs/MQTT.md recommends -----------------------------------------------------------------------
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "MQTT.md"
+
+
+def _documented_acl() -> str:
+    text = DOCS.read_text()
+    start = text.index("```acl\n") + len("```acl\n")
+    return text[start:text.index("```", start)]
+
+
+async def test_the_documented_acls_keep_membership_to_the_service(workdir: Path, caplog: pytest.LogCaptureFixture,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/MQTT.md's acl_file, run by Mosquitto: a capture app streams a performer and an engine gets it
+    styled, an operator retunes it, but the capture app's phantom nodes (retained statuses, heartbeats)
+    never reach the service."""
+    frames, _, fps = prepare(RUN)
+    passwd, acl = workdir / "passwd", workdir / "acl"
+    acl.write_text(_documented_acl())
+    for i, user in enumerate(("stream-filter", "capture", "operator", "engine")):
+        subprocess.run([MOSQUITTO_PASSWD, "-b", *([] if i else ["-c"]), str(passwd), user, f"{user}-{PASSWORD}"],
+                       check=True, timeout=30, capture_output=True)
+    passwd.chmod(0o600)
+    _for_the_broker(workdir)
+    monkeypatch.setenv("STREAM_FILTER_MQTT_PASSWORD", f"stream-filter-{PASSWORD}")
+    caplog.set_level(logging.WARNING)
+
+    def client(user: str, topic: str = "nothing/#") -> Peer:
+        p = Peer(broker.port, topic)
+        p.c.username_pw_set(user, f"{user}-{PASSWORD}")
+        return p.start()
+
+    with _broker(f"listener {{port}} 127.0.0.1\nallow_anonymous false\npassword_file {passwd}\n"
+                 f"acl_file {acl}\n") as broker:
+        capture, operator, engine = client("capture"), client("operator", "stream-filter/#"), \
+            client("engine", "stream-filter/#")
+        try:
+            async with running_service("neutral", sets=("chain=[]",),
+                                       extra=_mqtt(broker.port, username="stream-filter")) as svc:
+                assert svc.mqtt is not None
+                await eventually(lambda: svc.mqtt.self_live(time.monotonic()), 10, "n1 a member")  # type: ignore[union-attr]
+                for i in range(20):  # the capture app tries to be 20 nodes
+                    capture.publish(f"stream-filter/nodes/ghost{i}/status",
+                                    json.dumps({"v": 1, "node": f"ghost{i}", "state": "online"}).encode(), retain=True)
+                    capture.publish(f"stream-filter/nodes/ghost{i}/heartbeat", json.dumps(
+                        {"v": 1, "node": f"ghost{i}", "session": "x", "seq": 1, "t": 0.0}).encode())
+                capture.publish("stream-filter/alice/skeleton", encode_hello("alice", frames.layout.skeleton, fps),
+                                retain=True, qos=1)
+                await eventually(lambda: "alice" in svc.mqtt.owned, 10, "ownership")  # type: ignore[union-attr]
+                await _publish_take(capture, "alice", frames, fps, count=60)
+                await eventually(lambda: len(engine.on("/alice/styled")) >= 50, 10, "the engine's styled frames")
+                operator.publish("stream-filter/alice/config", b'{"op": "bypass", "on": true}', retain=True, qos=1)
+                await eventually(lambda: operator.on("/alice/config/status"), 10, "the operator's answer")
+                assert json.loads(operator.on("/alice/config/status")[-1][1])["ok"]
+                assert svc.mqtt.members.nodes == {}, svc.mqtt.members.nodes  # no ghost got through
+                assert svc.mqtt.online_nodes() == {"n1"}
+                assert not operator.on("/alice/raw") and not engine.on("/alice/raw")  # not theirs to read
+                assert operator.on("/nodes/n1/status") and not engine.on("/nodes/n1/status")
+        finally:
+            for p in (capture, operator, engine):
+                p.stop()
+    assert "send no heartbeat" not in caplog.text
