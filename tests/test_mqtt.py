@@ -333,6 +333,47 @@ async def test_broker_restart_reconnects_and_resumes() -> None:
             peer.stop()
 
 
+async def test_output_resumes_after_the_broker_stalls_for_longer_than_a_publish_may_wait() -> None:
+    """The broker stopped (SIGSTOP) for 6.5 s — longer than a publish waits, shorter than the keep-alive
+    gives up — then resumed: styled output resumes (the writer must not die of a publish timeout)."""
+    frames, _, fps = prepare(RUN)
+    with Broker() as broker:
+        peer = Peer(broker.port).start()
+        try:
+            async with running_service("neutral", sets=("chain=[]",), extra=_mqtt(broker.port)) as svc:
+                assert svc.mqtt is not None and broker.proc is not None
+                peer.publish("stream-filter/bob/skeleton", encode_hello("bob", frames.layout.skeleton, fps),
+                             retain=True, qos=1)
+                await eventually(lambda: "bob" in svc.mqtt.owned, 10, "ownership")  # type: ignore[union-attr]
+                await _publish_take(peer, "bob", frames, fps, count=120)
+                broker.proc.send_signal(signal.SIGSTOP)
+                try:
+                    for k in range(65):  # styled frames keep coming (another source), enough to fill the socket
+                        for j in range(200):
+                            svc.hub.ingest("local", "test", frames.frame(j % len(frames)), time.monotonic(), fps=fps,
+                                           seq=k * 200 + j)
+                        await asyncio.sleep(0.1)
+                finally:
+                    broker.proc.send_signal(signal.SIGCONT)
+                t_cont = time.monotonic()
+                mark = len(peer.messages)
+
+                async def stream() -> None:  # the take again, numbered on
+                    for i in range(120, 1320):
+                        frame = frames.frame(i % len(frames))
+                        peer.publish("stream-filter/bob/raw", encode_frame_binary("bob", i, frame))
+                        await asyncio.sleep(1 / fps)
+
+                resumed = asyncio.create_task(stream())
+                await eventually(lambda: any(t.endswith("/bob/styled") for t, *_ in peer.messages[mark:]), 10,
+                                 "styled output after the stall")
+                print(f"\nbroker stalled 6.5 s: styled output again {time.monotonic() - t_cont:.2f} s after it "
+                      f"resumed; {svc.mqtt.link.stats.connects} connection(s)")
+                resumed.cancel()
+        finally:
+            peer.stop()
+
+
 def _start_node(port: int, node: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [EXE, "run", "--preset", "subtle", "--mqtt", f"127.0.0.1:{port}", "--http", "off", "--vmc-in", "127.0.0.1:0",
@@ -433,6 +474,14 @@ def test_the_client_libraries_overload_warning_is_counted_not_flooded() -> None:
     assert stats.dropped_inbound == 1000
     assert len(passed) == 2 and "inbound queue full" in passed[0] and "499 more" in passed[1]
     assert flt.filter(rec("some other warning"))  # everything else passes untouched
+    # aiomqtt's traceback for an acknowledgement that came after its call timed out: one counted line
+    late = logging.LogRecord("aiomqtt", logging.ERROR, __file__, 1, 'Unexpected message ID "%d" in on_unsubscribe',
+                             (891,), (KeyError, KeyError(891), None))
+    assert flt.filter(late) and late.exc_info is None and late.levelno == logging.WARNING
+    assert "acknowledged a request after it had timed out (1 so far)" in late.getMessage()
+    assert not flt.filter(logging.LogRecord("aiomqtt", logging.ERROR, __file__, 1, 'Unexpected message ID "2"',
+                                            None, None))
+    assert stats.late_acks == 2
 
 
 def test_membership_is_fresh_heartbeats_bounded_and_ended_only_by_the_right_session() -> None:
