@@ -17,6 +17,7 @@ from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.osc_packet import OscPacket
 
 from protocols.vmc import osc
+from protocols.vmc.codec import VmcDecoder
 from stream_filter.errors import DecodeError
 
 F32 = st.floats(width=32, allow_nan=False)
@@ -209,3 +210,71 @@ def test_fuzz_decoder_raises_only_decode_error(noise: bytes, data: st.DataObject
     for c in candidates:
         with contextlib.suppress(DecodeError):
             osc.decode(c)
+
+
+# -- issue 9, defect 1: array nesting -------------------------------------------------------------------------
+def _nested_arrays(depth: int) -> bytes:
+    """One message whose type tags open ``depth`` arrays around one int32 (built by hand: the point is
+    bytes an encoder of ours would refuse)."""
+    return osc.encode_string("/VMC/Ext/Bone/Pos") + osc.encode_string("," + "[" * depth + "i" + "]" * depth) + \
+        struct.pack(">i", 7)
+
+
+def test_a_4kb_datagram_of_deeply_nested_arrays_is_a_decode_error_not_a_recursion_error() -> None:
+    data = _nested_arrays(2000)
+    assert len(data) <= 4096
+    with pytest.raises(DecodeError, match=f"arrays nested deeper than {osc.MAX_ARRAY_DEPTH}"):
+        osc.decode(data)
+    # the same inside a bundle: the element's bytes are fine, its type tags are not
+    with pytest.raises(DecodeError, match="arrays nested deeper"):
+        osc.decode(osc.encode_bundle([osc.encode_message("/ok", [1]), data]))
+    # and through the VMC port's decoder, which is what the datagram reached in the review
+    with pytest.raises(DecodeError, match="arrays nested deeper"):
+        VmcDecoder().decode(data)
+
+
+def test_array_nesting_up_to_the_limit_decodes_and_re_encodes() -> None:
+    m = osc.decode(_nested_arrays(osc.MAX_ARRAY_DEPTH)).root
+    assert isinstance(m, osc.Message)
+    value: object = m.args[0]
+    for _ in range(osc.MAX_ARRAY_DEPTH):
+        assert isinstance(value, tuple) and len(value) == 1
+        value = value[0]
+    assert value == 7
+    assert osc.encode_packet(m) == _nested_arrays(osc.MAX_ARRAY_DEPTH)
+    assert osc.encode_message(m.address, m.args) == _nested_arrays(osc.MAX_ARRAY_DEPTH)  # tags inferred
+    with pytest.raises(DecodeError, match="nested deeper"):
+        osc.decode(_nested_arrays(osc.MAX_ARRAY_DEPTH + 1))
+
+
+def test_the_encoder_refuses_what_the_decoder_would_reject_without_recursing() -> None:
+    deep: list[object] = [1]
+    for _ in range(5000):  # far past the interpreter's recursion limit
+        deep = [deep]
+    with pytest.raises(ValueError, match="nested deeper"):
+        osc.encode_message("/x", deep)
+    with pytest.raises(ValueError, match="nested deeper"):
+        osc.encode_message("/x", [], "[" * 5000 + "]" * 5000)
+    bundle: osc.Message | osc.Bundle = osc.Message("/x", "", ())
+    for _ in range(osc.MAX_DEPTH + 1):  # the top bundle is depth 0: MAX_DEPTH + 1 levels decode
+        bundle = osc.Bundle(osc.IMMEDIATELY, (bundle,))
+    assert [m.address for m in osc.iter_messages(osc.decode(osc.encode_packet(bundle)).root)] == ["/x"]
+    bundle = osc.Bundle(osc.IMMEDIATELY, (bundle,))
+    with pytest.raises(ValueError, match="bundles nested deeper"):
+        osc.encode_packet(bundle)
+    for _ in range(5000):
+        bundle = osc.Bundle(osc.IMMEDIATELY, (bundle,))
+    assert [m.address for m in osc.iter_messages(bundle)] == ["/x"]  # iterative walk
+
+
+def test_explicit_tags_take_arrays_nested_or_flat_and_tfni_with_or_without_their_value() -> None:
+    """Every form lines up with the same bytes, which python-osc (independent) reads back."""
+    nested = osc.encode_message("/a", [(1.5, (2,)), "s", True, None], "[f[i]]sTN")
+    flat = osc.encode_message("/a", [1.5, 2, "s"], "[f[i]]sTN")
+    inferred = osc.encode_message("/a", [(1.5, (2,)), "s", True, None])
+    assert nested == flat == inferred
+    assert list(OscPacket(nested).messages[0].message.params) == [[1.5, [2]], "s", True, None]
+    with pytest.raises(ValueError, match="left over"):
+        osc.encode_message("/a", [(1.5, 2.5)], "[f]")
+    with pytest.raises(ValueError, match="more arguments"):
+        osc.encode_message("/a", [1], "ii")

@@ -15,6 +15,20 @@ is the bytes followed by 1–4 NULs up to a multiple of 4.
 for anything malformed, and nothing else — a fuzz test holds it to that. A message with a type tag this
 spec does not define cannot be measured, so it is rejected too; inside a bundle only that element is
 dropped (its size is known) and reported in :attr:`Packet.skipped`.
+
+Limits. OSC 1.0 sets no bound on nesting, but a hostile datagram can nest as deep as its bytes allow (a
+64 KiB datagram holds 65,000 ``[`` tags), and anything that walks such a value recursively would end in
+a ``RecursionError``. So nesting is bounded, and going past a bound is a :class:`DecodeError` like any
+other malformation:
+
+* :data:`MAX_DEPTH` (16): bundles inside bundles;
+* :data:`MAX_ARRAY_DEPTH` (16): arrays (``[`` … ``]``) inside arrays of one message.
+
+No sender we know of uses either beyond two levels (VMC uses no arrays at all). Nothing here recurses
+on a message's arguments: arrays are built with an explicit stack, and :func:`iter_messages` and the
+encoder walk iteratively too, so the bounds are policy, not a guard against the interpreter's stack.
+The encoder refuses values it could not decode (arrays nested deeper than :data:`MAX_ARRAY_DEPTH`,
+bundles deeper than :data:`MAX_DEPTH`) with :class:`ValueError`, so whatever it writes decodes again.
 """
 
 from __future__ import annotations
@@ -43,13 +57,18 @@ __all__ = [
     "encode_message",
     "encode_bundle",
     "encode_string",
+    "encode_packet",
     "MAX_DEPTH",
+    "MAX_ARRAY_DEPTH",
 ]
 
 BUNDLE_TAG: Final = b"#bundle\x00"
 IMMEDIATELY: Final = 1
 #: nesting limit for bundles: deep nesting is legal but a hostile packet could recurse without bound
 MAX_DEPTH: Final = 16
+#: nesting limit for arrays (``[``) within one message's type tags — legal in OSC 1.0 to any depth, but a
+#: 4 KiB datagram of ``[[[[...`` must not cost more than it is worth (see the module docstring)
+MAX_ARRAY_DEPTH: Final = 16
 
 _I32 = struct.Struct(">i")
 _U32 = struct.Struct(">I")
@@ -218,23 +237,23 @@ def _args(data: bytes, tags: str, at: int, end: int) -> tuple[tuple[Any, ...], i
         elif tag == "I":
             cur.append(Infinitum)
         elif tag == "[":
-            inner: list[Any] = []
-            cur.append(inner)
+            # OSC 1.0: "[" indicates the beginning of an array; the tags up to the matching "]" are its
+            # elements. An explicit stack, bounded by MAX_ARRAY_DEPTH, instead of recursion.
+            if len(stack) >= MAX_ARRAY_DEPTH:
+                raise DecodeError(f"arrays nested deeper than {MAX_ARRAY_DEPTH}", at)
             stack.append(cur)
-            cur = inner
+            cur = []
         elif tag == "]":
             if not stack:
                 raise DecodeError("']' without '[' in the type tags", at)
+            done = tuple(cur)  # an array is frozen when it closes, so no second (recursive) pass is needed
             cur = stack.pop()
+            cur.append(done)
         else:
             raise DecodeError(f"unknown type tag {tag!r}", at)
     if stack:
         raise DecodeError("'[' without ']' in the type tags", at)
-    return tuple(_freeze(a) for a in out), at
-
-
-def _freeze(a: Any) -> Any:
-    return tuple(_freeze(x) for x in a) if isinstance(a, list) else a
+    return tuple(out), at
 
 
 def _message(data: bytes, at: int, end: int) -> Message:
@@ -295,12 +314,17 @@ def decode(data: bytes) -> Packet:
 
 
 def iter_messages(element: Message | Bundle) -> Iterator[Message]:
-    """Messages depth-first, in order."""
-    if isinstance(element, Message):
-        yield element
-        return
-    for el in element.elements:
-        yield from iter_messages(el)
+    """Messages depth-first, in order (walked with an explicit stack: a bundle built by hand may nest
+    deeper than :func:`decode` allows)."""
+    stack: list[Iterator[Message | Bundle]] = [iter((element,))]
+    while stack:
+        el = next(stack[-1], None)
+        if el is None:
+            stack.pop()
+        elif isinstance(el, Message):
+            yield el
+        else:
+            stack.append(iter(el.elements))
 
 
 # --- encoding -------------------------------------------------------------------------------------------
@@ -311,7 +335,12 @@ def encode_string(s: str) -> bytes:
     return b + b"\x00" * (4 - len(b) % 4)
 
 
-def _tag_and_bytes(a: Any) -> tuple[str, bytes]:
+_END: Final = object()  # an exhausted iterator's marker
+_NO_BYTES: Final = {"T": True, "F": False, "N": None, "I": Infinitum}  # the tags that carry no bytes
+
+
+def _scalar(a: Any) -> tuple[str, bytes]:
+    """Tag and bytes of one non-array argument, its tag inferred from its Python type."""
     if a is True:
         return "T", b""
     if a is False:
@@ -321,14 +350,16 @@ def _tag_and_bytes(a: Any) -> tuple[str, bytes]:
     if a is Infinitum:
         return "I", b""
     if isinstance(a, TimeTag):
-        return "t", _U64.pack(int(a))
+        return "t", _pack(_U64, int(a), "timetag")
     if isinstance(a, int):
         if -(2**31) <= a < 2**31:
             return "i", _I32.pack(a)
-        return "h", _I64.pack(a)
+        return "h", _pack(_I64, a, "int64")
     if isinstance(a, float):
-        return "f", _F32.pack(a)
+        return "f", _pack(_F32, a, "float32")
     if isinstance(a, Char):
+        if len(a) != 1:
+            raise ValueError(f"an OSC char is one character, not {len(a)}")
         return "c", _U32.pack(ord(a))
     if isinstance(a, Symbol):
         return "S", encode_string(a)
@@ -340,43 +371,138 @@ def _tag_and_bytes(a: Any) -> tuple[str, bytes]:
         return "r", bytes((a.r, a.g, a.b, a.a))
     if isinstance(a, Midi):
         return "m", bytes((a.port, a.status, a.data1, a.data2))
-    if isinstance(a, (list, tuple)):
-        tags, body = "[", b""
-        for x in a:
-            t, b = _tag_and_bytes(x)
-            tags += t
-            body += b
-        return tags + "]", body
     raise TypeError(f"cannot encode {type(a).__name__} as an OSC argument")
 
 
+def _pack(fmt: struct.Struct, value: Any, what: str) -> bytes:
+    try:
+        return fmt.pack(value)
+    except (struct.error, OverflowError):
+        raise ValueError(f"{value!r} does not fit an OSC {what}") from None
+
+
+def _typed(tag: str, a: Any) -> bytes:
+    """Bytes of one argument for an explicit tag."""
+    if tag == "f":
+        return _pack(_F32, float(a), "float32")
+    if tag == "d":
+        return _pack(_F64, float(a), "float64")
+    if tag == "i":
+        return _pack(_I32, int(a), "int32")
+    if tag == "h":
+        return _pack(_I64, int(a), "int64")
+    if tag == "t":
+        return _pack(_U64, int(a), "timetag")
+    if tag in "sS":
+        if not isinstance(a, str):
+            raise TypeError(f"type tag {tag!r} needs a str, got {type(a).__name__}")
+        return encode_string(a)
+    if tag == "c":
+        return _scalar(Char(a))[1]
+    want: dict[str, type | tuple[type, ...]] = {"b": (bytes, bytearray), "r": RGBA, "m": Midi}
+    if tag in want:
+        if not isinstance(a, want[tag]):
+            raise TypeError(f"type tag {tag!r} needs {want[tag]}, got {type(a).__name__}")
+        return _scalar(a)[1]
+    raise ValueError(f"unknown type tag {tag!r}")
+
+
+def _infer(args: Sequence[Any]) -> tuple[str, bytes]:
+    """Type tags and bytes for ``args``, tags inferred; lists and tuples are arrays (walked with an
+    explicit stack, and refused past :data:`MAX_ARRAY_DEPTH`, which the decoder would reject)."""
+    tags: list[str] = []
+    body: list[bytes] = []
+    stack: list[Iterator[Any]] = [iter(args)]
+    while stack:
+        a = next(stack[-1], _END)
+        if a is _END:
+            stack.pop()
+            if stack:
+                tags.append("]")
+        elif isinstance(a, (list, tuple)):
+            if len(stack) > MAX_ARRAY_DEPTH:
+                raise ValueError(f"arrays nested deeper than {MAX_ARRAY_DEPTH} cannot be decoded")
+            tags.append("[")
+            stack.append(iter(a))
+        else:
+            t, b = _scalar(a)
+            tags.append(t)
+            body.append(b)
+    return "".join(tags), b"".join(body)
+
+
+def _explicit(tags: str, args: Sequence[Any]) -> bytes:
+    """Bytes for ``args`` under explicit ``tags``.
+
+    ``T F N I`` carry no bytes: their argument may be left out (or given as ``True``, ``False``, ``None``,
+    ``Infinitum``, which is consumed), so both a hand-written ``("Ti", [5])`` and a decoded message's own
+    ``(m.tags, m.args)`` encode. An array's elements may come as one nested list or tuple (as
+    :func:`decode` returns them) or flat among the other arguments."""
+    body: list[bytes] = []
+    # per open array: the sequence being read, the read position, and whether the array came nested
+    stack: list[tuple[Sequence[Any], int, bool]] = []
+    seq, pos, nested = args, 0, False
+    for t in tags:
+        if t in _NO_BYTES:
+            if pos < len(seq) and seq[pos] is _NO_BYTES[t]:
+                pos += 1
+        elif t == "[":
+            if len(stack) >= MAX_ARRAY_DEPTH:
+                raise ValueError(f"arrays nested deeper than {MAX_ARRAY_DEPTH} cannot be decoded")
+            if pos < len(seq) and isinstance(seq[pos], (list, tuple)):
+                stack.append((seq, pos + 1, nested))
+                seq, pos, nested = seq[pos], 0, True
+            else:
+                stack.append((seq, pos, False))
+        elif t == "]":
+            if not stack:
+                raise ValueError("']' without '[' in the type tags")
+            if nested and pos != len(seq):
+                raise ValueError(f"{len(seq) - pos} array elements left over for the type tags")
+            if nested:
+                seq, pos, nested = stack.pop()
+            else:
+                _, _, nested = stack.pop()
+        else:
+            if pos >= len(seq):
+                raise ValueError(f"type tags {tags!r} need more arguments than were given")
+            body.append(_typed(t, seq[pos]))
+            pos += 1
+    if stack:
+        raise ValueError("'[' without ']' in the type tags")
+    if pos != len(seq):
+        raise ValueError(f"{len(seq) - pos} arguments left over for the type tags {tags!r}")
+    return b"".join(body)
+
+
 def encode_message(address: str, args: Sequence[Any] = (), tags: str | None = None) -> bytes:
-    """Encode a message. Python ``float`` becomes ``f`` (float32) and ``int`` becomes ``i`` unless
-    ``tags`` (without the comma) says otherwise (``d`` for a float64, ``h`` for an int64)."""
+    """Encode a message. Python ``float`` becomes ``f`` (float32) and ``int`` becomes ``i`` (``h`` past
+    int32) unless ``tags`` (without the comma) says otherwise (``d`` for a float64, ``h`` for an int64;
+    see :func:`_explicit` for how arguments line up with explicit tags). Raises :class:`ValueError` or
+    :class:`TypeError` for what cannot be encoded."""
     if not address.startswith("/"):
         raise ValueError("an OSC address starts with '/'")
     if tags is None:
-        parts = [_tag_and_bytes(a) for a in args]
-        tag_str = "".join(t for t, _ in parts)
-        body = b"".join(b for _, b in parts)
+        tag_str, body = _infer(args)
     else:
-        tag_str, body = tags, b""
-        flat = list(args)
-        for t in tags:
-            if t in "[]TFNI":
-                continue
-            a = flat.pop(0)
-            if t == "f":
-                body += _F32.pack(float(a))
-            elif t == "d":
-                body += _F64.pack(float(a))
-            elif t == "i":
-                body += _I32.pack(int(a))
-            elif t == "h":
-                body += _I64.pack(int(a))
-            else:
-                body += _tag_and_bytes(a)[1]
+        tag_str, body = tags, _explicit(tags, args)
     return encode_string(address) + encode_string("," + tag_str) + body
+
+
+def encode_packet(root: Message | Bundle) -> bytes:
+    """The inverse of :func:`decode`: a message with its own tags, or a bundle with its timetag and
+    elements (elements :func:`decode` skipped are not in ``root`` and so are not written). Bundles deeper
+    than :data:`MAX_DEPTH` are refused with :class:`ValueError`: the decoder would reject them."""
+    if isinstance(root, Message):
+        return encode_message(root.address, root.args, root.tags)
+
+    def bundle(b: Bundle, depth: int) -> bytes:  # recursion bounded by MAX_DEPTH
+        if depth > MAX_DEPTH:
+            raise ValueError(f"bundles nested deeper than {MAX_DEPTH} cannot be decoded")
+        return encode_bundle([encode_message(el.address, el.args, el.tags) if isinstance(el, Message)
+                              else bundle(el, depth + 1) for el in b.elements], b.timetag)
+
+    return bundle(root, 0)
 
 
 def encode_bundle(elements: Sequence[bytes], timetag: int = IMMEDIATELY) -> bytes:
