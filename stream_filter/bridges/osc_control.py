@@ -10,10 +10,30 @@ Address map (prefix ``/stream_filter`` by default; ``<performer>`` is an id or `
 ``<prefix>/<performer>/recalibrate``                   take the current pose as exaggeration's rest
 =====================================================  ==========================================================
 
-Consoles send what their widgets produce, so values are coerced the way a console means them: a float
-``1.0`` for an integer parameter, 0/1 (int or float) or OSC true/false for a switch, an integer index for
-a choice. Buttons send their value on press *and* release; a trigger (``preset/<name>``,
-``recalibrate``) fires on a press — no argument or a non-zero one — and ignores the release.
+Consoles send what their widgets produce, so values are coerced the way a console means them — and only
+the argument types a console means something by. The coercion table (OSC 1.0 type tags; a *number* is a
+finite ``i`` int32, ``h`` int64, ``f`` float32 or ``d`` float64):
+
+==========================  ===========================================================================
+parameter or address        accepted arguments
+==========================  ===========================================================================
+float parameter             a number
+int parameter               ``i``/``h``, or ``f``/``d`` with an integral value (``3.0`` is 3)
+bool parameter, ``bypass``  a *switch*: ``T``/``F``; a number (0 is off, any other is on); a string
+                            (``s``/``S``) ``on``/``off``/``true``/``false``/``1``/``0``, any case
+choice parameter            a string naming a choice, or an index (``i``/``h``, integral ``f``/``d``)
+``.../<param>/norm``        a number in [0, 1]
+``preset``                  the preset name, a string (``s``/``S``)
+``preset/<name>``,          no argument (a press), or a switch: on is a press, off is a button's release
+``recalibrate``             (ignored)
+==========================  ===========================================================================
+
+Everything else is refused with the reason, whatever the parameter: NaN and ±inf (a NaN is not "on",
+and no parameter takes an infinite value), ``t`` timetags (an int on the wire, but a time, not a
+count), ``c`` chars (``'1'`` is a character, not a number), ``b`` blobs, ``r`` colours, ``m`` MIDI,
+``I`` infinitum, ``N`` nil, and arrays. Only the first argument counts. The range is then checked by the
+command model, as for every surface. Buttons send their value on press *and* release, which is why a
+trigger ignores an off value.
 
 OSC carries no credentials: messages from sources outside loopback are accepted only from
 ``control.osc_allow`` hosts; anything else, and anything malformed or invalid, is counted, dropped and
@@ -24,6 +44,7 @@ visible on the page, in ``/metrics`` and in the log).
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -42,42 +63,80 @@ Address = tuple[str, int]
 IGNORE = Command("list")  # a button release: nothing to do
 
 
-def _truthy(v: Any) -> bool | None:
+_SWITCH_WORDS = {"on": True, "true": True, "1": True, "off": False, "false": False, "0": False}
+
+
+def _number(v: Any) -> float | int | None:
+    """``v`` if it is a finite plain number (``i h f d``), else None: bools are ``T``/``F``, a
+    :class:`~protocols.vmc.osc.TimeTag` is an ``int`` subclass but a time, and NaN or inf is no value."""
+    if isinstance(v, (bool, osc.TimeTag)) or not isinstance(v, (int, float)):
+        return None
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _string(v: Any) -> str | None:
+    """``v`` if it is an OSC string (``s`` or ``S``), else None: a ``c`` char is a ``str`` subclass here
+    but is one character code, not text a console types."""
+    return v if isinstance(v, str) and not isinstance(v, osc.Char) else None
+
+
+def _switch(v: Any) -> bool | None:
+    """A switch value per the module's table, or None when ``v`` is not one."""
     if isinstance(v, bool):
         return v
-    if isinstance(v, (int, float)):
-        return v != 0
-    if isinstance(v, str) and v.lower() in ("on", "off", "true", "false", "1", "0"):
-        return v.lower() in ("on", "true", "1")
+    n = _number(v)
+    if n is not None:
+        return n != 0
+    s = _string(v)
+    if s is not None:
+        return _SWITCH_WORDS.get(s.lower())
     return None
 
 
+def _integral(v: Any) -> int | None:
+    n = _number(v)
+    if isinstance(n, float):
+        return int(n) if n.is_integer() else None
+    return n
+
+
 def coerce(spec: Param, value: Any, key: str, normalised: bool = False) -> Any:
-    """An OSC argument as the parameter's type (validation of the range happens in the command model)."""
+    """An OSC argument as the parameter's type, per the module's coercion table; raises
+    :class:`ConfigError` for any other argument (the range is checked by the command model)."""
     if normalised:
         if spec.kind not in ("float", "int") or spec.lo is None or spec.hi is None:
             raise ConfigError(key, value, "a /norm address needs a bounded numeric parameter")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        x = _number(value)
+        if x is None or not 0.0 <= x <= 1.0:
             raise ConfigError(f"{key}/norm", value, "a number in [0, 1]")
-        x = spec.lo + float(value) * (spec.hi - spec.lo)
-        return round(x) if spec.kind == "int" else x
+        v = spec.lo + float(x) * (spec.hi - spec.lo)
+        return round(v) if spec.kind == "int" else v
     if spec.kind == "float":
-        return value  # ints are numbers too; strings and blobs are rejected by the spec
+        n = _number(value)
+        if n is None:
+            raise ConfigError(key, value, spec.allowed() + " (OSC i, h, f or d)")
+        return n
     if spec.kind == "int":
-        return int(value) if isinstance(value, float) and value.is_integer() else value
+        i = _integral(value)
+        if i is None:
+            raise ConfigError(key, value, spec.allowed() + " (OSC i or h, or a whole f or d)")
+        return i
     if spec.kind == "bool":
-        b = _truthy(value)
+        b = _switch(value)
         if b is None:
             raise ConfigError(key, value, "true/false, 1/0 or on/off")
         return b
     if spec.kind == "choice":
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and float(value).is_integer():
-            i = int(value)
-            if 0 <= i < len(spec.choices):
-                return spec.choices[i]
-            raise ConfigError(key, value, f"an index in [0, {len(spec.choices) - 1}] or one of " +
-                              ", ".join(spec.choices))
-        return value
+        s = _string(value)
+        if s is not None:
+            return str(s)
+        i = _integral(value)
+        if i is not None and 0 <= i < len(spec.choices):
+            return spec.choices[i]
+        raise ConfigError(key, value, f"an index in [0, {len(spec.choices) - 1}] or one of " +
+                          ", ".join(spec.choices))
     raise ConfigError(key, value, f"a {spec.kind} parameter cannot be set over OSC; use /ws/control or MQTT")
 
 
@@ -93,20 +152,23 @@ def command_from_osc(address: str, args: Sequence[Any], prefix: str = "/stream_f
     who: str | None = None if parts[0] == "*" else parts[0]
     rest = parts[1:]
     first = args[0] if args else None
-    press = not args or bool(_truthy(first))
     if rest == ["bypass"]:
-        on = _truthy(first) if args else None
+        on = _switch(first) if args else None
         if on is None:
             raise CommandError(f"{address} needs 1/0, true/false or on/off")
         return Command("bypass", who, on=on)
-    if rest == ["recalibrate"]:
-        return Command("recalibrate", who) if press else IGNORE
-    if rest[0] == "preset" and len(rest) <= 2:
-        if len(rest) == 2:
-            return Command("preset", who, name=rest[1]) if press else IGNORE
-        if not isinstance(first, str):
+    if rest == ["recalibrate"] or (rest[0] == "preset" and len(rest) == 2):
+        press = True if not args else _switch(first)
+        if press is None:
+            raise CommandError(f"{address} takes no argument, or a button's value: 1/0, true/false or on/off")
+        if not press:
+            return IGNORE
+        return Command("recalibrate", who) if rest == ["recalibrate"] else Command("preset", who, name=rest[1])
+    if rest == ["preset"]:
+        name = _string(first)
+        if name is None:
             raise CommandError(f"{address} needs the preset name as a string")
-        return Command("preset", who, name=first)
+        return Command("preset", who, name=str(name))
     if len(rest) in (2, 3) and (len(rest) == 2 or rest[2] == "norm"):
         fname, pname = rest[0], rest[1]
         if fname not in FILTERS:
