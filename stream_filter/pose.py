@@ -21,16 +21,33 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import FrameError
 
-__all__ = ["Skeleton", "Layout", "FrameBlock", "Frame"]
+__all__ = ["Skeleton", "Layout", "FrameBlock", "Frame", "MAX_PERFORMER_ID_BYTES", "performer_id_ok"]
 
 F64 = NDArray[np.float64]
+
+#: The longest performer id, in bytes of UTF-8 — bytes, not characters, because every wire that carries
+#: an id measures bytes: the binary pose frame's one-byte length field (at most 255), MQTT topic levels.
+#: One limit for every decoder (WebSocket/MQTT JSON and binary frames, MQTT topic levels) and every
+#: encoder, so that whatever one side accepts the other can write.
+MAX_PERFORMER_ID_BYTES: Final = 128
+
+
+def performer_id_ok(pid: object) -> bool:
+    """Is ``pid`` a usable performer id: a non-empty ``str`` of at most :data:`MAX_PERFORMER_ID_BYTES`
+    bytes of UTF-8? (A string with a lone surrogate has no UTF-8 form, so it is not.)"""
+    if not isinstance(pid, str) or not pid or len(pid) > MAX_PERFORMER_ID_BYTES:  # a char is >= 1 byte
+        return False
+    try:
+        return len(pid.encode("utf-8")) <= MAX_PERFORMER_ID_BYTES
+    except UnicodeEncodeError:
+        return False
 
 
 @dataclass(frozen=True, eq=False)

@@ -10,7 +10,10 @@ Topics under a configurable prefix (default ``stream-filter``)::
     <prefix>/nodes/<node-id>/status      retained: online / offline (the Last Will), owned performers
 
 Frame payloads are the WebSocket schema's (``protocols.ws.codec``): binary by default, JSON on request.
-Performer ids and node ids must be valid single topic levels (no ``/``, ``+``, ``#``).
+Performer ids and node ids must be valid single topic levels — no ``/`` (the level separator), no ``+``
+or ``#`` (wildcards, MQTT 5 §4.7.1), no U+0000 (§1.5.4) — and, like every performer id, 1 to
+:data:`~stream_filter.pose.MAX_PERFORMER_ID_BYTES` (128) bytes of UTF-8, so whatever arrives on a topic
+fits the frames that carry it. ``nodes`` is reserved for the node status topics.
 """
 
 from __future__ import annotations
@@ -24,15 +27,17 @@ from typing import Any, Final
 import orjson
 
 from stream_filter.errors import DecodeError
+from stream_filter.pose import performer_id_ok
 
 __all__ = ["Topics", "rendezvous_owner", "status_payload", "parse_status", "valid_level", "NODES"]
 
 NODES: Final = "nodes"
-_LEVEL = re.compile(r"^[^/+#\x00]{1,128}$")
+_FORBIDDEN = re.compile(r"[/+#\x00]")
 
 
 def valid_level(name: str) -> bool:
-    return bool(_LEVEL.match(name)) and name != NODES
+    """Can ``name`` be a performer's or node's topic level (see the module docstring)?"""
+    return performer_id_ok(name) and not _FORBIDDEN.search(name) and name != NODES
 
 
 @dataclass(frozen=True)
@@ -70,12 +75,15 @@ class Topics:
         return f"{self.prefix}/{NODES}/+/status"
 
     def parse(self, topic: str) -> tuple[str, str] | None:
-        """``(performer, kind)`` for performer topics, ``("node:<id>", "status")`` for node status."""
+        """``(performer, kind)`` for performer topics, ``("node:<id>", "status")`` for node status, None for
+        anything else — including a level that :func:`valid_level` refuses."""
         if not topic.startswith(self.prefix + "/"):
             return None
         parts = topic[len(self.prefix) + 1 :].split("/")
         if len(parts) == 3 and parts[0] == NODES and parts[2] == "status":
-            return f"node:{parts[1]}", "status"
+            return (f"node:{parts[1]}", "status") if valid_level(parts[1]) else None
+        if not valid_level(parts[0]):  # an id no frame could carry (or "nodes"): not one of our topics
+            return None
         if len(parts) == 2 and parts[1] in ("raw", "styled", "skeleton", "config"):
             return parts[0], parts[1]
         if len(parts) == 3 and parts[1:] == ["config", "status"]:

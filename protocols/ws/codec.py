@@ -17,7 +17,15 @@ in a compact binary form (little-endian float32; about a third of the JSON size)
     24      1     performer id length N (uint8), then N bytes UTF-8, then zero padding to a multiple of 4
     ...           root xyz (3 float32), rotations xyzw (4·J float32), [positions 3·J float32], [curves C float32]
 
-Decoders raise only :class:`~stream_filter.errors.DecodeError`.
+Decoders raise only :class:`~stream_filter.errors.DecodeError`. The two forms are held to the same rules,
+so a frame is valid or not whatever its form, and whatever a decoder accepts an encoder can write:
+
+* the performer id is 1 to :data:`~stream_filter.pose.MAX_PERFORMER_ID_BYTES` (128) *bytes* of UTF-8
+  (not characters: ``"é" * 128`` is 256 bytes) — in a hello, a JSON frame and a binary frame; the
+  encoders refuse a longer id with :class:`ValueError`;
+* ``seq`` is an unsigned 32-bit integer (the binary field's width);
+* ``t`` is a finite number of seconds: a frame without a usable time cannot be placed, so it is
+  malformed. Non-finite pose *values* are not the codec's business: the pipeline drops and counts them.
 """
 
 from __future__ import annotations
@@ -32,7 +40,7 @@ import orjson
 from numpy.typing import NDArray
 
 from stream_filter.errors import DecodeError, FrameError
-from stream_filter.pose import Frame, FrameBlock, Layout, Skeleton
+from stream_filter.pose import MAX_PERFORMER_ID_BYTES, Frame, FrameBlock, Layout, Skeleton, performer_id_ok
 
 __all__ = [
     "VERSION",
@@ -51,6 +59,8 @@ MAGIC: Final = b"SF"
 _HEAD = struct.Struct("<2sBBB3xIdHHB")
 MAX_JOINTS: Final = 1024
 MAX_CURVES: Final = 1024
+MAX_SEQ: Final = 2**32 - 1  # the binary frame's uint32
+_BAD_PID: Final = f"performer must be a non-empty string of at most {MAX_PERFORMER_ID_BYTES} bytes of UTF-8"
 DECIMALS: Final = 6  # JSON frames: 6 decimals is ~1e-6 rad, far below capture noise
 
 
@@ -72,8 +82,15 @@ class FrameMessage:
     curves: NDArray[np.float64] | None
 
 
+def _check_pid(performer: str) -> None:
+    if not performer_id_ok(performer):
+        shown = performer[:40] + ("..." if len(performer) > 40 else "") if isinstance(performer, str) else performer
+        raise ValueError(f"{_BAD_PID} (got {shown!r})")
+
+
 def encode_hello(performer: str, skeleton: Skeleton, fps: float | None, lookahead_ms: float | None = None,
                  extra: dict[str, Any] | None = None) -> bytes:
+    _check_pid(performer)
     body: dict[str, Any] = {
         "v": VERSION,
         "type": "hello",
@@ -97,6 +114,7 @@ def encode_hello(performer: str, skeleton: Skeleton, fps: float | None, lookahea
 
 
 def encode_frame_json(performer: str, seq: int, frame: Frame) -> bytes:
+    _check_pid(performer)
     body: dict[str, Any] = {
         "v": VERSION,
         "type": "frame",
@@ -115,9 +133,8 @@ def encode_frame_json(performer: str, seq: int, frame: Frame) -> bytes:
 
 
 def encode_frame_binary(performer: str, seq: int, frame: Frame) -> bytes:
+    _check_pid(performer)
     pid = performer.encode("utf-8")
-    if len(pid) > 255:
-        raise ValueError("performer id longer than 255 bytes")
     lay = frame.layout
     flags = (1 if lay.pos is not None else 0) | (2 if lay.n_curves else 0)
     head = _HEAD.pack(MAGIC, VERSION, 1, flags, seq & 0xFFFFFFFF, frame.time, lay.n_joints, lay.n_curves, len(pid))
@@ -133,6 +150,10 @@ def _decode_binary(data: bytes) -> FrameMessage:
         raise DecodeError("binary frame does not start with b'SF'", 0)
     if version != VERSION or kind != 1:
         raise DecodeError(f"binary version {version} kind {kind} not supported (version 1, kind 1)", 2)
+    if not math.isfinite(t):  # as the JSON form: a frame without a usable time is malformed
+        raise DecodeError("t must be a finite number of seconds", 12)
+    if not 1 <= n <= MAX_PERFORMER_ID_BYTES:
+        raise DecodeError(f"{_BAD_PID}, got {n} bytes", 24)
     at = _HEAD.size + n
     if at > len(data):
         raise DecodeError("performer id runs past the end", _HEAD.size)
@@ -176,14 +197,15 @@ def decode_message(data: bytes | str, joints: int | None = None, curves: int | N
         raise DecodeError(f"unsupported schema version {msg.get('v')!r} (this service speaks v1)", 0)
     kind = msg.get("type")
     pid = msg.get("performer")
-    if not isinstance(pid, str) or not pid or len(pid) > 128:
-        raise DecodeError("performer must be a non-empty string of at most 128 characters", 0)
+    if not performer_id_ok(pid):
+        raise DecodeError(_BAD_PID, 0)
+    assert isinstance(pid, str)
     if kind == "hello":
         return _hello(msg, pid)
     if kind == "frame":
         seq, t = msg.get("seq"), msg.get("t")
-        if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
-            raise DecodeError("seq must be a non-negative integer", 0)
+        if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq <= MAX_SEQ:
+            raise DecodeError(f"seq must be an integer in [0, {MAX_SEQ}]", 0)
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
             raise DecodeError("t must be a finite number of seconds", 0)
         rot_raw = msg.get("rot")
