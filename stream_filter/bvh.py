@@ -8,6 +8,21 @@ keeps its wrap-around convention and read → write → read returns the same va
 
 The first frame of the CMU conversions is a synthetic T-pose (see ``data/mocap/README.md``): the reader
 keeps it; :func:`drop_tpose` removes it for analysis.
+
+Limits. :func:`parse_bvh` raises :class:`~stream_filter.errors.BVHError` (with the line where known) for
+anything malformed and for files outside what the filters can process, and nothing else (a fuzz test
+holds it to that):
+
+* ``Frame Time`` from :data:`MIN_FRAME_TIME` to :data:`MAX_FRAME_TIME` seconds — 1 to 1000 frames per
+  second. The filters size their look-ahead and kernels in frames from milliseconds, so a frame time of
+  1e-9 s would ask for billions of frames of look-ahead (a hang) and 1e300 s for a kernel narrower than
+  a float can say;
+* at most :data:`MAX_JOINTS` (1024) joints — the WebSocket schema's limit, so any take can be replayed
+  live — nested at most :data:`MAX_DEPTH` (256) deep (a human skeleton is under 30);
+* at least one channel, each channel named once per joint, and at least one frame.
+
+Nothing here recurses over the hierarchy: the reader keeps an explicit stack and the writer emits joints
+from one too, so the limits are policy, not a guard against the interpreter's stack.
 """
 
 from __future__ import annotations
@@ -22,15 +37,26 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import quat as Q
-from .errors import BVHError
+from .errors import BVHError, FrameError
 from .pose import FrameBlock, Layout, Skeleton
 
-__all__ = ["BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose"]
+__all__ = ["BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose", "MIN_FRAME_TIME",
+           "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION"]
 
 F64 = NDArray[np.float64]
 
 #: CMU FAQ: (1.0/0.45)*2.54/100 metres per CMU unit
 CMU_UNIT_M = (1.0 / 0.45) * 2.54 / 100.0
+
+#: accepted ``Frame Time`` range in seconds: 1000 down to 1 frames per second (see the module docstring)
+MIN_FRAME_TIME = 0.001
+MAX_FRAME_TIME = 1.0
+#: the most joints in a hierarchy (the WebSocket schema's ``MAX_JOINTS``) and the deepest nesting of joints
+MAX_JOINTS = 1024
+MAX_DEPTH = 256
+#: the most decimals :func:`write_bvh` writes: a float64 holds about 16 significant digits, so more decimals
+#: than 17 only spell out binary rounding
+MAX_PRECISION = 17
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
@@ -124,26 +150,32 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
     if parts[0].upper() != "ROOT" or len(parts) < 2:
         raise BVHError("expected ROOT <name>", ln)
     pending: tuple[str, int] | None = (" ".join(parts[1:]), -1)
-    in_end_site = False
+    in_end_site = False  # after "End Site", until its "{"
     while True:
         ln, parts = next_line()
         key = parts[0]
+        if (pending is not None or in_end_site) and key != "{":
+            what = "End Site" if pending is None else f"joint {pending[0]!r}"
+            raise BVHError(f"expected '{{' after {what}, got {key!r}", ln)
         if key == "{":
             if pending is not None:
+                if len(joints) >= MAX_JOINTS:
+                    raise BVHError(f"more than {MAX_JOINTS} joints", ln)
+                if len(stack) >= MAX_DEPTH:
+                    raise BVHError(f"joints nested deeper than {MAX_DEPTH}", ln)
                 name, parent = pending
                 joints.append(_Joint(name, parent))
                 stack.append(len(joints) - 1)
                 pending = None
             elif in_end_site:
                 stack.append(-2)
+                in_end_site = False
             else:
                 raise BVHError("'{' without a joint", ln)
         elif key == "}":
             if not stack:
                 raise BVHError("unbalanced '}'", ln)
-            top = stack.pop()
-            if top == -2:
-                in_end_site = False
+            stack.pop()
             if not stack:
                 break
         elif key.upper() == "OFFSET":
@@ -168,9 +200,8 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
             for c in names:
                 if c not in _POS and c not in _ROT:
                     raise BVHError(f"unknown channel {c!r}", ln)
-            rot_axes = [c for c in names if c in _ROT]
-            if len(set(rot_axes)) != len(rot_axes):
-                raise BVHError("a rotation axis appears twice", ln)
+            if len(set(names)) != len(names):  # a repeated column could not be written back
+                raise BVHError("a channel appears twice", ln)
             joints[stack[-1]].channels = names
         elif key.upper() == "JOINT":
             if not stack or stack[-1] == -2 or len(parts) < 2:
@@ -192,17 +223,24 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
     try:
         n_frames = int(parts[1])
     except ValueError:
-        raise BVHError(f"bad frame count {parts[1]!r}", ln) from None
+        raise BVHError(f"bad frame count {parts[1][:40]!r}", ln) from None
+    if n_frames < 1:
+        raise BVHError(f"Frames: {n_frames}: a take needs at least one frame", ln)
     ln, parts = next_line()
     if parts[:2] != ["Frame", "Time:"] or len(parts) != 3:
         raise BVHError("expected 'Frame Time: seconds'", ln)
     try:
         frame_time = float(parts[2])
     except ValueError:
-        raise BVHError(f"bad frame time {parts[2]!r}", ln) from None
+        raise BVHError(f"bad frame time {parts[2][:40]!r}", ln) from None
     if not (np.isfinite(frame_time) and frame_time > 0):
-        raise BVHError(f"frame time must be positive, got {parts[2]}", ln)
+        raise BVHError(f"frame time must be positive, got {parts[2][:40]}", ln)
+    if not MIN_FRAME_TIME <= frame_time <= MAX_FRAME_TIME:
+        raise BVHError(f"Frame Time {parts[2][:40]} s is outside {MIN_FRAME_TIME:g} to {MAX_FRAME_TIME:g} s "
+                       f"(1 to 1000 frames per second)", ln)
     n_channels = sum(len(j.channels) for j in joints)
+    if n_channels == 0:
+        raise BVHError("the hierarchy has no channels, so the file has no motion", ln)
     body = "\n".join(lines[i:])
     try:
         values = np.array(body.split(), dtype=np.float64)
@@ -222,7 +260,10 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
     has_pos = any(c in _POS for j in joints[1:] for c in j.channels)
     if unit_m is None:
         unit_m = CMU_UNIT_M if "LHipJoint" in names or "LeftUpLeg" in names else 1.0
-    skeleton = Skeleton(names, parents, offsets, (), has_pos, unit_m, 1, "bvh")
+    try:
+        skeleton = Skeleton(names, parents, offsets, (), has_pos, unit_m, 1, "bvh")
+    except FrameError as e:  # duplicate joint names
+        raise BVHError(str(e)) from None
     channels = tuple(j.channels for j in joints)
     clip = BvhClip(skeleton, channels, tuple(end_sites), frame_time, parts[2], motion,
                    FrameBlock.empty(Layout(skeleton), 0), newline)
@@ -234,12 +275,20 @@ def read_bvh(path: str | os.PathLike[str], unit_m: float | None = None) -> BvhCl
     try:
         raw = Path(path).read_bytes()
     except OSError as e:
-        raise BVHError(f"cannot read {path}: {e.strerror}") from None
+        raise BVHError(f"cannot read {_shown(path)}: {e.strerror}") from None
+    except ValueError:  # a NUL in the path
+        raise BVHError(f"cannot read {_shown(path)}: not a valid file name") from None
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         text = raw.decode("latin-1")
     return parse_bvh(text, unit_m)
+
+
+def _shown(path: str | os.PathLike[str]) -> str:
+    """A path for a one-line message: repr-escaped, and cut when it is absurdly long."""
+    text = repr(os.fspath(path))
+    return text if len(text) <= 120 else f"{text[:100]}... ({len(text)} characters)"
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -365,8 +414,22 @@ def _hierarchy_text(clip: BvhClip) -> list[str]:
     for parent, off in clip.end_sites:
         ends.setdefault(parent, []).append(off)
     out = ["HIERARCHY"]
-
-    def emit(j: int, depth: int) -> None:
+    # depth-first from an explicit stack (no recursion: see the module docstring); an entry is a joint to
+    # open, or the index of a joint whose children are written and which is to be closed (~j)
+    todo = [j for j in reversed(children.get(-1, []))]
+    depth = 0
+    while todo:
+        j = todo.pop()
+        if j < 0:  # close joint ~j: its End Sites, then the brace
+            depth -= 1
+            ind = "\t" * depth
+            for off in ends.get(~j, []):
+                out.append(f"{ind}\tEnd Site")
+                out.append(f"{ind}\t{{")
+                out.append(f"{ind}\t\tOFFSET {_num(off[0])} {_num(off[1])} {_num(off[2])}")
+                out.append(f"{ind}\t}}")
+            out.append(f"{ind}}}")
+            continue
         ind = "\t" * depth
         out.append(f"{ind}{'ROOT' if sk.parents[j] < 0 else 'JOINT'} {sk.names[j]}")
         out.append(f"{ind}{{")
@@ -374,22 +437,18 @@ def _hierarchy_text(clip: BvhClip) -> list[str]:
         out.append(f"{ind}\tOFFSET {_num(o[0])} {_num(o[1])} {_num(o[2])}")
         chans = clip.channels[j]
         out.append(f"{ind}\tCHANNELS {len(chans)}" + "".join(f" {c}" for c in chans))
-        for c in children.get(j, []):
-            emit(c, depth + 1)
-        for off in ends.get(j, []):
-            out.append(f"{ind}\tEnd Site")
-            out.append(f"{ind}\t{{")
-            out.append(f"{ind}\t\tOFFSET {_num(off[0])} {_num(off[1])} {_num(off[2])}")
-            out.append(f"{ind}\t}}")
-        out.append(f"{ind}}}")
-
-    for root in children.get(-1, []):
-        emit(root, 0)
+        todo.append(~j)
+        todo.extend(reversed(children.get(j, [])))
+        depth += 1
     return out
 
 
 def write_bvh(dest: str | os.PathLike[str] | io.TextIOBase, clip: BvhClip, precision: int = 6) -> None:
-    """Write ``clip`` (hierarchy as read, motion with ``precision`` decimals, the clip's line endings)."""
+    """Write ``clip`` (hierarchy as read, motion with ``precision`` decimals, the clip's line endings).
+    Raises :class:`ValueError` for a ``precision`` outside 0 to :data:`MAX_PRECISION`, and what the file
+    system raises (:class:`OSError`) for ``dest``."""
+    if isinstance(precision, bool) or not isinstance(precision, int) or not 0 <= precision <= MAX_PRECISION:
+        raise ValueError(f"precision must be a whole number of decimals from 0 to {MAX_PRECISION}, got {precision!r}")
     nl = clip.newline
     header = _hierarchy_text(clip)
     header += ["MOTION", f"Frames: {clip.n_frames}", f"Frame Time: {clip.frame_time_text}"]

@@ -1,12 +1,21 @@
 """The ``stream-filter`` command line.
 
-Every command reports bad configuration as ``stream-filter: <key> = <value> is not valid: <allowed>`` and
-exits with status 2; unreadable input exits with status 1.
+Every command reports a problem as one line, ``stream-filter: <what is wrong>``, never a traceback:
+
+* status 2 — bad configuration (``<key> = <value> is not valid: <allowed>``) or bad usage: an option
+  out of range (``--precision``), an ``-o`` that is a directory or in a folder that does not exist, a
+  file name no file system takes (a NUL, a name longer than the system allows);
+* status 1 — input that cannot be read or used (a missing or malformed BVH file, a frame rate outside
+  1–1000 fps), or output that could not be written (a full disk); any other operating-system error
+  that reaches the top is reported the same way.
+
+Long values (a 1 MB ``--preset``) are cut in messages, so the one line stays readable.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -19,6 +28,62 @@ from .config import Config, load_config, preset_names
 from .errors import ConfigError, InputError, StreamFilterError, UsageError
 
 __all__ = ["main", "build_parser"]
+
+#: what Linux (and most systems) take: a file name component of 255 bytes, a path of 4,096
+NAME_MAX = 255
+PATH_MAX = 4096
+
+
+class OutputError(StreamFilterError):
+    """The output could not be written (a full disk, an I/O error): status 1, like unreadable input."""
+
+
+def _cut(value: str) -> str:
+    """``value`` cut for a one-line message when it is absurdly long."""
+    return value if len(value) <= 100 else f"{value[:80]}... ({len(value)} characters)"
+
+
+def _shown(value: str) -> str:
+    """``value`` quoted (control characters escaped) and cut, for a one-line message."""
+    return repr(_cut(value))
+
+
+def _bad_path(value: str) -> str | None:
+    """Why no file system call could take ``value`` as a path, or None."""
+    if "\x00" in value:
+        return "a file name cannot contain a NUL character"
+    raw = os.fsencode(value)
+    if len(raw) > PATH_MAX or any(len(part) > NAME_MAX for part in raw.split(b"/")):
+        return "file name too long"
+    return None
+
+
+def _check_config_args(file: str | None, preset: str | None) -> None:
+    """Refuse, as configuration errors, a config path or preset name that cannot name a file (the loader
+    would meet them as operating-system errors)."""
+    if file is not None:
+        why = _bad_path(file)
+        if why is None and Path(file).is_dir():
+            why = "a directory, not a configuration file"
+        if why is not None:
+            raise UsageError(f"config file {_shown(file)}: {why}")
+    if preset is not None and preset not in preset_names() and (
+            _bad_path(preset) is not None or _bad_path(preset + ".toml") is not None):
+        raise ConfigError("preset", _cut(preset), "one of " + ", ".join(preset_names()) + " (or a .toml file)")
+
+
+def _check_output(path: str) -> None:
+    """Fail before the work, not after it, when ``-o`` cannot be a file."""
+    why = _bad_path(path)
+    if why is None:
+        out = Path(path)
+        if out.is_dir():
+            why = "is a directory"
+        elif not out.parent.is_dir():
+            why = (f"folder {_shown(str(out.parent))} does not exist" if not out.parent.exists()
+                   else f"{_shown(str(out.parent))} is not a folder")
+    if why is not None:
+        raise UsageError(f"-o {_shown(path)}: {why}")
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
@@ -122,6 +187,7 @@ def _describe(cfg: Config) -> str:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
+    _check_config_args(args.file, args.preset)
     cfg = load_config(args.file, args.preset, args.sets)
     if args.json:
         print(json.dumps(cfg.chain.to_dict(), indent=2, default=list))
@@ -132,10 +198,15 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_apply(args: argparse.Namespace) -> int:
-    from .bvh import read_bvh, write_bvh
+    from .bvh import MAX_PRECISION, read_bvh, write_bvh
     from .metrics import quality_report
     from .offline import apply_clip
 
+    if not 0 <= args.precision <= MAX_PRECISION:
+        raise UsageError(f"--precision {args.precision} is not valid: a whole number of decimals from 0 to "
+                         f"{MAX_PRECISION}")
+    _check_output(args.output)
+    _check_config_args(args.config, args.preset)
     cfg = load_config(args.config, args.preset, args.sets)
     chain = cfg.chain_for(args.performer) if args.performer else cfg.chain
     t0 = time.perf_counter()
@@ -151,7 +222,13 @@ def _cmd_apply(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
-    write_bvh(args.output, out, precision=args.precision)
+    try:
+        write_bvh(args.output, out, precision=args.precision)
+    except OSError as e:
+        if Path(args.output).is_file():  # a partial take is worse than none (never unlink a device)
+            with contextlib.suppress(OSError):
+                os.unlink(args.output)
+        raise OutputError(f"cannot write {_shown(args.output)}: {e.strerror or e}") from None
     elapsed = time.perf_counter() - t0
     speed = clip.duration / elapsed if elapsed > 0 else float("inf")
     print(f"{args.input} -> {args.output}: {out.n_frames} frames, look-ahead {result.lookahead_ms:.1f} ms, "
@@ -174,6 +251,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_run(args: argparse.Namespace) -> int:
     from .service import Service, run_service
 
+    _check_config_args(args.config, args.preset)
     cfg = load_config(args.config, args.preset, args.sets, extra=_service_overrides(args))
     return run_service(lambda: Service(cfg))
 
@@ -202,6 +280,7 @@ def _cmd_demo_live(args: argparse.Namespace) -> int:
 
     from .service import Service, SyntheticSource, run_service
 
+    _check_config_args(args.config, args.preset)
     cfg = load_config(args.config, args.preset or "cartoony", args.sets, extra=_service_overrides(args))
 
     def make() -> Service:
@@ -250,6 +329,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .offline import apply_frames, looks_like_tpose
     from .synthetic import SyntheticPerformer
 
+    _check_config_args(args.config, args.preset)
     cfg = load_config(args.config, args.preset or "cartoony", args.sets)
     if args.bvh:
         clip = read_bvh(args.bvh)
@@ -282,7 +362,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as e:
         print(f"stream-filter: {e}", file=sys.stderr)
         return 2
-    except InputError as e:
+    except (InputError, OutputError) as e:
         print(f"stream-filter: {e}", file=sys.stderr)
         return 1
     except StreamFilterError as e:  # pragma: no cover - every raise site uses a subclass above
@@ -296,6 +376,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except OSError as e:
+        # the last line of defence: the environment failed (a file that cannot be read, a device error)
+        # somewhere no caller turned it into one of ours; still one line, not a traceback
+        where = f": {_shown(os.fsdecode(e.filename))}" if e.filename is not None else ""
+        print(f"stream-filter: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

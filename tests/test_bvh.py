@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 from conftest import MOCAP, clip
 
+from stream_filter import bvh
 from stream_filter import quat as Q
 from stream_filter.bvh import CMU_UNIT_M, BvhClip, parse_bvh, read_bvh, write_bvh
 from stream_filter.errors import BVHError
+from stream_filter.pose import Skeleton
 
 
 def _round_trip(c: BvhClip, precision: int = 6) -> BvhClip:
@@ -151,3 +153,96 @@ def test_truncated_real_file_raises() -> None:
 def test_missing_file_is_an_input_error(tmp_path) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(BVHError, match="cannot read"):
         read_bvh(tmp_path / "nope.bvh")
+
+
+# -- issue 9, defect 5: limits that keep `apply` from hanging or recursing -----------------------------------
+def _take(frame_time: str = "0.01", frames: int = 3) -> str:
+    return ("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation"
+            " Yrotation\n JOINT Spine\n {\n  OFFSET 0 1 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n"
+            "  {\n   OFFSET 0 1 0\n  }\n }\n}\nMOTION\n" + f"Frames: {frames}\nFrame Time: {frame_time}\n"
+            + "".join(f"{i} 0 0 {10 * i} 0 0 {5 * i} 0 0\n" for i in range(frames)))
+
+
+def _chain(n: int) -> str:
+    """A hierarchy of ``n`` joints, each the child of the one before."""
+    lines = ["HIERARCHY", "ROOT J0", "{", "OFFSET 0 0 0", "CHANNELS 3 Zrotation Xrotation Yrotation"]
+    for i in range(1, n):
+        lines += [f"JOINT J{i}", "{", "OFFSET 0 1 0", "CHANNELS 3 Zrotation Xrotation Yrotation"]
+    lines += ["}"] * n + ["MOTION", "Frames: 2", "Frame Time: 0.01"] + [" ".join(["1"] * (3 * n))] * 2
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("frame_time", ["1e-9", "0.0009", "1.5", "1e300", "1e308"])
+def test_frame_times_outside_1_to_1000_fps_are_refused(frame_time: str) -> None:
+    with pytest.raises(BVHError, match="1 to 1000 frames per second"):
+        parse_bvh(_take(frame_time))
+
+
+@pytest.mark.parametrize("frame_time", ["0.001", "1", "0.0083333", "1.0"])
+def test_frame_times_inside_the_range_are_taken(frame_time: str) -> None:
+    assert parse_bvh(_take(frame_time)).frame_time == float(frame_time)
+
+
+def test_a_hierarchy_deeper_than_the_limit_is_a_bvh_error_not_a_recursion_error() -> None:
+    with pytest.raises(BVHError, match=f"nested deeper than {bvh.MAX_DEPTH}"):
+        parse_bvh(_chain(1500))
+    with pytest.raises(BVHError, match="nested deeper"):
+        parse_bvh(_chain(bvh.MAX_DEPTH + 1))
+    deepest = parse_bvh(_chain(bvh.MAX_DEPTH))
+    again = _round_trip(deepest)
+    assert again.skeleton.parents == deepest.skeleton.parents and np.array_equal(again.motion, deepest.motion)
+
+
+def test_more_joints_than_the_limit_are_refused() -> None:
+    def wide(n: int) -> str:
+        joints = "".join(f"JOINT J{i}\n{{\nOFFSET 0 1 0\nCHANNELS 1 Zrotation\n}}\n" for i in range(1, n))
+        return (f"HIERARCHY\nROOT J0\n{{\nOFFSET 0 0 0\nCHANNELS 1 Zrotation\n{joints}}}\nMOTION\nFrames: 1\n"
+                f"Frame Time: 0.01\n" + " ".join(["0"] * n) + "\n")
+
+    assert parse_bvh(wide(bvh.MAX_JOINTS)).skeleton.n_joints == bvh.MAX_JOINTS
+    with pytest.raises(BVHError, match=f"more than {bvh.MAX_JOINTS} joints"):
+        parse_bvh(wide(bvh.MAX_JOINTS + 1))
+
+
+def test_the_writer_does_not_recurse_over_the_hierarchy() -> None:
+    """A clip built in code (not read, so no reader limit applies) far deeper than the interpreter's
+    recursion limit is written, and reads back joint for joint."""
+    n = 3000
+    base = parse_bvh(_take())
+    sk = Skeleton(tuple(f"J{i}" for i in range(n)), tuple(range(-1, n - 1)), np.tile([0.0, 1.0, 0.0], (n, 1)))
+    deep = BvhClip(sk, (("Zrotation",),) * n, ((n - 1, (0.0, 1.0, 0.0)),), 0.01, "0.01", np.zeros((1, n)),
+                   base.frames, "\n")
+    buf = io.StringIO()
+    write_bvh(buf, deep)
+    text = buf.getvalue()
+    assert text.count("JOINT ") == n - 1 and text.count("{") == text.count("}") == n + 1
+    lines = text.split("\n")
+    assert lines[1] == "ROOT J0" and "\t" * n + "End Site" in lines  # the End Site under the deepest joint
+    motion = lines.index("MOTION")
+    assert lines[motion - n : motion] == ["\t" * (n - 1 - k) + "}" for k in range(n)]  # closed innermost first
+
+
+@pytest.mark.parametrize(("text", "where"), [
+    (_take(frames=1).replace("Frames: 1", "Frames: 0").rsplit("\n", 2)[0] + "\n", "at least one frame"),
+    (_take().replace("Frames: 3", "Frames: -3"), "at least one frame"),
+    (_take().replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 3 Zrotation Zrotation Yrotation"),
+     "appears twice"),
+    (_take().replace("Yposition Zposition", "Xposition Zposition"), "appears twice"),
+    (_take().replace("JOINT Spine", "JOINT Hips"), "duplicate joint names"),
+    (_take().replace("JOINT Spine\n {", "JOINT Spine\n OFFSET 0 1 0\n {"), "expected '{' after joint 'Spine'"),
+    (_take().replace("End Site\n  {", "End Site\n  OFFSET 0 1 0\n  {"), "expected '{' after End Site"),
+])
+def test_files_the_writer_could_not_write_back_are_refused(text: str, where: str) -> None:
+    with pytest.raises(BVHError, match=where):
+        parse_bvh(text)
+
+
+def test_a_path_with_a_nul_is_an_input_error() -> None:
+    with pytest.raises(BVHError, match="cannot read"):
+        read_bvh("take\x00.bvh")
+
+
+def test_precision_is_checked_by_the_writer() -> None:
+    for bad in (-1, 18, 2.5, True):
+        with pytest.raises(ValueError, match="precision"):
+            write_bvh(io.StringIO(), parse_bvh(_take()), precision=bad)  # type: ignore[arg-type]

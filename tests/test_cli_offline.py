@@ -125,3 +125,105 @@ def test_a_closed_pipe_is_not_an_error() -> None:
     proc.stdout.close()
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 0 and "Traceback" not in err, err
+
+
+# -- issue 9, defect 5: one line, the right status, never a traceback or a hang ------------------------------
+TAKE = ("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation"
+        " Yrotation\n JOINT Spine\n {\n  OFFSET 0 1 0\n  CHANNELS 3 Zrotation Xrotation Yrotation\n  End Site\n"
+        "  {\n   OFFSET 0 1 0\n  }\n }\n}\nMOTION\nFrames: 4\nFrame Time: {ft}\n"
+        + "".join(f"{i} 0 0 {10 * i} 0 0 {5 * i} 0 0\n" for i in range(4)))
+
+
+def _deep(n: int) -> str:
+    lines = ["HIERARCHY", "ROOT J0", "{", "OFFSET 0 0 0", "CHANNELS 3 Zrotation Xrotation Yrotation"]
+    for i in range(1, n):
+        lines += [f"JOINT J{i}", "{", "OFFSET 0 1 0", "CHANNELS 3 Zrotation Xrotation Yrotation"]
+    lines += ["}"] * n + ["MOTION", "Frames: 2", "Frame Time: 0.01"] + [" ".join(["1"] * (3 * n))] * 2
+    return "\n".join(lines) + "\n"
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], status: int, reason: str) -> str:
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == status, err
+    assert err.startswith("stream-filter: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    assert reason in err, err
+    assert len(err) < 400, "a long value must be cut in the message"
+    return err
+
+
+@pytest.mark.timeout(60)  # the 1e-9 s take hung before the fix
+@pytest.mark.parametrize("frame_time", ["1e-9", "1e300", "1e308"])
+def test_apply_refuses_a_frame_rate_outside_1_to_1000_fps(frame_time: str, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "take.bvh"
+    src.write_text(TAKE.replace("{ft}", frame_time))
+    _one_line_error(capsys, ["apply", str(src), "-o", str(tmp_path / "o.bvh"), "--preset", "cartoony"], 1,
+                    f"Frame Time {frame_time} s is outside 0.001 to 1 s (1 to 1000 frames per second)")
+    assert not (tmp_path / "o.bvh").exists()
+
+
+def test_apply_refuses_a_hierarchy_deeper_than_the_limit(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "deep.bvh"
+    src.write_text(_deep(1500))
+    _one_line_error(capsys, ["apply", str(src), "-o", str(tmp_path / "o.bvh")], 1, "joints nested deeper than 256")
+
+
+def test_apply_takes_the_deepest_hierarchy_the_limit_allows(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "deep.bvh"
+    src.write_text(_deep(256))
+    assert main(["apply", str(src), "-o", str(tmp_path / "o.bvh"), "--preset", "cartoony"]) == 0
+    assert read_bvh(tmp_path / "o.bvh").skeleton.n_joints == 256
+
+
+@pytest.mark.parametrize("where", ["directory", "missing folder", "file as folder", "long name"])
+def test_apply_refuses_an_output_that_cannot_be_a_file_before_the_work(where: str, tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "take.bvh"
+    src.write_text(TAKE.replace("{ft}", "0.01"))
+    out, reason = {"directory": (tmp_path, "is a directory"),
+                   "missing folder": (tmp_path / "nope" / "o.bvh", "does not exist"),
+                   "file as folder": (src / "o.bvh", "is not a folder"),
+                   "long name": (tmp_path / ("o" * 300 + ".bvh"), "file name too long")}[where]
+    _one_line_error(capsys, ["apply", str(src), "-o", str(out)], 2, reason)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_apply_to_a_full_disk_is_one_line_and_status_1(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "take.bvh"
+    src.write_text(TAKE.replace("{ft}", "0.01"))
+    _one_line_error(capsys, ["apply", str(src), "-o", "/dev/full"], 1, "cannot write '/dev/full': No space left")
+    assert Path("/dev/full").is_char_device()  # never unlinked
+
+
+@pytest.mark.parametrize("precision", ["-1", "18"])
+def test_apply_refuses_a_precision_outside_0_to_17(precision: str, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    src = tmp_path / "take.bvh"
+    src.write_text(TAKE.replace("{ft}", "0.01"))
+    _one_line_error(capsys, ["apply", str(src), "-o", str(tmp_path / "o.bvh"), "--precision", precision], 2,
+                    f"--precision {precision} is not valid")
+
+
+def test_check_config_with_a_1mb_preset_name(capsys: pytest.CaptureFixture[str]) -> None:
+    err = _one_line_error(capsys, ["check-config", "--preset", "x" * 1_000_000], 2, "preset = 'xxxx")
+    assert "(1000000 characters)" in err and "one of" in err
+
+
+@pytest.mark.parametrize(("path", "reason"), [
+    ("x" * 5000, "file name too long"), ("a\x00b.toml", "NUL"), (".", "a directory")])
+def test_check_config_with_a_file_name_no_file_system_takes(path: str, reason: str,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    _one_line_error(capsys, ["check-config", path], 2, reason)
+
+
+def test_the_console_script_reports_the_same_in_a_subprocess(tmp_path: Path) -> None:
+    """The installed entry point, end to end: stderr is one line and the status is the documented one."""
+    exe = str(Path(sys.executable).parent / "stream-filter")
+    src = tmp_path / "take.bvh"
+    src.write_text(TAKE.replace("{ft}", "1e-9"))
+    got = subprocess.run([exe, "apply", str(src), "-o", str(tmp_path / "o.bvh")], capture_output=True, text=True,
+                         timeout=60)
+    assert got.returncode == 1 and got.stderr.count("\n") == 1 and "frames per second" in got.stderr, got.stderr
+    got = subprocess.run([exe, "check-config", "--preset", "x" * 100_000], capture_output=True, text=True, timeout=60)
+    assert got.returncode == 2 and got.stderr.count("\n") == 1 and "characters" in got.stderr, got.stderr
