@@ -144,3 +144,27 @@ def test_seq_is_a_uint32_in_both_forms() -> None:
     assert decode_message(encode_frame_binary("alice", msg.seq, _frame())).seq == 2**32 - 1  # type: ignore[union-attr]
     with pytest.raises(DecodeError, match="seq"):
         decode_message(text % 2**32)
+
+
+# -- found by tests/test_fuzz.py ------------------------------------------------------------------------------
+def test_a_huge_finite_value_stays_finite_through_json() -> None:
+    """np.round(x, 6) scales by 1e6 first, so 1.8e302 overflowed to inf and went out as null (NaN)."""
+    f = _frame()
+    f.data[5] = 1.797693134862316e302
+    back = decode_message(encode_frame_json("alice", 1, f))
+    assert isinstance(back, FrameMessage) and back.rot[0, 2] == 1.797693134862316e302
+    sk = Skeleton(("Hips",), (-1,), np.array([[0.0, 1.7e308, 0.1234567]]))
+    hello = decode_message(encode_hello("alice", sk, None))
+    assert isinstance(hello, Hello) and hello.skeleton.offsets.tolist() == [[0.0, 1.7e308, 0.123457]]
+
+
+@pytest.mark.parametrize(("key", "value"), [
+    ("unit_m", "nan"), ("unit_m", "1.5"), ("unit_m", 0), ("unit_m", True), ("positions", None), ("positions", "yes"),
+    ("convention", None), ("convention", 3), ("offsets", [[0, None, 0], [0, 0, 0]])])
+def test_hello_fields_must_have_the_schemas_types(key: str, value: object) -> None:
+    """Each was taken (``float("nan")``, ``bool(None)``, ``str(None)``, null as NaN) and then written back
+    as a hello no decoder takes, or as a different one."""
+    obj = json.loads(_hello_json("alice"))
+    obj["skeleton"][key] = value
+    with pytest.raises(DecodeError, match=f"skeleton.{key}"):
+        decode_message(json.dumps(obj))

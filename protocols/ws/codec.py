@@ -62,6 +62,9 @@ MAX_CURVES: Final = 1024
 MAX_SEQ: Final = 2**32 - 1  # the binary frame's uint32
 _BAD_PID: Final = f"performer must be a non-empty string of at most {MAX_PERFORMER_ID_BYTES} bytes of UTF-8"
 DECIMALS: Final = 6  # JSON frames: 6 decimals is ~1e-6 rad, far below capture noise
+#: past this magnitude a float64 has no decimals left to round, and np.round's scaling by 10**DECIMALS would
+#: overflow values beyond ~1.8e302 to inf (which JSON can only write as null)
+_ROUND_LIMIT: Final = 1e15
 
 
 @dataclass(frozen=True)
@@ -82,6 +85,17 @@ class FrameMessage:
     curves: NDArray[np.float64] | None
 
 
+def _round(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``a`` to :data:`DECIMALS` decimals for JSON, leaving values too large to have decimals (and NaN or
+    inf, which JSON writes as null) as they are, so a finite value stays finite on the wire."""
+    if np.abs(a).max(initial=0.0) < _ROUND_LIMIT:  # the usual case: one check, one rounding
+        return np.round(a, DECIMALS)
+    big = ~(np.abs(a) < _ROUND_LIMIT)
+    out = np.round(np.where(big, 0.0, a), DECIMALS)
+    out[big] = a[big]
+    return out
+
+
 def _check_pid(performer: str) -> None:
     if not performer_id_ok(performer):
         shown = performer[:40] + ("..." if len(performer) > 40 else "") if isinstance(performer, str) else performer
@@ -99,7 +113,7 @@ def encode_hello(performer: str, skeleton: Skeleton, fps: float | None, lookahea
         "skeleton": {
             "joints": list(skeleton.names),
             "parents": list(skeleton.parents),
-            "offsets": np.round(skeleton.offsets, DECIMALS).tolist(),
+            "offsets": _round(skeleton.offsets).tolist(),
             "curves": list(skeleton.curve_names),
             "positions": skeleton.has_positions,
             "convention": skeleton.convention,
@@ -121,14 +135,15 @@ def encode_frame_json(performer: str, seq: int, frame: Frame) -> bytes:
         "performer": performer,
         "seq": seq,
         "t": frame.time,
-        "root": np.round(frame.root, DECIMALS),
-        "rot": np.round(frame.rot, DECIMALS),
     }
-    pos = frame.pos
-    if pos is not None:
-        body["pos"] = np.round(pos, DECIMALS)
-    if frame.layout.n_curves:
-        body["curves"] = np.round(frame.curves, DECIMALS)
+    lay = frame.layout
+    row = _round(frame.data)  # the packed row once, then views of it (one rounding, not four)
+    body["root"] = row[lay.root]
+    body["rot"] = row[lay.rot].reshape(lay.n_joints, 4)
+    if lay.pos is not None:
+        body["pos"] = row[lay.pos].reshape(lay.n_joints, 3)
+    if lay.n_curves:
+        body["curves"] = row[lay.curves]
     return orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
@@ -234,15 +249,25 @@ def _hello(msg: dict[str, Any], pid: str) -> Hello:
             isinstance(p, int) and not isinstance(p, bool) for p in parents):
         raise DecodeError("skeleton.parents must be one integer per joint", 0)
     offsets = _array(sk.get("offsets", [[0.0, 0.0, 0.0]] * len(names)), (len(names), 3), "skeleton.offsets")
+    if not np.isfinite(offsets).all():  # a rest pose is no pose value: it must be usable (null reads as NaN)
+        raise DecodeError("skeleton.offsets must be finite numbers", 0)
     curves = sk.get("curves", [])
     if not isinstance(curves, list) or len(curves) > MAX_CURVES or not all(isinstance(c, str) for c in curves):
         raise DecodeError(f"skeleton.curves must be at most {MAX_CURVES} names", 0)
     fps = msg.get("fps")
     if fps is not None and (isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 1 <= fps <= 1000):
         raise DecodeError("fps must be a number in [1, 1000] or null", 0)
+    # the rest of the skeleton exactly as the schema types it, so a hello re-encodes to one that decodes
+    positions, unit_m, convention = sk.get("positions", False), sk.get("unit_m", 1.0), sk.get("convention", "unity")
+    if not isinstance(positions, bool):
+        raise DecodeError("skeleton.positions must be true or false", 0)
+    if isinstance(unit_m, bool) or not isinstance(unit_m, (int, float)) or not 0 < unit_m < math.inf:
+        raise DecodeError("skeleton.unit_m must be a positive number of metres per unit", 0)
+    if not isinstance(convention, str):
+        raise DecodeError("skeleton.convention must be a string", 0)
     try:
-        skeleton = Skeleton(tuple(names), tuple(parents), offsets, tuple(curves), bool(sk.get("positions", False)),
-                            float(sk.get("unit_m", 1.0)), 1, str(sk.get("convention", "unity")))
+        skeleton = Skeleton(tuple(names), tuple(parents), offsets, tuple(curves), positions, float(unit_m), 1,
+                            convention)
     except (FrameError, TypeError, ValueError) as e:
         raise DecodeError(f"bad skeleton: {e}", 0) from None
     return Hello(pid, skeleton, None if fps is None else float(fps))
