@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean docs deps
+.PHONY: demo test fuzz bench lint clean docs deps
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python 3.11+ is needed (set PYTHON=...)")'
@@ -35,6 +35,12 @@ deps:
 
 test: lint deps
 	$(BIN)/pytest
+
+# every decoder under hypothesis for many more examples than `make test` runs (tests/conftest.py's `fuzz`
+# profile); --hypothesis-show-statistics prints examples and run time per property
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest tests/test_fuzz.py --timeout=1800 -q \
+	    --hypothesis-show-statistics
 
 bench: $(STAMP)
 	$(BIN)/stream-filter bench --json bench-results.json

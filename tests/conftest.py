@@ -1,11 +1,19 @@
-"""Shared fixtures: the CMU clips from ../shared/data/mocap (never copied into the repository)."""
+"""Shared fixtures: the CMU clips from ../shared/data/mocap (never copied into the repository), and the
+hypothesis profiles.
+
+Profiles: ``default`` is hypothesis's own (100 examples unless a test says otherwise) and is what
+``make test`` runs; ``fuzz`` (``HYPOTHESIS_PROFILE=fuzz``, what ``make fuzz`` sets) raises the example
+count to 20,000 — tests/test_fuzz.py sizes each property from the profile it runs under — drops the
+deadline (a shared 2-core machine stalls) and prints the blob that reproduces a failure."""
 
 from __future__ import annotations
 
+import os
 from functools import cache
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, settings
 
 from bench.data import mocap_dir
 from stream_filter.bvh import BvhClip, read_bvh
@@ -14,6 +22,12 @@ ROOT = Path(__file__).resolve().parent.parent
 MOCAP = mocap_dir()
 CLIP_FILES = sorted(MOCAP.glob("*.bvh"))
 PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos")
+
+settings.register_profile("default", settings.get_profile("default"))
+settings.register_profile("fuzz", max_examples=20_000, deadline=None, print_blob=True,
+                          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                                 HealthCheck.filter_too_much])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 if not CLIP_FILES:  # pragma: no cover - a broken checkout, not a skipped test
     raise RuntimeError(f"no BVH clips found in {MOCAP}; tests read the shared CMU data")

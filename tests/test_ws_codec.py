@@ -168,3 +168,12 @@ def test_hello_fields_must_have_the_schemas_types(key: str, value: object) -> No
     obj["skeleton"][key] = value
     with pytest.raises(DecodeError, match=f"skeleton.{key}"):
         decode_message(json.dumps(obj))
+
+
+@pytest.mark.parametrize("depth", [30, 1000, 5000])
+def test_deeply_nested_json_is_a_decode_error(depth: int) -> None:
+    """orjson stops at 1024 levels and numpy at 64 dimensions, each with an error the decoder maps; no
+    recursion of ours is involved (a guard, not a regression test)."""
+    text = '{"v": 1, "type": "frame", "performer": "a", "seq": 1, "t": 1, "rot": ' + "[" * depth + "]" * depth + "}"
+    with pytest.raises(DecodeError):
+        decode_message(text)
