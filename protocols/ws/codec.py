@@ -91,7 +91,9 @@ def _round(a: NDArray[np.float64]) -> NDArray[np.float64]:
     if np.abs(a).max(initial=0.0) < _ROUND_LIMIT:  # the usual case: one check, one rounding
         return np.round(a, DECIMALS)
     big = ~(np.abs(a) < _ROUND_LIMIT)
-    out = np.round(np.where(big, 0.0, a), DECIMALS)
+    out = a.copy()
+    out[big] = 0.0  # rounded harmlessly, then put back
+    out = np.round(out, DECIMALS)
     out[big] = a[big]
     return out
 
