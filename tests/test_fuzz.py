@@ -81,6 +81,9 @@ from stream_filter.hub import Hub
 from stream_filter.pose import MAX_PERFORMER_ID_BYTES, FrameBlock, Layout, Skeleton, performer_id_ok
 from stream_filter.synthetic import SyntheticPerformer
 
+# absurd values (1e300) become inf in a binary frame's float32, as documented; numpy says so each time
+pytestmark = pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+
 FUZZING = settings().max_examples >= settings.get_profile("fuzz").max_examples
 
 
@@ -347,32 +350,45 @@ def hello_objects(draw: st.DrawFn) -> dict[str, Any]:
     j = draw(st.integers(1, 5))
     names = [f"j{i}" for i in range(j)] if draw(st.booleans()) else draw(JOINT_NAMES)
     j = len(names)
-    parents = [draw(st.integers(-2, i)) for i in range(j)]
+    # mostly a valid hierarchy and rest pose (so the frames and the round trip get exercised), sometimes not
+    parents = [draw(st.integers(-1, i - 1) if draw(st.integers(0, 9)) else st.integers(-3, i + 1)) for i in range(j)]
+    coord = st.floats(-2, 2) | st.floats(-2, 2) | st.floats(-2, 2) | st.sampled_from([1.797693134862316e302, -1e308,
+                                                                                    2**64, 5e-324])
     skeleton: dict[str, Any] = {
         "joints": names, "parents": parents,
-        "offsets": [[draw(NUMBERS | st.floats(-2, 2)) for _ in range(3)] for _ in range(j)],
+        "offsets": [[draw(coord) for _ in range(3)] for _ in range(j)],
         "curves": draw(st.lists(st.text(max_size=4), max_size=3, unique=True)),
         "positions": draw(st.booleans()), "convention": "unity", "unit_m": 1.0,
     }
     for key in list(skeleton):
-        if draw(st.integers(0, 9)) == 0:
+        if draw(st.integers(0, 24)) == 0:
             skeleton[key] = draw(JSON_VALUES)
-        elif draw(st.integers(0, 19)) == 0:
+        elif draw(st.integers(0, 24)) == 0:
             del skeleton[key]
-    obj: dict[str, Any] = {"v": draw(junk_or(st.just(1))), "type": draw(junk_or(st.just("hello"))),
-                           "performer": draw(junk_or(PIDS)), "fps": draw(junk_or(st.sampled_from([60, 120.0, None]))),
-                           "skeleton": draw(junk_or(st.just(skeleton)))}
-    if draw(st.booleans()):
+    def rarely_junk(valid: st.SearchStrategy[Any]) -> Any:  # one field in ten is junk: most hellos get through
+        return draw(valid if draw(st.integers(0, 9)) else JSON_VALUES)
+
+    obj: dict[str, Any] = {"v": rarely_junk(st.just(1)), "type": rarely_junk(st.just("hello")),
+                           "performer": rarely_junk(st.sampled_from(["alice", "é" * 64, "a" * 128]) | PIDS),
+                           "fps": rarely_junk(st.sampled_from([60, 120.0, None])),
+                           "skeleton": rarely_junk(st.just(skeleton))}
+    if not draw(st.integers(0, 4)):
         obj[draw(st.text(max_size=5))] = draw(JSON_VALUES)
     return obj
 
 
 @st.composite
 def frame_objects(draw: st.DrawFn, j: int, c: int, positions: bool, pid: str) -> dict[str, Any]:
-    vals = NUMBERS | st.floats(-1, 1) | st.none()
-    jj = draw(st.sampled_from([j, j, j, j + 1, max(j - 1, 0)]))
-    obj: dict[str, Any] = {"v": 1, "type": "frame", "performer": draw(junk_or(st.just(pid))),
-                           "seq": draw(junk_or(st.integers(0, 2**32 + 1))), "t": draw(junk_or(st.floats(-10, 1e6))),
+    def rarely_junk(valid: st.SearchStrategy[Any]) -> Any:
+        return draw(valid if draw(st.integers(0, 9)) else JSON_VALUES)
+
+    # pose values: JSON numbers of any size, and null (what our encoder writes for NaN); NaN tokens are
+    # not JSON, and orjson refusing them is covered by the random messages below
+    vals = st.floats(-1, 1) | st.floats(-1, 1) | st.floats(-1, 1) | st.sampled_from(
+        [None, 1e300, -1.797693134862316e302, 2**63, 0, 5e-324])
+    jj = draw(st.sampled_from([j, j, j, j, j + 1, max(j - 1, 0)]))
+    obj: dict[str, Any] = {"v": 1, "type": "frame", "performer": rarely_junk(st.just(pid)),
+                           "seq": rarely_junk(st.integers(0, 2**32 + 1)), "t": rarely_junk(st.floats(-10, 1e6)),
                            "root": [draw(vals) for _ in range(3)],
                            "rot": [[draw(vals) for _ in range(4)] for _ in range(jj)]}
     if positions or draw(st.booleans()):
@@ -380,7 +396,7 @@ def frame_objects(draw: st.DrawFn, j: int, c: int, positions: bool, pid: str) ->
     if c or draw(st.booleans()):
         obj["curves"] = [draw(vals) for _ in range(draw(st.sampled_from([c, c, c + 1])))]
     for key in list(obj):
-        if draw(st.integers(0, 11)) == 0:
+        if draw(st.integers(0, 24)) == 0:
             obj[key] = draw(JSON_VALUES)
     return obj
 
@@ -424,7 +440,7 @@ def _check_frame_round_trips(msg: FrameMessage, layout: Layout, binary: bool) ->
 @given(hello_objects(), st.data())
 def test_pose_json_hello_and_frames(hello_obj: dict[str, Any], data: st.DataObject) -> None:
     text = json_text(hello_obj)
-    if data.draw(st.integers(0, 4)) == 0:
+    if data.draw(st.integers(0, 9)) == 0:
         text = data.draw(byte_mutations(text.encode())).decode("utf-8", "replace")
     try:
         hello = decode_message(text)
