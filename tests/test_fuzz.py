@@ -33,11 +33,13 @@ so the property keeps looking for new failures; a strict xfail turns red once th
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import io
 import json
 import math
 import os
+import shutil
 import struct
 import tempfile
 from collections.abc import Callable
@@ -819,7 +821,8 @@ SETS = st.lists(st.one_of(
     st.builds(lambda k, v: f"{k}={v}", st.sampled_from(["chain", "fps", "ramp_ms", "lookahead_ms", "preset"]),
               TOML_LITERALS),
     st.text(max_size=30)), max_size=3)
-TMP = Path(tempfile.mkdtemp(prefix="stream-filter-fuzz-"))
+TMP = Path(tempfile.mkdtemp(prefix="stream-filter-fuzz-"))  # session-wide (hypothesis refuses tmp_path)
+atexit.register(shutil.rmtree, TMP, ignore_errors=True)
 CONFIG_ERRORS = (ConfigError, UsageError)  # ConfigErrors is a ConfigError
 
 
