@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench lint clean docs deps soak
+.PHONY: demo test fuzz bench lint clean docs deps soak
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python 3.11+ is needed (set PYTHON=...)")'
@@ -39,6 +39,12 @@ test: lint deps
 # 10 minutes: 8 performers and 4 subscribers; memory slope and frames in = frames out (not part of make test)
 soak: $(STAMP)
 	$(BIN)/python tests/soak.py --minutes 10
+
+# every decoder under hypothesis for many more examples than `make test` runs (tests/conftest.py's `fuzz`
+# profile); --hypothesis-show-statistics prints examples and run time per property
+fuzz: $(STAMP)
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest tests/test_fuzz.py --timeout=1800 -q \
+	    --hypothesis-show-statistics
 
 bench: $(STAMP)
 	$(BIN)/stream-filter bench --json bench-results.json

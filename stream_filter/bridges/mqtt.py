@@ -564,7 +564,7 @@ class MqttBridge:
         if parsed is None:
             return
         who, kind = parsed
-        if who.startswith("node:"):
+        if kind in ("status", "heartbeat"):  # only node topics have these kinds (a performer id may be "node:x")
             self._node_message(who[5:], kind, payload, retained, topic)
             return
         if kind == "raw":
