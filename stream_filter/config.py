@@ -27,6 +27,7 @@ from typing import Any
 
 from .errors import ConfigError, ConfigErrors, UsageError
 from .filters import DEFAULT_ORDER, FILTERS
+from .pose import MAX_PERFORMER_ID_BYTES, performer_id_ok
 
 __all__ = [
     "ChainConfig",
@@ -146,24 +147,42 @@ def _deep_merge(base: dict[str, Any], over: Mapping[str, Any]) -> dict[str, Any]
     return out
 
 
+def _shown(text: str, limit: int = 80) -> str:
+    """A value for an error message: never a megabyte of it."""
+    return text if len(text) <= limit else text[:limit] + f"… ({len(text)} characters)"
+
+
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
         with path.open("rb") as f:
             return tomllib.load(f)
     except FileNotFoundError:
-        raise UsageError(f"config file not found: {path}") from None
+        raise UsageError(f"config file not found: {_shown(str(path))}") from None
+    except IsADirectoryError:
+        raise UsageError(f"{_shown(str(path))} is a directory, not a config file") from None
+    except OSError as e:  # a name too long, no permission, an I/O error
+        raise UsageError(f"cannot read config file {_shown(str(path))}: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError("<file>", _shown(str(path)), f"valid TOML in UTF-8 (byte {e.start} is not)",
+                          source=str(path)) from None
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError("<file>", str(path), f"valid TOML ({e})", source=str(path)) from None
+        raise ConfigError("<file>", _shown(str(path)), f"valid TOML ({e})", source=str(path)) from None
 
 
 def _preset_path(name: str) -> Path:
-    p = Path(name)
-    if p.suffix == ".toml" and p.exists():
-        return p
-    candidate = preset_dir() / f"{name}.toml"
-    if not candidate.exists():
-        raise ConfigError("preset", name, "one of " + ", ".join(preset_names()))
-    return candidate
+    bad = ConfigError("preset", _shown(name), "one of " + ", ".join(preset_names()) + " (or a .toml file)")
+    if not name or len(name) > 255 or "\x00" in name:
+        raise bad
+    try:
+        p = Path(name)
+        if p.suffix == ".toml" and p.is_file():
+            return p
+        candidate = preset_dir() / f"{name}.toml"
+        if candidate.is_file():
+            return candidate
+    except OSError:  # a name the file system cannot even look up
+        pass
+    raise bad
 
 
 def parse_set(item: str) -> tuple[list[str], Any]:
@@ -267,6 +286,10 @@ def _validate(raw: Mapping[str, Any], source: str, preset: str | None) -> Config
         per = {}
     base = {k: v for k, v in raw.items() if k in _FILTER_AND_CHAIN}
     for pid, over in per.items():
+        if not performer_id_ok(str(pid)):
+            errors.append(ConfigError(f"performers.{str(pid)[:64]}", over,
+                                      f"a performer id of 1 to {MAX_PERFORMER_ID_BYTES} bytes of UTF-8"))
+            continue
         if not isinstance(over, Mapping):
             errors.append(ConfigError(f"performers.{pid}", over, "a table of chain/filter overrides"))
             continue

@@ -13,6 +13,7 @@ from typing import Any
 
 from .config import register_check, register_section
 from .errors import ConfigError, ConfigErrors
+from .pose import MAX_PERFORMER_ID_BYTES, performer_id_ok
 
 __all__ = ["parse_endpoint", "SECTIONS", "is_loopback", "host_name", "check_access", "MIN_TOKEN", "MQTT_PASSWORD_ENV"]
 
@@ -147,6 +148,33 @@ def _valid_server_name(name: str) -> bool:
         and all(c.isascii() and (c.isalnum() or c in "-_") for c in label) for label in labels)
 
 
+def _performer_id(v: Any, key: str) -> Any:
+    """A performer id as every codec can carry it (the pose schema limits ids in bytes)."""
+    if not performer_id_ok(v):
+        raise ConfigError(key, v if not isinstance(v, str) else v[:64],
+                          f"a performer id: a string of 1 to {MAX_PERFORMER_ID_BYTES} bytes of UTF-8")
+    return v
+
+
+def _topic_prefix(v: Any, key: str) -> Any:
+    """An MQTT topic prefix: one or more levels, no wildcards, no empty level."""
+    if not isinstance(v, str) or not v or len(v.encode("utf-8", "replace")) > 256 or any(
+            not level or set(level) & set("+#\x00") for level in v.split("/")):
+        raise ConfigError(key, v if not isinstance(v, str) else v[:64],
+                          'an MQTT topic prefix such as "stream-filter" or "studio/a" (no +, #, empty levels)')
+    return v
+
+
+def _node_id(v: Any, key: str) -> Any:
+    """Empty (hostname-pid) or one topic level."""
+    if v == "":
+        return v
+    if not isinstance(v, str) or not performer_id_ok(v) or set(v) & set("/+#\x00") or v == "nodes":
+        raise ConfigError(key, v if not isinstance(v, str) else v[:64],
+                          f"one MQTT topic level of 1 to {MAX_PERFORMER_ID_BYTES} bytes (no /, +, #), or empty")
+    return v
+
+
 def _origins(v: Any, key: str) -> Any:
     items = [v] if isinstance(v, str) else v
     if not isinstance(items, list) or not all(
@@ -239,7 +267,7 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         # our listen port must not be a marionette's 39539 or a performer's 39540 (PROTOCOLS.md §1)
         "listen": (["127.0.0.1:39541"], _endpoints("127.0.0.1")),
         "performer_by": ("port", _choice("port", "address")),
-        "names": ({}, _table(_string)),
+        "names": ({}, _table(_performer_id)),
         "targets": (["127.0.0.1:39539"], _endpoints("127.0.0.1")),
         "routes": ({}, _table(_endpoints("127.0.0.1"))),
         "bundling": ("chunked", _choice("chunked", "single", "unbundled")),
@@ -258,8 +286,8 @@ SECTIONS: dict[str, dict[str, Spec]] = {
     },
     "mqtt": {
         "broker": ("", _optional_endpoint("127.0.0.1")),  # HOST:PORT; empty: MQTT off
-        "prefix": ("stream-filter", _string),
-        "node_id": ("", _string),  # empty: hostname-pid
+        "prefix": ("stream-filter", _topic_prefix),
+        "node_id": ("", _node_id),  # empty: hostname-pid
         "format": ("binary", _choice("binary", "json")),
         "expiry_s": (1, _number(0, 3600, integer=True)),
         "qos": (0, _number(0, 1, integer=True)),

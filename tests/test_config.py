@@ -141,3 +141,37 @@ def test_every_shipped_config_file_validates() -> None:
     root = Path(__file__).resolve().parent.parent / "configs"
     for path in sorted(root.glob("*.toml")):
         assert main(["check-config", str(path)]) == 0, path
+
+
+@pytest.mark.parametrize("item", [
+    'vmc.names={"39541" = "' + "é" * 100 + '"}',  # 200 bytes: no pose codec could carry it
+    'performers={"" = {}}',
+    'performers={"' + "x" * 200 + '" = {}}',
+    'mqtt.prefix="a/+"',
+    'mqtt.prefix="a//b"',
+    'mqtt.node_id="a/b"',
+    'mqtt.node_id="nodes"',
+])
+def test_ids_and_topic_names_every_codec_can_carry(item: str) -> None:
+    """Issue 9 #6 at the config: a configured name longer than the pose codec's byte limit made every
+    WebSocket and MQTT frame of that performer raise in the sink; a wildcard prefix subscribed to anything."""
+    with pytest.raises(ConfigError, match=r"not valid: (a performer id|an MQTT topic prefix|one MQTT topic level)"):
+        load_config(sets=[item])
+
+
+def test_config_files_that_are_not_files_or_not_utf8_are_one_line_errors(tmp_path: Path) -> None:
+    """Found by the fuzzer: IsADirectoryError, UnicodeDecodeError and 'File name too long' escaped."""
+    d = tmp_path / "dir.toml"
+    d.mkdir()
+    with pytest.raises(UsageError, match="is a directory"):
+        load_config(d)
+    f = tmp_path / "latin1.toml"
+    f.write_bytes(b"\xff = 1\n")
+    with pytest.raises(ConfigError, match="UTF-8"):
+        load_config(f)
+    with pytest.raises(ConfigError, match="preset"):
+        load_config(preset="x" * 300)
+    g = tmp_path / "show.toml"
+    g.write_text(f'preset = "{"y" * 300}"\n')
+    with pytest.raises(ConfigError, match="preset"):
+        load_config(g)

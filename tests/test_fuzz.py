@@ -873,9 +873,6 @@ def test_config_set_strings(sets: list[str], preset: str | None) -> None:
 LONG_PRESET = "x" * 300  # 305 bytes with ".toml": past NAME_MAX (255)
 
 
-@pytest.mark.xfail(strict=True, reason="stream_filter/config.py _preset_path: a preset name longer than the file "
-                   "system takes raises OSError [Errno 36] 'File name too long' from Path.exists (not ConfigError); "
-                   "the CLI's --preset is screened by cli.py, a file's `preset =` is not")
 @settings(phases=[Phase.explicit], deadline=None)
 @example(text=f'preset = "{LONG_PRESET}"\n', preset=None)
 @example(text=None, preset=LONG_PRESET)
@@ -884,8 +881,6 @@ def test_finding_config_long_preset_name(text: str | None, preset: str | None) -
     _load_or_refuse(text, preset, [])
 
 
-@pytest.mark.xfail(strict=True, reason="stream_filter/config.py _preset_path/_read_toml: a preset that names an "
-                   "existing directory ending in .toml raises IsADirectoryError (not ConfigError/UsageError)")
 @settings(phases=[Phase.explicit], deadline=None)
 @example(dirname="fuzz-preset-dir.toml")
 @given(st.none())
@@ -896,8 +891,6 @@ def test_finding_config_preset_is_a_directory(dirname: str | None) -> None:
     _load_or_refuse(None, str(d), [])
 
 
-@pytest.mark.xfail(strict=True, reason="stream_filter/config.py _read_toml: a config file that is not UTF-8 raises "
-                   "UnicodeDecodeError from tomllib.load (only TOMLDecodeError is caught)")
 @settings(phases=[Phase.explicit], deadline=None)
 @example(raw=b"\xff = 1\n")
 @given(st.none())
