@@ -166,3 +166,24 @@ def test_one_datagram_of_deeply_nested_arrays_is_counted_not_fatal() -> None:
     ctrl, ctl = _control()
     ctrl.handle(("127.0.0.1", 9000), data)
     assert ctrl.malformed == 1 and ctl.hub.global_bypass is False
+
+
+def test_a_bundle_of_thousands_of_messages_costs_a_handful() -> None:
+    """Issue 9 #24: one bundle of 5,000 messages was 5,000 commands to parse and log."""
+    import time as _time
+
+    from protocols.vmc import osc as _osc
+    from stream_filter.bridges.osc_control import MAX_MESSAGES_PER_PACKET, OscControl
+    from stream_filter.config import load_config as _load
+    from stream_filter.control import Controller as _Controller
+    from stream_filter.hub import Hub as _Hub
+
+    hub = _Hub(_load(preset="neutral"), _time.monotonic)
+    ctl = OscControl(_Controller(hub), {"osc_prefix": "/stream_filter", "osc_allow": [], "osc_listen": None,
+                                        "rate_limit": 0})
+    packet = _osc.encode_bundle([_osc.encode_message("/stream_filter/*/nope/x", [1.0])] * 5000)
+    t0 = _time.perf_counter()
+    ctl.handle(("127.0.0.1", 9), packet)
+    assert ctl.dropped == 5000 - MAX_MESSAGES_PER_PACKET
+    assert ctl.controller.stats.counts[("osc", "rejected")] == MAX_MESSAGES_PER_PACKET + 1
+    assert _time.perf_counter() - t0 < 0.5

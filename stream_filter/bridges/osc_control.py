@@ -61,6 +61,8 @@ __all__ = ["command_from_osc", "OscControl", "coerce"]
 
 Address = tuple[str, int]
 IGNORE = Command("list")  # a button release: nothing to do
+#: messages of one packet handled; the rest are dropped (one bundle of 5,000 is no console's)
+MAX_MESSAGES_PER_PACKET = 64
 
 
 _SWITCH_WORDS = {"on": True, "true": True, "1": True, "off": False, "false": False, "0": False}
@@ -196,6 +198,7 @@ class OscControl:
         self.listener: UdpListener | None = None
         self.refused = 0  # sources outside loopback and the allow-list
         self.malformed = 0
+        self.dropped = 0  # messages past MAX_MESSAGES_PER_PACKET
 
     async def start(self) -> None:
         host, port = self.settings["osc_listen"]
@@ -230,7 +233,12 @@ class OscControl:
             self.malformed += 1
             self.controller.reject("osc", source, f"malformed OSC: {e}")
             return
-        for m in osc.iter_messages(packet.root):
+        for n, m in enumerate(osc.iter_messages(packet.root)):
+            if n == MAX_MESSAGES_PER_PACKET:  # a console sends a handful; thousands in one bundle cost the relay
+                self.dropped += sum(1 for _ in osc.iter_messages(packet.root)) - n
+                self.controller.reject("osc", source, f"more than {MAX_MESSAGES_PER_PACKET} messages in one packet; "
+                                       "the rest dropped")
+                break
             what = f"{m.address} {' '.join(map(repr, m.args))}".rstrip()
             try:
                 cmd = command_from_osc(m.address, m.args, self.prefix)
