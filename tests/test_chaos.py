@@ -292,7 +292,12 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         proc.wait(10)
-        assert time.monotonic() - t0 < 2.0 and proc.returncode == 0
+        stopped = time.monotonic() - t0
+        exchanges = sum(v for k, v in chaos.kinds.items() if k.startswith("ws:"))
+        print(f"chaos: {SECONDS:g} s, {chaos.sent} hostile datagrams and {exchanges} hostile WebSocket/HTTP "
+              f"exchanges of {len(chaos.kinds)} kinds; {GOOD} performers x {len(wanted[0])} frames bit-exact; "
+              f"SIGTERM to exit {stopped:.2f} s")
+        assert stopped < 2.0 and proc.returncode == 0
         drain.join(5)
         out = "".join(output)
         assert "Traceback" not in out, out[-3000:]
