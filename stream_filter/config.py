@@ -10,9 +10,9 @@ and ``$STREAM_FILTER_TOKEN``, when set, is ``http.token``.
 A file may name its preset with ``preset = "cartoony"``; ``--preset`` on the command line replaces it. The
 top level holds the chain keys (``chain``, ``lookahead_ms``, ``ramp_ms``, ``fps``), one table per filter,
 ``[performers.<id>]`` tables that override any of those for one performer, and the service's own tables
-(``[vmc]``, ``[http]``, … — validated by the modules that own them, registered with
-:func:`register_section`). Every error names the key, the bad value and what is allowed, and all errors
-of a file are reported together.
+(``[vmc]``, ``[http]``, … — their specs, validators and cross-table checks are
+:mod:`stream_filter.settings`'s, which depends on nothing here). Every error names the key, the bad value
+and what is allowed, and all errors of a file are reported together.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from __future__ import annotations
 import copy
 import os
 import tomllib
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,6 +28,8 @@ from typing import Any
 from .errors import ConfigError, ConfigErrors, UsageError
 from .filters import DEFAULT_ORDER, FILTERS
 from .pose import MAX_PERFORMER_ID_BYTES, performer_id_ok
+from .settings import CHECKS as SERVICE_CHECKS
+from .settings import VALIDATORS as SERVICE_TABLES
 
 __all__ = [
     "ChainConfig",
@@ -36,32 +38,12 @@ __all__ = [
     "parse_set",
     "preset_dir",
     "preset_names",
-    "register_section",
-    "register_check",
     "CHAIN_KEYS",
 ]
 
 CHAIN_KEYS = ("chain", "lookahead_ms", "ramp_ms", "fps")
 DEFAULT_RAMP_MS = 200.0
 DEFAULT_FPS = 60.0
-
-SectionValidator = Callable[[Mapping[str, Any], str], dict[str, Any]]
-_SECTIONS: dict[str, tuple[SectionValidator, Callable[[], dict[str, Any]]]] = {}
-CrossCheck = Callable[[Mapping[str, Mapping[str, Any]]], list[ConfigError]]
-_CHECKS: list[CrossCheck] = []
-
-
-def register_section(name: str, validate: SectionValidator, defaults: Callable[[], dict[str, Any]]) -> None:
-    """Let a service module own a top-level table: ``validate(table, source)`` returns the cleaned table
-    (raising :class:`ConfigError`), ``defaults()`` what it is when absent."""
-    _SECTIONS[name] = (validate, defaults)
-
-
-def register_check(check: CrossCheck) -> None:
-    """A rule across the service tables (run once every table is valid), e.g. "a non-loopback bind needs a
-    token"; returns the errors it finds."""
-    _CHECKS.append(check)
-
 
 def preset_dir() -> Path:
     """Where presets live: ``$STREAM_FILTER_CONFIGS``, the copy inside an installed wheel, or the
@@ -131,8 +113,8 @@ class Config:
     def section(self, name: str) -> Mapping[str, Any]:
         if name in self.sections:
             return self.sections[name]
-        if name in _SECTIONS:
-            return _SECTIONS[name][1]()
+        if name in SERVICE_TABLES:
+            return SERVICE_TABLES[name][1]()
         raise KeyError(name)
 
 
@@ -274,7 +256,7 @@ _FILTER_AND_CHAIN = set(FILTERS) | set(CHAIN_KEYS)
 
 def _validate(raw: Mapping[str, Any], source: str, preset: str | None) -> Config:
     errors: list[ConfigError] = []
-    top_allowed = _FILTER_AND_CHAIN | {"preset", "performers"} | set(_SECTIONS)
+    top_allowed = _FILTER_AND_CHAIN | {"preset", "performers"} | set(SERVICE_TABLES)
     for key in raw:
         if key not in top_allowed:
             errors.append(ConfigError(key, raw[key], "a known key: " + ", ".join(sorted(top_allowed))))
@@ -300,7 +282,7 @@ def _validate(raw: Mapping[str, Any], source: str, preset: str | None) -> Config
         merged = _deep_merge(base, {k: v for k, v in over.items() if k in _FILTER_AND_CHAIN})
         performers[str(pid)] = _validate_chain(merged, f"performers.{pid}", errors)
     sections: dict[str, dict[str, Any]] = {}
-    for name, (validate, _defaults) in _SECTIONS.items():
+    for name, (validate, _defaults) in SERVICE_TABLES.items():
         table = raw.get(name, {})
         if not isinstance(table, Mapping):
             errors.append(ConfigError(name, table, "a table"))
@@ -312,7 +294,7 @@ def _validate(raw: Mapping[str, Any], source: str, preset: str | None) -> Config
         except ConfigError as e:
             errors.append(e)
     if not errors:
-        for check in _CHECKS:
+        for check in SERVICE_CHECKS:
             errors.extend(check(sections))
     if errors:
         for err in errors:
@@ -361,6 +343,3 @@ def load_config(
     return _validate(merged, source, preset_name)
 
 
-from . import settings as _settings  # noqa: E402  the service tables register themselves
-
-_ = _settings

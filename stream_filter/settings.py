@@ -11,7 +11,6 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from .config import register_check, register_section
 from .errors import ConfigError, ConfigErrors
 from .pose import MAX_PERFORMER_ID_BYTES, performer_id_ok
 
@@ -433,7 +432,14 @@ def check_access(sections: Mapping[str, Mapping[str, Any]]) -> list[ConfigError]
     return errors
 
 
-for _name in SECTIONS:
-    register_section(_name, _mqtt_validator(_validator(_name)) if _name == "mqtt" else _validator(_name),
-                     _defaults(_name))
-register_check(check_access)
+SectionValidator = Callable[[Mapping[str, Any], str], dict[str, Any]]
+
+#: every service table: its validator (``validate(table, where)`` → the cleaned table, or ConfigError) and
+#: its defaults (what it is when absent)
+VALIDATORS: dict[str, tuple[SectionValidator, Callable[[], dict[str, Any]]]] = {
+    name: (_mqtt_validator(_validator(name)) if name == "mqtt" else _validator(name), _defaults(name))
+    for name in SECTIONS
+}
+
+#: rules across the tables, run once every table is valid; each returns the errors it finds
+CHECKS: tuple[Callable[[Mapping[str, Mapping[str, Any]]], list[ConfigError]], ...] = (check_access,)
