@@ -18,7 +18,7 @@ from stream_filter.pose import FrameBlock, Layout, Skeleton
 from stream_filter.synthetic import SyntheticPerformer
 
 from .baseline import loop_filters
-from .run import Context, Row, median_us, suite, temp_path
+from .harness import Context, Row, median_us, suite, temp_path
 
 LONG_CLIP = "cmu_13_26_direct_traffic_wave.bvh"
 

@@ -17,7 +17,7 @@ from stream_filter.humanoid import HUMAN_BONES
 from stream_filter.pose import FrameBlock, Layout
 from stream_filter.synthetic import SyntheticPerformer
 
-from .run import Context, Row, suite
+from .harness import Context, Row, suite
 
 NAMES = list(HUMAN_BONES)
 

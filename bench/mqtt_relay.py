@@ -20,8 +20,8 @@ from typing import Any
 from stream_filter.config import load_config
 from stream_filter.service import Service
 
+from .harness import Context, Row, suite
 from .relay import _cpus
-from .run import Context, Row, suite
 
 FPS = 120.0
 ROOT = Path(__file__).resolve().parent.parent

@@ -25,7 +25,7 @@ from stream_filter.humanoid import HUMAN_BONES
 from stream_filter.service import Service
 
 from .codec import _frame
-from .run import Context, Row, suite
+from .harness import Context, Row, suite
 
 FPS = 120.0
 NAMES = list(HUMAN_BONES)

@@ -7,104 +7,30 @@ many frames and same-run ratios are what to compare, never an absolute number fr
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import platform
-import statistics
 import sys
-import tempfile
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+# every suite, by name: importing one registers it (a suite that fails to import fails the run)
+from . import chain_cost, codec, mqtt_relay, relay
 from .data import mocap_dir
+from .harness import SUITES, Context, Row, pin_one_core, print_table
 
-__all__ = ["Row", "Context", "suite", "main", "SUITES"]
+__all__ = ["main"]
 
-
-
-@dataclass
-class Row:
-    """One measured figure. ``ratio`` is how many times better than ``baseline`` (higher is better)."""
-
-    suite: str
-    name: str
-    value: float
-    unit: str
-    baseline: str | None = None
-    baseline_value: float | None = None
-    ratio: float | None = None
-    goal: str | None = None
-    ok: bool | None = None
-    note: str = ""
-
-
-@dataclass
-class Context:
-    quick: bool
-    data_dir: Path
-    extra: dict[str, Any] = field(default_factory=dict)
-
-
-SUITES: dict[str, Callable[[Context], list[Row]]] = {}
-
-
-def suite(name: str) -> Callable[[Callable[[Context], list[Row]]], Callable[[Context], list[Row]]]:
-    def register(fn: Callable[[Context], list[Row]]) -> Callable[[Context], list[Row]]:
-        SUITES[name] = fn
-        return fn
-
-    return register
-
-
-def median_us(samples_ns: list[int]) -> float:
-    return statistics.median(samples_ns) / 1000.0
-
-
-def pin_one_core() -> str:
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpus[-1]})
-        return f"pinned to cpu {cpus[-1]} of {len(cpus)}"
-    except (AttributeError, OSError):  # pragma: no cover - not Linux
-        return "not pinned"
-
-
-def _fmt(v: float | None) -> str:
-    if v is None:
-        return ""
-    if v == 0 or abs(v) >= 100:
-        return f"{v:,.0f}"
-    if abs(v) >= 10:
-        return f"{v:.1f}"
-    return f"{v:.2f}"
-
-
-def print_table(rows: list[Row]) -> None:
-    head = f"{'suite':<8} {'measure':<52} {'value':>10} {'unit':<8} {'baseline':>10} {'ratio':>8}  goal"
-    print(head)
-    print("-" * len(head))
-    for r in rows:
-        ok = "" if r.ok is None else ("  ok" if r.ok else "  MISSED")
-        goal = (r.goal or "") + ok
-        print(f"{r.suite:<8} {r.name:<52} {_fmt(r.value):>10} {r.unit:<8} {_fmt(r.baseline_value):>10} "
-              f"{(_fmt(r.ratio) + 'x') if r.ratio else '':>8}  {goal}")
-        if r.note:
-            print(f"{'':<8}   {r.note}")
+_SUITE_MODULES = (chain_cost, codec, relay, mqtt_relay)
 
 
 def main(quick: bool = False, json_path: str | None = None, only: list[str] | None = None) -> int:
-    # the suites register themselves on import
-    from . import chain_cost  # noqa: F401
-
-    for extra in ("codec", "relay", "mqtt_relay"):  # suites of the later issues
-        with contextlib.suppress(ImportError):
-            __import__(f"bench.{extra}")
+    assert SUITES and len(SUITES) >= len(_SUITE_MODULES), "a suite module registered nothing"
+    if only and (unknown := sorted(set(only) - set(SUITES))):
+        raise SystemExit(f"bench: no suite {', '.join(unknown)}; there are {', '.join(SUITES)}")
     pinned = pin_one_core()
     ctx = Context(quick=quick, data_dir=mocap_dir())
     info = {
@@ -132,9 +58,3 @@ def main(quick: bool = False, json_path: str | None = None, only: list[str] | No
         Path(json_path).write_text(json.dumps({"info": info, "rows": [asdict(r) for r in rows]}, indent=2))
         print(f"\nwrote {json_path}")
     return 0
-
-
-def temp_path(suffix: str) -> str:
-    fd, path = tempfile.mkstemp(suffix=suffix)
-    os.close(fd)
-    return path
