@@ -101,6 +101,10 @@ class Access:
         self.log = log
         self.refused: dict[str, int] = {"header": 0, "host": 0, "origin": 0, "token": 0}
 
+    def stats(self) -> dict[str, int]:
+        """Refusals by reason."""
+        return dict(self.refused)
+
     @property
     def refused_total(self) -> int:
         return sum(self.refused.values())

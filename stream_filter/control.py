@@ -191,6 +191,10 @@ class ControlStats:
         key = (surface, outcome)
         self.counts[key] = self.counts.get(key, 0) + 1
 
+    def stats(self) -> dict[str, int]:
+        """``"surface:outcome"`` → count."""
+        return {f"{s}:{o}": n for (s, o), n in self.counts.items()}
+
 
 class Controller:
     """Parse → validate → execute → count → log, the same for every surface. Rejections are logged at a

@@ -45,6 +45,10 @@ class Faults:
         self._last_line: dict[str, float] = {}
         self._quiet: dict[str, int] = {}
 
+    def stats(self) -> dict[str, int]:
+        """Component → unexpected exceptions caught."""
+        return dict(self.counts)
+
     @property
     def total(self) -> int:
         return sum(self.counts.values())

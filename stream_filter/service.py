@@ -104,7 +104,16 @@ class Service:
         if mqtt_cfg["broker"] is not None:
             self.mqtt = MqttBridge(self.hub, dict(mqtt_cfg), self.log, clock, self.controller)
             self.hub.sinks.append(self.mqtt)
-        self.telemetry = Telemetry(self)
+        providers: dict[str, Any] = {"vmc_in": self.vmc_source, "vmc_out": self.vmc_sink, "ws_ingest": self.ingest,
+                                     "ws_subscribers": self.subscribers, "control": self.controller.stats,
+                                     "access": self.access, "faults": self.faults}
+        if self.mqtt is not None:
+            providers["mqtt"] = self.mqtt
+        if self.osc_control is not None:
+            providers["osc_control"] = self.osc_control
+        self.telemetry = Telemetry(providers, self.hub.performers.values, lambda: clock() - self.started_at)
+        self.hub.observe_latency = self.telemetry.observe
+        self.hub.on_gone.append(self.telemetry.forget)
         self.page = StaticFiles()
         self.ready = asyncio.Event()
         self._stop = asyncio.Event()

@@ -1,7 +1,11 @@
 """Prometheus ``/metrics`` through prometheus-client, one registry per service.
 
 Counters the service already keeps (per performer, per listener, per sink) are read at scrape time by a
-custom collector — nothing on the hot path increments a second copy. The one thing only a histogram can
+custom collector — nothing on the hot path increments a second copy. The collector knows the performers
+and a set of named *stats providers* (each with ``stats() -> Mapping[str, int]``: the VMC listeners and
+sender, WebSocket ingest and subscribers, MQTT, OSC control, the controller, access, the fault
+boundaries), and :data:`FAMILIES` says which of their counters is which metric — never the service's
+insides. The one thing only a histogram can
 give, the distribution of processing latency per performer, is a client ``Histogram`` observed as each
 frame leaves (its children are cached per performer and removed when the performer goes).
 
@@ -11,8 +15,8 @@ performer (a performer that comes back starts from zero: Prometheus reads that a
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, Protocol
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
@@ -20,10 +24,7 @@ from prometheus_client.registry import Collector
 
 from .performer import Performer, State
 
-if TYPE_CHECKING:
-    from .service import Service
-
-__all__ = ["Telemetry", "LATENCY_BUCKETS", "CONTENT_TYPE"]
+__all__ = ["Telemetry", "StatsProvider", "FAMILIES", "LATENCY_BUCKETS", "CONTENT_TYPE"]
 
 CONTENT_TYPE = CONTENT_TYPE_LATEST
 # processing latency (arrival to hand-off), on top of the look-ahead: sub-millisecond when healthy
@@ -40,24 +41,94 @@ _PERFORMER_COUNTERS = (
 )
 
 
-class _ServiceCollector(Collector):
-    def __init__(self, service: Service) -> None:
-        self.service = service
+class StatsProvider(Protocol):
+    """Anything that keeps counters: ``stats()`` returns them by name, read at scrape time."""
+
+    def stats(self) -> Mapping[str, int]: ...
+
+
+Samples = Callable[[Mapping[str, int]], Iterable[tuple[Sequence[str], float]]]
+
+
+def _one(key: str) -> Samples:
+    return lambda s: [((), s.get(key, 0))]
+
+
+def _each(keys: Sequence[str]) -> Samples:
+    """One sample per key, labelled by the key."""
+    return lambda s: [((k,), s.get(k, 0)) for k in keys]
+
+
+def _all(s: Mapping[str, int]) -> Iterable[tuple[Sequence[str], float]]:
+    """One sample per key whatever the keys are; ``a:b`` keys carry two labels."""
+    return [(tuple(k.split(":")), v) for k, v in sorted(s.items())]
+
+
+#: (provider, family, type, help, labels, samples): every family read from a provider's stats()
+FAMILIES: tuple[tuple[str, str, str, str, tuple[str, ...], Samples], ...] = (
+    ("vmc_in", "stream_filter_vmc_datagrams", "counter", "VMC/OSC datagrams received", (), _one("received")),
+    ("vmc_in", "stream_filter_vmc_dropped", "counter", "VMC/OSC datagrams dropped before decoding", ("reason",),
+     _each(("overflow", "oversize", "flood", "refused"))),
+    ("vmc_out", "stream_filter_vmc_dropped", "counter", "", ("reason",),
+     lambda s: [(("reply_refused",), s.get("reply_refused", 0))]),  # Set/Period, Set/Req from non-targets
+    ("vmc_out", "stream_filter_vmc_sent", "counter", "VMC/OSC datagrams sent", (), _one("sent")),
+    ("ws_subscribers", "stream_filter_ws_subscribers", "gauge", "Connected WebSocket subscribers", ("stream",),
+     lambda s: [(("styled",), s.get("subscribers", 0)), (("raw",), s.get("raw_subscribers", 0))]),
+    ("ws_subscribers", "stream_filter_ws_sent", "counter", "Frames sent to WebSocket subscribers", (), _one("sent")),
+    ("ws_subscribers", "stream_filter_ws_skipped", "counter", "Frames a slow subscriber skipped (latest wins)", (),
+     _one("skipped")),
+    ("ws_subscribers", "stream_filter_ws_refused", "counter", "Subscriber connections refused (limit reached)", (),
+     _one("refused")),
+    ("mqtt", "stream_filter_mqtt_connected", "gauge", "1 while connected to the broker", (), _one("connected")),
+    ("mqtt", "stream_filter_mqtt_published", "counter", "MQTT messages published", (), _one("published")),
+    ("mqtt", "stream_filter_mqtt_dropped", "counter", "MQTT messages dropped: not published (offline, queue_full) "
+     "or not taken in (inbound_full)", ("reason",),
+     lambda s: [(("offline",), s.get("dropped_offline", 0)), (("queue_full",), s.get("dropped_full", 0)),
+                (("inbound_full",), s.get("dropped_inbound", 0))]),
+    ("control", "stream_filter_control_commands", "counter", "Live-control commands by surface and outcome",
+     ("surface", "outcome"), _all),
+    ("access", "stream_filter_http_refused", "counter", "HTTP requests and WebSocket upgrades refused (foreign "
+     "Host, duplicated header, wrong origin, no token)", ("reason",), _all),
+    ("faults", "stream_filter_internal_errors", "counter", "Unexpected exceptions caught at a fault boundary (the "
+     "performer or connection was reset)", ("component",), _all),
+)
+
+#: malformed input by transport: the ``malformed`` counter (plus ``rejected`` messages) of each source
+MALFORMED: tuple[tuple[str, str], ...] = (("vmc_in", "vmc"), ("ws_ingest", "ws"), ("mqtt", "mqtt"),
+                                          ("osc_control", "osc_control"))
+
+
+class _Collector(Collector):
+    """Reads the performers and the named stats providers at scrape time (nothing else of the service)."""
+
+    def __init__(self, providers: Mapping[str, StatsProvider], performers: Callable[[], Iterable[Performer]],
+                 uptime: Callable[[], float]) -> None:
+        self.providers = providers
+        self.performers = performers
+        self.uptime = uptime
 
     def collect(self) -> Iterator[Metric]:
-        svc = self.service
-        performers = list(svc.hub.performers.values())
-        yield from self._performers(performers)
-        yield from self._inputs(svc)
-        yield from self._outputs(svc)
-        yield from self._control(svc)
-        errors = CounterMetricFamily("stream_filter_internal_errors", "Unexpected exceptions caught at a fault "
-                                     "boundary (the performer or connection was reset)", labels=["component"])
-        for component, n in sorted(svc.faults.counts.items()):
-            errors.add_metric([component], n)
-        yield errors
+        yield from self._performers(list(self.performers()))
+        stats = {name: p.stats() for name, p in self.providers.items()}
+        families: dict[str, CounterMetricFamily | GaugeMetricFamily] = {}
+        for provider, name, kind, doc, labels, samples in FAMILIES:
+            if provider not in stats:
+                continue
+            fam = families.get(name)
+            if fam is None:
+                fam = families[name] = (CounterMetricFamily(name, doc, labels=list(labels)) if kind == "counter"
+                                        else GaugeMetricFamily(name, doc, labels=list(labels)))
+            for values, v in samples(stats[provider]):
+                fam.add_metric(list(values), v)
+        yield from families.values()
+        bad = CounterMetricFamily("stream_filter_malformed", "Malformed input by transport (all sources)",
+                                  labels=["transport"])
+        for provider, transport in MALFORMED:
+            if provider in stats:
+                bad.add_metric([transport], stats[provider].get("malformed", 0) + stats[provider].get("rejected", 0))
+        yield bad
         up = GaugeMetricFamily("stream_filter_uptime_seconds", "Seconds since the service started")
-        up.add_metric([], svc.clock() - svc.started_at)
+        up.add_metric([], self.uptime())
         yield up
 
     def _performers(self, performers: list[Performer]) -> Iterator[Metric]:
@@ -75,90 +146,26 @@ class _ServiceCollector(Collector):
         bypass = GaugeMetricFamily("stream_filter_bypass", "1 while a performer is bypassed (raw out)",
                                    labels=["performer"])
         for p in performers:
-            for s in (State.WARMING, State.STREAMING, State.STALE):
-                state.add_metric([p.pid, s.value], 1.0 if p.state is s else 0.0)
+            for st in (State.WARMING, State.STREAMING, State.STALE):
+                state.add_metric([p.pid, st.value], 1.0 if p.state is st else 0.0)
             look.add_metric([p.pid], p.lookahead_ms / 1000.0)
             fps.add_metric([p.pid], p.fps or 0.0)
             bypass.add_metric([p.pid], 1.0 if p.bypass else 0.0)
         yield from (state, look, fps, bypass)
 
-    def _inputs(self, svc: Service) -> Iterator[Metric]:
-        vmc = svc.vmc_source.stats()
-        dg = CounterMetricFamily("stream_filter_vmc_datagrams", "VMC/OSC datagrams received")
-        dg.add_metric([], vmc.get("received", 0))
-        yield dg
-        drop = CounterMetricFamily("stream_filter_vmc_dropped", "VMC/OSC datagrams dropped before decoding",
-                                   labels=["reason"])
-        for reason in ("overflow", "oversize", "flood", "refused"):
-            drop.add_metric([reason], vmc.get(reason, 0))
-        drop.add_metric(["reply_refused"], svc.vmc_sink.refused)  # Set/Period, Set/Req from non-targets
-        yield drop
-        bad = CounterMetricFamily("stream_filter_malformed", "Malformed input by transport (all sources)",
-                                  labels=["transport"])
-        bad.add_metric(["vmc"], vmc["malformed"] + vmc["rejected"])
-        bad.add_metric(["ws"], svc.ingest.malformed)
-        if svc.mqtt is not None:
-            bad.add_metric(["mqtt"], svc.mqtt.malformed)
-        if svc.osc_control is not None:
-            bad.add_metric(["osc_control"], svc.osc_control.malformed)
-        yield bad
-
-    def _outputs(self, svc: Service) -> Iterator[Metric]:
-        ws = svc.subscribers.stats()
-        subs = GaugeMetricFamily("stream_filter_ws_subscribers", "Connected WebSocket subscribers",
-                                 labels=["stream"])
-        subs.add_metric(["styled"], ws["subscribers"])
-        subs.add_metric(["raw"], ws["raw_subscribers"])
-        yield subs
-        for key, doc in (("sent", "Frames sent to WebSocket subscribers"),
-                         ("skipped", "Frames a slow subscriber skipped (latest wins)"),
-                         ("refused", "Subscriber connections refused (limit reached)")):
-            fam = CounterMetricFamily(f"stream_filter_ws_{key}", doc)
-            fam.add_metric([], ws[key])
-            yield fam
-        vmc = CounterMetricFamily("stream_filter_vmc_sent", "VMC/OSC datagrams sent")
-        vmc.add_metric([], svc.vmc_sink.sender.sent)
-        yield vmc
-        if svc.mqtt is not None:
-            st: dict[str, Any] = svc.mqtt.stats()
-            conn = GaugeMetricFamily("stream_filter_mqtt_connected", "1 while connected to the broker")
-            conn.add_metric([], 1.0 if st["connected"] else 0.0)
-            yield conn
-            pub = CounterMetricFamily("stream_filter_mqtt_published", "MQTT messages published")
-            pub.add_metric([], st["published"])
-            yield pub
-            dropped = CounterMetricFamily("stream_filter_mqtt_dropped", "MQTT messages dropped: not published "
-                                          "(offline, queue_full) or not taken in (inbound_full)", labels=["reason"])
-            dropped.add_metric(["offline"], st["dropped_offline"])
-            dropped.add_metric(["queue_full"], st["dropped_full"])
-            dropped.add_metric(["inbound_full"], st["dropped_inbound"])
-            yield dropped
-
-    def _control(self, svc: Service) -> Iterator[Metric]:
-        fam = CounterMetricFamily("stream_filter_control_commands", "Live-control commands by surface and outcome",
-                                  labels=["surface", "outcome"])
-        for (surface, outcome), n in sorted(svc.controller.stats.counts.items()):
-            fam.add_metric([surface, outcome], n)
-        yield fam
-        refused = CounterMetricFamily("stream_filter_http_refused", "HTTP requests and WebSocket upgrades refused "
-                                      "(foreign Host, duplicated header, wrong origin, no token)", labels=["reason"])
-        for reason, n in sorted(svc.access.refused.items()):
-            refused.add_metric([reason], n)
-        yield refused
-
 
 class Telemetry:
-    """The service's registry: the collector above plus the latency histogram the hub feeds."""
+    """The service's registry: the collector above plus the latency histogram. The service wires it: the
+    hub's ``observe_latency`` is :meth:`observe`, its ``on_gone`` calls :meth:`forget`."""
 
-    def __init__(self, service: Service) -> None:
+    def __init__(self, providers: Mapping[str, StatsProvider], performers: Callable[[], Iterable[Performer]],
+                 uptime: Callable[[], float]) -> None:
         self.registry = CollectorRegistry(auto_describe=False)
-        self.registry.register(_ServiceCollector(service))
+        self.registry.register(_Collector(providers, performers, uptime))
         self.latency = Histogram("stream_filter_latency_seconds",
                                  "Processing latency per frame (arrival to hand-off), excluding the look-ahead",
                                  ["performer"], registry=self.registry, buckets=LATENCY_BUCKETS)
         self._children: dict[str, Any] = {}
-        service.hub.observe_latency = self.observe
-        service.hub.on_gone.append(self.forget)
 
     def observe(self, pid: str, seconds: float) -> None:
         child = self._children.get(pid)

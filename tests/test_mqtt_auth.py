@@ -173,7 +173,7 @@ async def test_a_wrong_password_retries_with_backoff_logs_rate_limited_and_repor
         status, body = await _get(svc, "/healthz")
         assert status == 503 and body["mqtt"] == "offline"
         assert "the MQTT broker is not connected" in body["reasons"]
-        st = svc.mqtt.stats()
+        st = svc.mqtt.describe()
         assert not st["connected"] and st["last_error"]
         assert PASSWORD not in json.dumps(body) + json.dumps(st)
         assert not svc.mqtt.link.connected

@@ -145,7 +145,7 @@ async def test_a_spray_of_node_ids_is_bounded(caplog: pytest.LogCaptureFixture) 
                 assert len(svc.mqtt.members.nodes) <= 32
                 assert svc.mqtt.online_nodes() == {"n1"}
                 assert await _relayed(peer, frames, fps, first=0) == set(PIDS)
-                stats: dict[str, Any] = svc.mqtt.stats()
+                stats: dict[str, Any] = svc.mqtt.describe()
                 print(f"\nafter 4000 sprayed ids: {stats['nodes_known']} nodes known, peak {peak}; "
                       f"{json.dumps({k: stats[k] for k in ('nodes_online', 'owned')})}")
         finally:

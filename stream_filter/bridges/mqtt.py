@@ -706,7 +706,11 @@ class MqttBridge:
         self.link.stop()
         self.control.stop()
 
-    def stats(self) -> dict[str, Any]:
+    def stats(self) -> dict[str, int]:
+        """The counters (for /metrics); :meth:`describe` has the rest."""
+        return {k: int(v) for k, v in self.describe().items() if isinstance(v, (int, bool))}
+
+    def describe(self) -> dict[str, Any]:
         st = self.link.stats
         now = self.clock()
         return {"connected": self.link.connected, "nodes_connected": self.control.connected, "node": self.node,

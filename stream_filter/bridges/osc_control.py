@@ -250,6 +250,9 @@ class OscControl:
             with contextlib.suppress(CommandError, ConfigError):  # counted and logged by the controller
                 self.controller.run("osc", source, cmd)
 
+    def stats(self) -> dict[str, int]:
+        return {"malformed": self.malformed, "refused": self.refused, "dropped": self.dropped}
+
     def close(self) -> None:
         if self.listener is not None:
             self.listener.close()

@@ -285,6 +285,9 @@ class VmcSink:
             self.sender.send(d, addr)
         tg.last = (performer, f, sent, names, t_rel, status)
 
+    def stats(self) -> dict[str, int]:
+        return {"sent": self.sender.sent, "reply_refused": self.refused, "passed": self.passed}
+
     def passthrough(self, pid: str, raw: bytes) -> None:
         """A message the filters do not own (camera, devices, /VMC/Thru/...), forwarded unchanged."""
         for addr in self.targets_for(pid):

@@ -66,6 +66,9 @@ class WsIngest:
         self.malformed = 0
         self.connections = 0
 
+    def stats(self) -> dict[str, int]:
+        return {"malformed": self.malformed, "connections": self.connections}
+
     async def _error(self, conn: ServerConnection, reason: str) -> None:
         with contextlib.suppress(ConnectionClosed):
             await conn.send(orjson.dumps({"v": 1, "type": "error", "reason": reason}).decode())
