@@ -395,12 +395,25 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
             for pid, (frames, _, fps) in takes.items():
                 peer.publish(f"stream-filter/{pid}/skeleton", encode_hello(pid, frames.layout.skeleton, fps),
                              retain=True, qos=1)
-            await asyncio.sleep(1.5)  # ownership settles
+            def owned_now() -> set[str]:  # what the nodes' latest statuses say they own
+                latest = {json.loads(p)["node"]: json.loads(p) for t, p, *_ in peer.on("/status")}
+                return {pid for st in latest.values() if st["state"] == "online" for pid in st["performers"]}
+
+            await _wait(lambda: owned_now() == set(takes), 10, "every performer owned")
             start = time.monotonic()
             phase1 = 360  # 3 s at 120 Hz
+
+            def styled_seqs() -> dict[str, list[int]]:
+                out: dict[str, list[int]] = defaultdict(list)
+                for topic, payload, _, _ in peer.on("/styled"):
+                    out[topic.split("/")[1]].append(decode_message(payload).seq)  # type: ignore[union-attr]
+                return out
+
             await asyncio.gather(*(_publish_take(peer, pid, f, fps, count=phase1, start=start)
                                    for pid, (f, _, fps) in takes.items()))
-            await asyncio.sleep(1.5)  # the look-ahead of the last frames drains once inputs pause (stale)
+            # the look-ahead of the last frames drains once inputs pause (stale)
+            await _wait(lambda: all(len(styled_seqs()[pid]) >= min(phase1, len(f)) for pid, (f, _, _) in takes.items()),
+                        10, "every styled frame of the first phase")
             owners: dict[str, set[str]] = defaultdict(set)
             seqs: dict[str, list[int]] = defaultdict(list)
             for topic, payload, _, props in peer.on("/styled"):
@@ -422,7 +435,13 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
             start = time.monotonic()
             await asyncio.gather(*(_publish_take(peer, pid, f, fps, first=phase1, count=720, start=start)
                                    for pid, (f, _, fps) in takes.items() if len(f) > phase1))
-            await asyncio.sleep(1.5)
+
+            def resumed() -> bool:
+                after = {m[0].split("/")[1] for m in peer.messages[mark:] if m[0].endswith("/styled")}
+                return set(moved) <= after
+
+            await _wait(resumed, 5, "every moved performer resumed")
+            await asyncio.sleep(0.5)  # and its drain
             after = [m for m in peer.messages[mark:] if m[0].endswith("/styled")]
             lost = {}
             for pid in moved:

@@ -117,7 +117,9 @@ async def test_healthz_is_ready_while_input_arrives_and_says_why_when_not() -> N
             assert status == 200
         finally:
             feed.cancel()
-        await asyncio.sleep(0.6)  # past stale_ms with no input
+        deadline = time.monotonic() + 5  # past stale_ms with no input
+        while (status := (await _get(svc, "/healthz"))[0]) != 503 and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
         status, _, body = await _get(svc, "/healthz")
         health = json.loads(body)
         assert status == 503 and not health["ready"]

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 from conftest import MOCAP
-from netutil import StrictReceiver, UdpReceiver, running_service
+from netutil import StrictReceiver, UdpReceiver, eventually, running_service
 
 from protocols.vmc import osc
 from protocols.vmc.adapter import UdpSender
@@ -125,15 +125,21 @@ async def test_set_period_and_set_req_from_the_receiver_are_honoured() -> None:
             relay = rx.datagrams[-1][1]  # where the relay sends from: receivers talk back to it
             # bones every 3rd frame from now on
             rx.reply(osc.encode_message(SET_PERIOD, [1, 1, 3, 1, 1, 1]), relay)
-            await asyncio.sleep(0.2)
+            await eventually(lambda: any(t.period[2] == 3 for t in svc.vmc_sink._targets.values()),
+                             what="the divisors taken")
             before = len(rx.datagrams)
             await _send_frames(sender, to, 30, t0=1.0)
-            await asyncio.sleep(0.3)
-            strict = StrictReceiver()
-            for d, _ in rx.datagrams[before:]:
-                strict.feed(d)
+
+            def frames_after() -> StrictReceiver:
+                strict = StrictReceiver()
+                for d, _ in rx.datagrams[before:]:
+                    strict.feed(d)
+                return strict
+
+            await eventually(lambda: len(frames_after().frames) >= 30, what="30 frames out")
+            strict = frames_after()
             with_bones = sum(1 for f in strict.frames if "Hips" in f)
-            assert len(strict.frames) >= 29 and 8 <= with_bones <= 12
+            assert len(strict.frames) == 30 and with_bones == 10  # bones on every 3rd frame
             # an immediate resend on request
             before = len(rx.datagrams)
             rx.reply(osc.encode_message(SET_REQ), relay)
@@ -158,7 +164,7 @@ async def test_messages_the_filters_do_not_own_are_forwarded_unchanged() -> None
             # and a datagram of nothing but pass-through messages: forwarded as it came, in one datagram
             alone = osc.encode_bundle([thru] * 300)
             sender.send(alone, svc.endpoints["vmc_in"][0])
-            await asyncio.sleep(0.3)
+            await eventually(lambda: alone in [d for d, _ in rx.datagrams], what="the pass-through datagram")
         raw = [d for d, _ in rx.datagrams]
         # every message byte for byte (bundled together: one datagram out per datagram in)
         msgs = [d[m.start : m.end] for d in raw for m in osc.iter_messages(osc.decode(d).root)]
@@ -204,10 +210,10 @@ async def test_bad_input_is_counted_and_never_stops_the_relay() -> None:
                 if i % 200 == 0:
                     await asyncio.sleep(0)
             await flow
-            await asyncio.sleep(0.5)
+            good_pid = f"vmc-127.0.0.1-{good.port}"
+            await eventually(lambda: svc.hub.performers[good_pid].counters.frames_in == 120, what="every good frame")
             watcher.cancel()
             stats = svc.vmc_source.stats()
-            good_pid = f"vmc-127.0.0.1-{good.port}"
             perf = svc.hub.performers[good_pid]
         assert perf.counters.frames_in == 120 and perf.counters.dropped == 0
         assert stats["flood"] > 1000  # most of the flood never reached the decoder
@@ -231,8 +237,8 @@ async def test_nan_frames_are_dropped_and_counted() -> None:
             await _send_frames(sender, to, 12)
             sender.send(osc.encode_bundle([osc.encode_message(TIME, [9.0]), osc.encode_message(
                 BONE, ["Hips", 0.0, 0.0, math.inf, 0.0, 0.0, 0.0, 1.0]), osc.encode_message(BLEND_APPLY)]), to)
-            await asyncio.sleep(0.2)
             (perf,) = svc.hub.performers.values()
-            assert perf.counters.dropped == 1 and perf.counters.frames_in == 13
+            await eventually(lambda: perf.counters.frames_in == 13, what="the NaN frame arrived")
+            assert perf.counters.dropped == 1
     finally:
         sender.close()

@@ -13,7 +13,7 @@ import jsonschema
 import numpy as np
 import pytest
 from conftest import MOCAP
-from netutil import running_service
+from netutil import eventually, running_service
 from websockets.asyncio.client import connect
 
 from protocols.ws.codec import decode_message, encode_frame_binary, encode_frame_json, encode_hello
@@ -75,11 +75,10 @@ async def test_ingest_frames_come_back_out_through_the_filters() -> None:
 
             reader = asyncio.create_task(collect())
             n = await replay(RUN, _url(svc, "/ws/ingest"), performer="alice", fmt="binary")
-            await asyncio.sleep(0.5)
+            # a subscriber that keeps up gets every frame (a slow one would skip the oldest of its queue)
+            await eventually(lambda: len(got) == n, 5, what="every frame out")
             reader.cancel()
         src, _, _ = prepare(RUN)
-        # latest-wins may skip a frame when the subscriber falls behind; what arrives is exact and in order
-        assert len(got) >= 0.7 * n
         seqs = [g.seq for g in got]
         assert seqs == sorted(set(seqs))
         rot = np.array([g.rot for g in got], dtype=np.float32)
@@ -102,9 +101,9 @@ async def test_ingest_rejects_bad_messages_with_reasons_and_keeps_going() -> Non
             assert err["type"] == "error" and "JSON" in err["reason"]
             for i in range(2, 40):
                 await ws.send(encode_frame_binary("bob", i, frames.frame(i)))
-            await asyncio.sleep(0.3)
-        p = svc.hub.performers["bob"]
-        assert p.counters.frames_in == 39 and p.counters.malformed == 2 and p.counters.late == 1
+            p = svc.hub.performers["bob"]
+            await eventually(lambda: p.counters.frames_in == 39, what="every good frame in")
+        assert p.counters.malformed == 2 and p.counters.late == 1
         async with connect(_url(svc, "/ws/ingest")) as ws:
             await ws.send(json.dumps({"v": 2, "type": "hello"}))
             await asyncio.wait_for(ws.wait_closed(), 5)
