@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .config import ChainConfig
 from .errors import FrameError, StreamFilterError
@@ -136,6 +137,8 @@ class Performer:
     #: the hub paces them at the stream's rate instead of sending them in one burst
     tail: list[tuple[Frame, int]] = field(default_factory=list)
     tail_fps: float | None = None  # the rate of the epoch the tail ended
+    #: the pose the operator recalibrated to (a data row), given to every pipeline built for this performer
+    neutral_row: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.declared_fps is None:
@@ -220,6 +223,8 @@ class Performer:
         self.pipeline.bypass = self.bypass
         if self.live.changes:
             self.pipeline.apply(self.live.changes)  # validated against this chain when they were made
+        if self.neutral_row is not None and len(self.neutral_row) == self.layout.width:
+            self.pipeline.calibrate(self.neutral_row)
         if self.on_rebuild is not None:
             self.on_rebuild(self)
 
@@ -313,16 +318,14 @@ class Performer:
             self.counters.rebuilds += 1
 
     def recalibrate(self) -> bool:
-        """Use the latest input pose as the ``rest`` base of exaggeration."""
+        """Take the latest input pose as the performer's neutral pose: the base of exaggeration's
+        ``neutral`` base (it slerps in over ``ramp_ms``), kept across pipeline rebuilds. False when there is
+        no pose yet or no filter in the chain takes one."""
         if self.pipeline is None or self.pipeline._last is None:
             return False
-        last = self.pipeline._last.frame(len(self.pipeline._last) - 1)
-        done = False
-        for f in self.pipeline.filters:
-            if f.name == "exaggerate" and hasattr(f, "calibrate"):
-                f.calibrate(last.rot, last.root)
-                done = True
-        return done
+        last = self.pipeline._last
+        self.neutral_row = last.data[len(last) - 1].copy()
+        return self.pipeline.calibrate(self.neutral_row) > 0
 
     def current_params(self) -> dict[str, dict[str, Any]]:
         """Every filter's parameters as they are now (live changes included; ramp targets for numbers)."""

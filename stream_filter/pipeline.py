@@ -119,8 +119,19 @@ class Pipeline:
         self.runners = [StageRunner(f, self.layout.width) for f in self.filters]
         self.lookahead = sum(f.lookahead for f in self.filters)
         self._held = RollingArray((self.layout.meta_width + self.layout.width,), self.lookahead + 1)
+        # the ingested input, for stages that compare their input with the pipeline's (the safety pass):
+        # rows [i − history, i + look-ahead so far] of every frame i such a stage outputs
+        ahead = 0
+        src_keep = 0
         for f in self.filters:
             f.times = self._times
+            ahead += f.lookahead
+            if f.WANTS_SOURCE:
+                f.source = self._source
+                f.source_ahead = ahead
+                src_keep = max(src_keep, f.history + ahead + 1)
+        self._src = RollingArray((self.layout.width,), src_keep) if src_keep else None
+        self._src_users = [(r, r.filter.history) for r in self.runners if r.filter.WANTS_SOURCE]
         self.bypass = False
         self.n_in = 0
         self.n_out = 0
@@ -158,6 +169,25 @@ class Pipeline:
     def _times(self, a: int, b: int) -> F64:
         return self._held.window(a, b)[:, 0]
 
+    def _source(self, a: int, b: int) -> F64:
+        """Ingested input rows of frames ``[a, b)``; frames before the first are copies of it (as every
+        stage sees its own input)."""
+        assert self._src is not None
+        if a >= 0:
+            return self._src.window(a, b)
+        return np.concatenate([np.repeat(self._src.window(0, 1), -a, axis=0), self._src.window(0, b)])
+
+    def calibrate(self, row: F64) -> int:
+        """Give every filter that latches a neutral pose (exaggerate's ``neutral`` base) this data row;
+        returns how many took it."""
+        done = 0
+        for f in self.filters:
+            cal = getattr(f, "calibrate", None)
+            if cal is not None:
+                cal(np.asarray(row, dtype=np.float64))
+                done += 1
+        return done
+
     def _ingest(self, block: FrameBlock) -> F64:
         """Validated (:func:`check_block`), hemisphere-continuous copy of the block's data rows."""
         check_block(block, self.layout)
@@ -176,6 +206,9 @@ class Pipeline:
 
     def _run(self, block: FrameBlock) -> FrameBlock:
         data: F64 | None = self._ingest(block)
+        if self._src is not None:
+            assert data is not None
+            self._src.append(data)
         m = self.layout.meta_width
         held = self._held.extend(len(block))  # meta and raw data of each frame until it is output
         held[:, :m] = block.meta
@@ -185,6 +218,8 @@ class Pipeline:
             data = runner.push(data)
             if data is None:
                 return FrameBlock.empty(self.layout, 0)
+        if self._src is not None:  # what the source users will not read again
+            self._src.trim(min(r.next_out - h for r, h in self._src_users))
         assert data is not None
         k = len(data)
         a = self.n_out

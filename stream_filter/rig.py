@@ -34,6 +34,7 @@ with the world's and a rest-pose vector is valid as a local offset of any joint.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -55,6 +56,8 @@ __all__ = [
     "EndPoint",
     "Rig",
     "map_rig",
+    "rig_of",
+    "heading_chain",
     "rest_positions",
 ]
 
@@ -545,3 +548,22 @@ class _Mapper:
 def map_rig(skeleton: Skeleton) -> Rig:
     """Find the semantic joints of a humanoid skeleton (see the module docstring)."""
     return _Mapper(skeleton).run()
+
+
+@functools.lru_cache(maxsize=64)
+def rig_of(skeleton: Skeleton) -> Rig:
+    """:func:`map_rig` once per skeleton object (the filters ask when a pipeline is built)."""
+    return map_rig(skeleton)
+
+
+def heading_chain(skeleton: Skeleton) -> tuple[int, ...]:
+    """The joints that carry the body's facing direction: the skeleton's root down to the pelvis (one
+    joint on CMU and Unity rigs; a static or yaw-only root and the pelvis on Blender and Biped rigs). Empty
+    when the rig has no pelvis (not a humanoid :func:`map_rig` can read): nothing is treated as a heading."""
+    rig = rig_of(skeleton)
+    if "pelvis" not in rig.roles:
+        return ()
+    chain = [rig["pelvis"]]
+    while skeleton.parents[chain[-1]] >= 0:
+        chain.append(skeleton.parents[chain[-1]])
+    return tuple(reversed(chain))

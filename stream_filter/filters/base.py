@@ -29,7 +29,7 @@ from ..params import Param, Ramp, column
 from ..pose import Layout, Skeleton
 from ..ring import RollingArray
 
-__all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms"]
+__all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms", "saturate"]
 
 F64 = NDArray[np.float64]
 
@@ -153,6 +153,8 @@ class Filter(ABC):
 
     lookahead: int = 0
     history: int = 0
+    #: the filter compares its input with the pipeline's input (the safety pass): see ``source``
+    WANTS_SOURCE: ClassVar[bool] = False
 
     def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
         self.ctx = ctx
@@ -163,6 +165,12 @@ class Filter(ABC):
         self._uniform = bool(np.all(self.weights.value == 1.0))
         #: capture times of frames [a, b) — set by the pipeline (filters never read a clock)
         self.times: Callable[[int, int], F64] = lambda a, b: np.arange(a, b) / ctx.fps
+        #: the pipeline's own input (ingested, before any filter) of frames [a, b), for a filter that sets
+        #: ``WANTS_SOURCE``; ``None`` when the filter runs alone, its input then being the source itself.
+        #: ``source_ahead`` is how many frames of it past the output frame are there: the look-ahead of
+        #: every stage up to and including this one.
+        self.source: Callable[[int, int], F64] | None = None
+        self.source_ahead = 0
 
     @classmethod
     def spec(cls, name: str) -> Param:
@@ -264,15 +272,33 @@ class RowCache:
             self._rows.trim(a)
 
 
-def clamp_half_angle(d: F64, max_deg: Any) -> F64:
-    """Limit half-angle vectors ``d`` ``(n, J, 3)`` to full angles of ``max_deg`` degrees (a float or
-    ``(n,)``)."""
-    lim = np.radians(column(max_deg)) / 2.0
-    norm = np.sqrt(np.vecdot(d, d))
-    over = norm > lim
-    if not np.count_nonzero(over):
-        return d
-    scale = np.where(over, lim / np.maximum(norm, 1e-300), 1.0)
+def saturate(d: F64, k: Any, cap_half: Any) -> F64:
+    """Exaggerate deviation half-angle vectors ``d`` ``(n, J, 3)`` by ``1 + k`` with a smooth cap.
+
+    ``k = A_j − 1`` is the per-joint extra gain (a float, ``(J,)`` or ``(n, J)``), ``cap_half`` half of the
+    largest angle the exaggeration may create (radians; a float or ``(n,)``). With ``h = |d|`` the output
+    half angle is ``h + g`` where the added angle ``g`` is a smooth minimum (a 4-norm) of the plain gain
+    ``k·h`` and a room term ``u = max(c − h, 0)² / 2c`` (``c`` = ``cap_half``)::
+
+        g = k·h·u / ((k·h)⁴ + u⁴)^¼
+
+    So ``g ≈ k·h`` far below the cap (within 1% up to a third of it); ``h + g < c`` below it and ``g = 0`` from it on: the exaggeration never
+    pushes an angle past the cap, and deviations the input already has beyond it pass unchanged (the cap
+    is on what the filter *adds*). ``g`` is C¹ in ``h`` (``u`` and ``u'`` vanish at ``c``), the output angle
+    is monotone with slope in ``[0, 1 + k]``, and at a deviation of 180° (where the log map's axis flips)
+    nothing is added, so the output is continuous through the flip. ``k = 0`` adds exactly nothing, which
+    makes the cap a no-op at ``amount = 1``. For ``k < 0`` (damping) the gain is plain ``1 + k``.
+    """
+    k_col = k if isinstance(k, float) else np.asarray(k)
+    c = column(cap_half) if not isinstance(cap_half, float) else cap_half
+    h = np.sqrt(np.vecdot(d, d))
+    room = np.maximum(c - h, 0.0)
+    room = room * room / (2.0 * c)
+    a = k_col * h
+    a *= a
+    r2 = room * room
+    boosted = 1.0 + k_col * room / np.maximum(np.sqrt(np.sqrt(a * a + r2 * r2)), 1e-300)
+    scale = boosted if isinstance(k, float) and k > 0.0 else np.where(np.asarray(k_col) > 0.0, boosted, 1.0 + k_col)
     return d * scale[..., None]
 
 

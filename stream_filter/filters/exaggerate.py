@@ -5,17 +5,31 @@ Theory of operation
 Positions and curves: ``v' = b + A·(v − b)``. Rotations: ``q' = q_b · exp(A · log(q_b⁻¹ q))`` — the slerp
 from the base extrapolated to ``A``, never a per-component scaling of quaternion components. ``A`` is
 ``amount`` blended per joint by the weights table (``A_j = 1 + w_j (A − 1)``), the root translation has its
-own gain ``root``, curves use ``A`` and are clamped to ``[0, 1]``, and the deviation angle is clamped to
-``max_angle_deg`` (180° at most: beyond it the log map folds over).
+own gain ``root``, curves use ``A`` and are clamped to ``[0, 1]``.
 
-Bases:
+**The cap is a smooth saturation** (:func:`~stream_filter.filters.base.saturate`): ``max_angle_deg`` bounds
+the angle the *exaggeration* creates, with a C¹ knee, per joint (it scales with the joint's own gain), and
+adds nothing at ``A_j = 1`` — so ``amount = 1`` is the identity whatever the cap, and a deviation passing
+180° (where the log map's axis flips) goes through without a pop. Joints whose gain is exactly 1 (weight
+0) keep their input rotation bit for bit.
 
-* ``rest``/``none``: identity local rotations (the skeleton rest pose). ``rest`` keeps the root translation
-  of the first frame as its base (a rest pose has no place in the world); ``none`` uses the origin.
-* ``first``: the stream's first frame, latched.
-* ``mean``: a centred Hann-window average over ``window_ms``. For rotations the mean is built in the
-  increment domain (Lee & Shin): ``q_b = q · exp(Σ c_k w(t+k))``, so ``q' = q_b · exp(−A Σ c_k w(t+k))``
-  costs one matmul per frame.
+**The facing direction is the performer's.** The joints from the skeleton's root down to the pelvis (as
+:func:`~stream_filter.rig.map_rig` finds it; the root alone where it finds none) are split into a yaw about
+the up axis and a tilt, ``q = yaw ⊗ tilt``. The yaw is exaggerated with the weight ``root_yaw`` (0 by
+default: never), the tilt with the joint's own weight; the result is recomposed from the exaggerated yaw and
+the swing part of the exaggerated tilt, so the pelvis heading is exactly the input's when ``root_yaw = 0``.
+
+Bases (what the deviation is measured from):
+
+* ``mean``: a centred Hann-window average over ``window_ms`` — exaggerates *motion*, not pose. For rotations
+  the mean is built in the increment domain (Lee & Shin): ``q_b = q · exp(Σ c_k w(t+k))``, so
+  ``q' = q_b · exp(−A Σ c_k w(t+k))`` costs one matmul per frame.
+* ``neutral``: a pose latched from the first frame and replaced by :meth:`Exaggerate.calibrate` (the live
+  ``recalibrate`` command, ``apply --neutral``); a new neutral pose slerps in over ``ramp_ms``.
+* ``first``: the stream's first frame, latched for good.
+* ``rest``/``none``: identity local rotations (the skeleton rest pose, a T-pose on most rigs: it pushes
+  relaxed arms through the body, so no preset uses it for limbs). ``rest`` keeps the root translation of
+  the first frame as its base; ``none`` uses the origin.
 * ``min``/``max``/``center``: sliding extremes over ``[t − W/2, t + W/2]`` of each channel (rotations: each
   component of the continuous rotation vector ``2·log q``), then averaged over the trailing ``W/2`` so the
   base ramps instead of stepping (a base step Δ would give an output step ``(1 − A)·Δ``).
@@ -33,16 +47,17 @@ from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
 from .. import quat as Q
-from ..params import Param, column
+from ..params import Param, Ramp, column
+from ..rig import heading_chain
 from .base import (
     Filter,
     FilterContext,
     Increments,
     RowCache,
-    clamp_half_angle,
     fir,
     frames_for_ms,
     increment_taps,
+    saturate,
 )
 
 __all__ = ["Exaggerate"]
@@ -56,19 +71,22 @@ class Exaggerate(Filter):
     PARAMS = (
         Param("amount", "float", 1.0, lo=0.0, hi=5.0, doc="gain on each joint's deviation from the base"),
         Param(
-            "base", "choice", "rest", choices=("rest", "first", "mean", "min", "max", "center", "none"),
-            live=False, doc="what the deviation is measured from",
+            "base", "choice", "mean", choices=("mean", "neutral", "first", "rest", "min", "max", "center", "none"),
+            live=False, doc="what the deviation is measured from: mean = the recent motion, neutral = a pose "
+                            "latched at calibration (recalibrate, apply --neutral), rest = identity rotations",
         ),
         Param("root", "float", 1.0, lo=0.0, hi=5.0, doc="gain on the root translation's deviation"),
+        Param("root_yaw", "float", 0.0, lo=0.0, hi=1.0,
+              doc="weight of the facing direction (root-to-pelvis yaw about up); 0: the input's heading, exactly"),
         Param("window_ms", "float", 500.0, lo=20.0, hi=4000.0, live=False, unit="ms",
               doc="window of the mean/min/max/center bases (half of it is look-ahead)"),
         Param("max_angle_deg", "float", 180.0, lo=1.0, hi=180.0, unit="deg",
-              doc="largest deviation angle from the base after exaggeration"),
+              doc="smooth cap on the deviation angle the exaggeration creates (no effect at amount 1)"),
         Param("positions", "bool", False, live=False,
               doc="also exaggerate non-root local positions (changes bone lengths: a rubber look)"),
         Param("joints", "weights", {}, doc="per-joint weight of the effect"),
     )
-    RAMPED = ("amount", "root", "max_angle_deg")
+    RAMPED = ("amount", "root", "max_angle_deg", "root_yaw")
 
     @classmethod
     def lookahead_for(cls, params: Mapping[str, Any], fps: float) -> int:
@@ -96,8 +114,13 @@ class Exaggerate(Filter):
         self._steady: _Gains | None = None
         self._lin_base: F64 | None = None
         self._chan_prev: F64 | None = None
-        self.rest_rot: F64 | None = None  # calibrated rest rotations (J, 4), or identity
-        self.rest_root: F64 | None = None
+        #: the neutral pose (a data row) once latched; during a recalibration it slerps in over ramp_ms
+        self.neutral: F64 | None = None
+        self._neutral_ramp: Ramp | None = None
+        self._neutral_from: F64 | None = None
+        #: root-to-pelvis joints whose rotation splits into yaw (root_yaw) and tilt (their own weight)
+        self.heading = np.asarray(heading_chain(ctx.skeleton), dtype=np.intp)
+        self._up = ctx.skeleton.up_axis
         if self.base == "mean":
             mask = np.hanning(2 * self.half + 3)[1:-1]
             mask /= mask.sum()
@@ -120,11 +143,37 @@ class Exaggerate(Filter):
         rv = 2.0 * Q.log(rot).reshape(len(rows), -1)
         return np.concatenate([rv, rows[:, self.lin_cols]], axis=1)
 
-    def calibrate(self, rot: F64, root: F64) -> None:
-        """Use this pose as the ``rest`` base (live recalibration)."""
-        self.rest_rot = np.array(rot, dtype=np.float64)
-        self.rest_root = np.array(root, dtype=np.float64)
+    def calibrate(self, row: F64) -> None:
+        """Take this pose (a data row) as the ``neutral`` base (live recalibration, ``apply --neutral``).
+        Once streaming, the base slerps from the old neutral pose to the new one over ``ramp_ms``."""
+        row = np.array(row, dtype=np.float64)
+        if self.neutral is None or self.ctx.ramp_frames == 0:
+            self.neutral = row
+            self._neutral_ramp = None
+        else:
+            self._neutral_from = self.neutral
+            self.neutral = row
+            self._neutral_ramp = Ramp(0.0, self.ctx.ramp_frames)
+            self._neutral_ramp.set(1.0)
         self._lin_base = None
+
+    def _neutral_rows(self, n: int) -> F64:
+        """The neutral base for the next ``n`` frames: ``(1, D)`` while it holds, ``(n, D)`` while a new one
+        slerps in (advancing that ramp)."""
+        assert self.neutral is not None
+        ramp = self._neutral_ramp
+        if ramp is None or not ramp.remaining:
+            return self.neutral[None]
+        assert self._neutral_from is not None
+        t = np.broadcast_to(ramp.take(n), (n,))
+        lay = self.ctx.layout
+        a, b = self._neutral_from[None], self.neutral[None]
+        rows = a + t[:, None] * (b - a)
+        q = Q.slerp(np.broadcast_to(lay.rot_view(a), (n, lay.n_joints, 4)), lay.rot_view(b), t[:, None])
+        rows[:, lay.rot] = q.reshape(n, -1)
+        if not ramp.remaining:
+            self._lin_base = None
+        return rows
 
     def _gains(self, n: int) -> _Gains:
         """The per-frame gains for the next ``n`` frames (advancing the ramps). While nothing ramps they
@@ -135,13 +184,17 @@ class Exaggerate(Filter):
         amount = self.ramps["amount"].take(n)
         root_gain = self.ramps["root"].take(n)
         max_deg = self.ramps["max_angle_deg"].take(n)
+        yaw_w = self.ramps["root_yaw"].take(n)
         wj, wc = self.take_weights(n)
         aj = 1.0 + wj * (column(amount) - 1.0)  # float, (J,) or (n, J)
-        if isinstance(max_deg, float) and max_deg >= 180.0:
-            max_deg = 180.0
-        identity = not ramping and amount == 1.0 and root_gain == 1.0 and max_deg >= 180.0
-        g = _Gains(identity, root_gain, aj, aj if isinstance(aj, float) else aj[..., None], max_deg,
-                   np.radians(column(max_deg)) * 0.5, 1.0 + wc * (column(amount) - 1.0))
+        identity = not ramping and amount == 1.0 and root_gain == 1.0
+        cap_half = np.radians(max_deg) * 0.5 if isinstance(max_deg, float) else np.radians(max_deg) * 0.5
+        # the heading joints: tilt by their own gain, yaw by root_yaw (times their weight)
+        h = self.heading
+        wh = np.full(len(h), wj) if isinstance(wj, float) else wj[..., h]  # (H,) or (n, H) while ramping
+        a_tilt = 1.0 + wh * (column(amount) - 1.0)
+        a_yaw = 1.0 + wh * column(yaw_w) * (column(amount) - 1.0)
+        g = _Gains(identity, root_gain, aj, cap_half, 1.0 + wc * (column(amount) - 1.0), a_tilt, a_yaw)
         self._steady = None if ramping else g
         return g
 
@@ -177,16 +230,20 @@ class Exaggerate(Filter):
         lay = self.ctx.layout
         if self._first is None:
             self._first = data[self.history - start].copy() if start <= 0 else self.center(data, 1)[0].copy()
+        if self.base == "neutral" and self.neutral is None:
+            self.neutral = self._first.copy()
         if self.base == "mean":
             self._inc.update(data, start - self.history)
         g = self._gains(n)
         if g.identity:
+            if self.base == "neutral":
+                self._neutral_rows(n)  # a recalibration keeps ramping in while the filter idles
             if self.base == "mean":
                 self._inc.trim(start + n - self.half)
             elif self.base in WINDOWED:
                 self._extreme_bases(data, start, n)  # keep the windows current
             return self.center(data, n)
-        root_gain, aj, aj3, max_deg = g.root, g.aj, g.aj3, g.max_deg
+        root_gain, aj = g.root, g.aj
 
         x = self.center(data, n)
         out = x.copy()
@@ -194,34 +251,37 @@ class Exaggerate(Filter):
         j = lay.n_joints
 
         ext = self._extreme_bases(data, start, n) if self.base in ("min", "max", "center") else None
+        neutral = self._neutral_rows(n) if self.base == "neutral" else None
 
-        # --- rotations
-        if isinstance(aj, float) and aj == 1.0 and isinstance(max_deg, float) and max_deg >= 180.0:
-            pass  # only the root or curves change: rotations stay exactly as they are
-        elif self.base == "mean":
-            v = fir(self._inc.window(start - self.half, start + n + self.half - 1), self._ctaps)
-            v = v.reshape(n, j, 3)
-            d = clamp_half_angle(v * -aj3, max_deg)
-            q = Q.mul(Q.mul(rot, Q.exp(v)), Q.exp(d))
-            out[:, lay.rot] = q.reshape(n, 4 * j)
-        elif ext is not None:
-            q_ext = Q.exp(0.5 * ext[:, : 3 * j].reshape(n, j, 3))
-            d = clamp_half_angle(Q.log_canonical(Q.mul_conj(q_ext, rot)) * aj3, max_deg)
-            q = Q.mul(q_ext, Q.exp(d))
-            out[:, lay.rot] = q.reshape(n, 4 * j)
-        else:
-            # about a fixed pose: q' = q_b · (q_b⁻¹ q)^A, the half angle capped at max_angle/2
-            max_half = g.max_half
-            if self.base == "first":
-                assert self._first is not None
-                q_b: F64 | None = lay.rot_view(self._first[None])[0]
+        # --- rotations: q' = q_b · exp(saturate(log(q_b⁻¹ q)))
+        if not (isinstance(aj, float) and aj == 1.0):
+            k = aj - 1.0
+            q_b: F64 | None
+            if self.base == "mean":
+                v = fir(self._inc.window(start - self.half, start + n + self.half - 1), self._ctaps)
+                v = v.reshape(n, j, 3)  # q_b = q · exp(v): the deviation from the base is exp(−v)
+                q_b = Q.mul(rot, Q.exp(v))
+                q = Q.mul(q_b, Q.exp(saturate(-v, k, g.cap_half)))
             else:
-                q_b = self.rest_rot if self.base == "rest" else None
-            if q_b is None:
-                Q.power(rot, aj, max_half, out=lay.rot_view(out))
-            else:
-                q = Q.mul(q_b, Q.power(Q.mul_conj(q_b, rot), aj, max_half))
-                out[:, lay.rot] = q.reshape(n, 4 * j)
+                if ext is not None:
+                    q_b = Q.exp(0.5 * ext[:, : 3 * j].reshape(n, j, 3))
+                elif self.base == "neutral":
+                    assert neutral is not None
+                    q_b = lay.rot_view(neutral)
+                elif self.base == "first":
+                    assert self._first is not None
+                    q_b = lay.rot_view(self._first[None])
+                else:
+                    q_b = None  # rest, none: identity rotations
+                if q_b is None:
+                    q = Q.exp(saturate(Q.log_canonical(rot), k, g.cap_half))
+                else:
+                    q = Q.mul(q_b, Q.exp(saturate(Q.log_canonical(Q.mul_conj(q_b, rot)), k, g.cap_half)))
+            if not isinstance(aj, float):
+                q = np.where((aj == 1.0)[..., None], rot, q)  # weight 0: the input, bit for bit
+            if len(self.heading):
+                q[:, self.heading] = self._heading(rot, q_b, g)
+            out[:, lay.rot] = q.reshape(n, 4 * j)
         if self.base == "mean":
             self._inc.trim(start + n - self.half)
 
@@ -229,7 +289,7 @@ class Exaggerate(Filter):
         lay_c = lay.curves
         if root_gain == 1.0 and not self.n_curves and not self.touch_pos:
             return out  # root gain 1 about any base is the identity on the root
-        b = self._linear_base(data, start, n, ext)
+        b = self._linear_base(data, start, n, ext, neutral)
         if root_gain != 1.0:
             br = b[..., :3]
             out[:, 0:3] = br + column(root_gain) * (x[:, 0:3] - br)
@@ -245,12 +305,36 @@ class Exaggerate(Filter):
             out[:, lay.pos.start + 3 : lay.pos.stop] = bp + gp * (x[:, lay.pos.start + 3 : lay.pos.stop] - bp)
         return out
 
-    def _linear_base(self, data: F64, start: int, n: int, ext: F64 | None) -> F64:
+    def _heading(self, rot: F64, q_b: F64 | None, g: _Gains) -> F64:
+        """``(n, H, 4)`` rotations of the heading joints: yaw and tilt exaggerated apart, recomposed as the
+        exaggerated yaw times the swing of the exaggerated tilt (module docstring)."""
+        h = self.heading
+        q = rot[:, h]
+        yaw, tilt = _split(q, self._up)
+        if q_b is None:
+            tilt_x = Q.exp(saturate(Q.log_canonical(tilt), g.a_tilt - 1.0, g.cap_half))
+            yaw_b = None
+        else:
+            yaw_b, tilt_b = _split(np.broadcast_to(q_b[:, h], q.shape), self._up)
+            tilt_x = Q.mul(tilt_b, Q.exp(saturate(Q.log_canonical(Q.mul_conj(tilt_b, tilt)), g.a_tilt - 1.0,
+                                                  g.cap_half)))
+        if np.any(g.a_yaw != 1.0):
+            dev = Q.log_canonical(yaw if yaw_b is None else Q.mul_conj(yaw_b, yaw))
+            yaw_x = Q.exp(saturate(dev, g.a_yaw - 1.0, g.cap_half))
+            yaw = yaw_x if yaw_b is None else Q.mul(yaw_b, yaw_x)
+        twist, swing = _split(tilt_x, self._up)
+        out = Q.mul(yaw, swing)
+        same = (g.a_tilt == 1.0) & (g.a_yaw == 1.0)
+        return np.where(same[..., None], q, out)
+
+    def _linear_base(self, data: F64, start: int, n: int, ext: F64 | None, neutral: F64 | None) -> F64:
         """Base of the linear channels (root, curves, positions): ``(n, L)`` or ``(L,)`` when fixed."""
         if self.base == "mean":
             return fir(data[:, self.lin_cols], self._mask)
         if ext is not None:
             return ext[:, 3 * self.ctx.layout.n_joints :]
+        if neutral is not None:
+            return neutral[:, self.lin_cols]
         if self._lin_base is None:
             assert self._first is not None
             if self.base == "first":
@@ -258,11 +342,23 @@ class Exaggerate(Filter):
             else:
                 b = np.zeros(len(self.lin_cols))
                 if self.base == "rest":
-                    b[:3] = self._first[:3] if self.rest_root is None else self.rest_root
+                    b[:3] = self._first[:3]
                     if self.touch_pos:
                         b[3 + self.n_curves :] = self.ctx.skeleton.offsets[1:].ravel()
             self._lin_base = b
         return self._lin_base
+
+
+def _split(q: F64, up: int) -> tuple[F64, F64]:
+    """``q = yaw ⊗ tilt``: the twist of ``q`` about the ``up`` axis (the swing–twist decomposition the
+    heading measure uses) and the remaining swing, whose own twist about ``up`` is zero."""
+    t = np.zeros_like(q)
+    t[..., up] = q[..., up]
+    t[..., 3] = q[..., 3]
+    norm = np.sqrt(np.vecdot(t, t))
+    ok = norm > 1e-12
+    t = np.where(ok[..., None], t / np.where(ok, norm, 1.0)[..., None], Q.IDENTITY)
+    return t, Q.mul_conj(t, q)
 
 
 class _Gains(NamedTuple):
@@ -271,7 +367,7 @@ class _Gains(NamedTuple):
     identity: bool
     root: Any
     aj: Any  # per-joint amount
-    aj3: Any  # the same, broadcastable over rotation vectors
-    max_deg: Any
-    max_half: Any  # half of the largest deviation angle, radians
+    cap_half: Any  # half of the largest angle the exaggeration may create, radians
     gc: Any  # curve gains
+    a_tilt: F64  # (H,) or (n, H) gains of the heading joints' tilt
+    a_yaw: F64  # ... and of their yaw
