@@ -3,8 +3,10 @@
 ``mode = "steps"``
     Output holds the pose of every ``steps``-th frame for exactly ``steps`` frames (the stepped look of
     hand-drawn animation). With ``base_fps`` set (24 for film), ``steps`` counts frames of that rate, so
-    "on twos" holds each pose 1/12 s whatever the capture rate. No look-ahead. A change of ``steps``
-    takes effect at the next hold.
+    "on twos" holds each pose 1/12 s whatever the capture rate. ``hold = "first"`` shows the first pose
+    of each hold: no look-ahead, and the output lags by half a hold on average. ``hold = "middle"`` shows
+    the middle one, with half a hold of look-ahead: no lag on average, so the lag measure finds none
+    beyond the declared look-ahead. A change of ``steps`` takes effect at the next hold.
 
 ``mode = "retime"``
     Hold key poses longer and move faster between them, with zero net drift. In a segment ``[t0, t1]``
@@ -45,6 +47,9 @@ class Timing(Filter):
         Param("mode", "choice", "off", choices=("off", "steps", "retime"),
               doc="off, steps (hold every N-th pose) or retime (hold key poses, bounded lag)"),
         Param("steps", "int", 2, lo=1, hi=MAX_STEPS, doc="steps mode: hold each pose for this many frames"),
+        Param("hold", "choice", "first", choices=("first", "middle"), live=False,
+              doc="steps mode: which pose a hold shows: the first of its frames (no look-ahead, lags half a "
+                  "hold on average) or the middle one (half a hold of look-ahead, no lag on average)"),
         Param("base_fps", "float", 0.0, lo=0.0, hi=240.0, live=False, unit="fps",
               doc="steps mode: the frame rate 'steps' counts in (24 = film: on twos is 12 poses/s); "
                   "0 = the stream's own rate"),
@@ -63,7 +68,16 @@ class Timing(Filter):
 
     @classmethod
     def lookahead_for(cls, params: Mapping[str, Any], fps: float) -> int:
-        return frames_for_ms(params["max_segment_ms"], fps) if params["mode"] == "retime" else 0
+        if params["mode"] == "retime":
+            return frames_for_ms(params["max_segment_ms"], fps)
+        if params["mode"] == "steps" and params["hold"] == "middle":
+            return (cls._hold_frames(params, fps) - 1) // 2
+        return 0
+
+    @staticmethod
+    def _hold_frames(params: Mapping[str, Any], fps: float) -> int:
+        base = float(params["base_fps"]) or fps
+        return max(round(int(params["steps"]) * fps / base), 1)
 
     def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
         super().__init__(ctx, params)
@@ -95,7 +109,8 @@ class Timing(Filter):
             t = start + i
             if self._hold_start is None or t - self._hold_start >= self._hold_n:
                 self._hold_start, self._hold_n = t, steps
-            src[i] = self._hold_start - t
+            # the middle pose of the hold where look-ahead is reserved for it (never beyond it)
+            src[i] = self._hold_start + min((self._hold_n - 1) // 2, self.lookahead) - t
         return src
 
     def _feed(self, data: F64, start: int) -> None:
