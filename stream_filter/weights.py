@@ -11,8 +11,9 @@ curve (blend-shape) names, so a table can silence ``"Blink*"``.
 
 Names are read by :func:`split_side` (the side marker, in any of those spellings, and the rest of the
 name) and :func:`body_part` (what the rest names: ``"thigh"``, ``"forearm"``, ...). ``@root`` is the
-skeleton's root joint only (its first joint): that is structure, not a name, so only :func:`resolve`
-(which sees the joint order) and :func:`matches` given the joint's index can apply it.
+skeleton's root joint (its first joint) and, where the filters say so, the joints down to the pelvis: that
+is structure, not a name, so only :func:`resolve` (which sees the joint order) and :func:`matches` given the
+joint's index can apply it.
 """
 
 from __future__ import annotations
@@ -174,11 +175,18 @@ def matches(pattern: str, name: str, index: int | None = None) -> bool:
     return _glob(pattern).match(name.lower()) is not None
 
 
-def resolve(names: Sequence[str], table: Mapping[str, float]) -> NDArray[np.float64]:
+def resolve(names: Sequence[str], table: Mapping[str, float], root: Sequence[int] = (0,)) -> NDArray[np.float64]:
     """Weights ``(len(names),)`` for a validated table (later entries win; default 1). ``names`` are the
-    skeleton's joints in order (then any curves), so ``@root`` is ``names[0]``."""
+    skeleton's joints in order (then any curves). ``@root`` selects the joints in ``root``: the skeleton's
+    first joint by default; the filters pass the joints from it down to the pelvis
+    (:func:`stream_filter.rig.heading_chain`), so that on a rig with a static or yaw-only root above the
+    pelvis (Blender, 3ds Max Biped) ``@root`` is still the body's root."""
     w = np.ones(len(names))
+    roots = set(root)
     for pattern, weight in table.items():
-        hit = np.fromiter((matches(pattern, n, i) for i, n in enumerate(names)), dtype=bool, count=len(names))
+        if pattern.lower() == "@" + ROOT_REGION:
+            hit = np.fromiter((i in roots for i in range(len(names))), dtype=bool, count=len(names))
+        else:
+            hit = np.fromiter((matches(pattern, n, i) for i, n in enumerate(names)), dtype=bool, count=len(names))
         w[hit] = weight
     return w

@@ -27,6 +27,7 @@ from .. import weights as W
 from ..errors import ConfigError
 from ..params import Param, Ramp, column
 from ..pose import Layout, Skeleton
+from ..rig import heading_chain
 from ..ring import RollingArray
 
 __all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms", "saturate"]
@@ -161,7 +162,8 @@ class Filter(ABC):
         self.params: dict[str, Any] = dict(params)
         self.ramps: dict[str, Ramp] = {k: Ramp(self.params[k], ctx.ramp_frames) for k in self.RAMPED}
         self._ramp_list = tuple(self.ramps.values())
-        self.weights = Ramp(W.resolve(ctx.names, self.params.get("joints", {})), ctx.ramp_frames)
+        self._root_joints = heading_chain(ctx.skeleton) or (0,)
+        self.weights = Ramp(W.resolve(ctx.names, self.params.get("joints", {}), self._root_joints), ctx.ramp_frames)
         self._uniform = bool(np.all(self.weights.value == 1.0))
         #: capture times of frames [a, b) — set by the pipeline (filters never read a clock)
         self.times: Callable[[int, int], F64] = lambda a, b: np.arange(a, b) / ctx.fps
@@ -198,7 +200,7 @@ class Filter(ABC):
             if key in self.ramps:
                 self.ramps[key].set(value)
             elif key == "joints":
-                w = W.resolve(self.ctx.names, value)
+                w = W.resolve(self.ctx.names, value, self._root_joints)
                 self.weights.set(w)
                 self._uniform = bool(np.all(w == 1.0))
 

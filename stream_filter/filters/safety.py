@@ -407,9 +407,12 @@ class Safety(Filter):
         if p["hinges"] and "hinges" not in self.off and self._limit_hinges(m, here, rot):
             m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
         if p["feet"] and "feet" not in self.off:
-            if self._uncross(m, m_in, rot, raw_rot):
+            pin = self._pin_weights(cache, n)
+            for full in (False, True):  # the estimated share, then the input's legs where that fell short
+                if not self._uncross(m, m_in, rot, raw_rot, pin, full):
+                    break
                 m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
-            moved = self._pin_feet(m, m_in, cache, start, n, rot, root, raw_rot)
+            moved = self._pin_feet(m, m_in, pin, cache, n, rot, root, raw_rot)
             if moved:
                 m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
         if p["self_contact"] and "self_contact" not in self.off:
@@ -482,9 +485,8 @@ class Safety(Filter):
         taper = 1.0 - np.abs(k) / (self.spread + 1.0)
         return (w * taper[None, :, None]).max(axis=1)
 
-    def _pin_feet(self, m: F64, m_in: F64, cache: F64, start: int, n: int, rot: F64, root: F64,
+    def _pin_feet(self, m: F64, m_in: F64, c: F64, cache: F64, n: int, rot: F64, root: F64,
                   raw_rot: F64) -> bool:
-        c = self._pin_weights(cache, n)  # (n, 2)
         if not np.count_nonzero(c):
             return False
         legs = self.legs
@@ -540,24 +542,36 @@ class Safety(Filter):
             rot[:, toes] = np.where((ct > 0)[..., None], Q.slerp(rot[:, toes], raw_rot[:, toes], ct), rot[:, toes])
         return True
 
-    def _uncross(self, m: F64, m_in: F64, rot: F64, raw_rot: F64) -> bool:
+    def _uncross(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, pin: F64, full: bool,
+                 free: NDArray[np.bool_] | None = None) -> bool:
         """Where the styled ankles cross (left right of right in the pelvis heading frame) and the input's do
         not, slerp both legs towards the input's by the share that uncrosses them (the separation taken as
-        linear in the share, with a fifth more for what it is not)."""
+        linear in the share, with a fifth more for what it is not; ``full``: all the way). The ankles are
+        judged where the pin will put them (``pin``: the weights of :meth:`_pin_weights`). ``free`` ``(n, 2)``
+        limits the change to those legs."""
         ft = self.legs[:, 2]
         pel = self.rig["pelvis"]
         yaw = _twist(quat_of(m_in[:, pel, :3, :3]), self.ctx.skeleton.up_axis)
         left = Q.rotate(yaw, np.broadcast_to(self.rig.left, (len(m), 3)))
-        sep_s = np.vecdot(m[:, ft[0], :3, 3] - m[:, ft[1], :3, 3], left)
+        a_s, a_i = m[..., :3, 3][:, ft], m_in[..., :3, 3][:, ft]  # (n, 2, 3)
+        a_s = a_s + pin[..., None] * (a_i - a_s)
+        sep_s = np.vecdot(a_s[:, 0] - a_s[:, 1], left)
         sep_i = np.vecdot(m_in[:, ft[0], :3, 3] - m_in[:, ft[1], :3, 3], left)
-        goal = np.minimum(0.02 * self.s, sep_i)
+        goal = np.minimum(0.04 * self.s, sep_i)
         need = (sep_s < goal) & (sep_i >= 0.0)
         if not np.count_nonzero(need):
             return False
         f = np.flatnonzero(need)
-        share = np.clip(1.2 * (goal[f] - sep_s[f]) / np.maximum(sep_i[f] - sep_s[f], 1e-9), 0.0, 1.0)
+        share = np.ones(len(f)) if full else \
+            np.clip(1.2 * (goal[f] - sep_s[f]) / np.maximum(sep_i[f] - sep_s[f], 1e-9), 0.0, 1.0)
         joints = self.legs.reshape(-1)
-        rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share[:, None])
+        if free is not None:
+            share = share[:, None] * np.repeat(free[f], self.legs.shape[1], axis=1)  # (P, 6)
+            if not np.count_nonzero(share):
+                return False
+        else:
+            share = np.broadcast_to(share[:, None], (len(f), len(joints)))
+        rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share)
         return True
 
     # 4. self-contact ----------------------------------------------------------------------------------------
