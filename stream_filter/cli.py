@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--report", action="store_true", help="print quality metrics of input and output")
     ap.add_argument("--first-frame", choices=("auto", "pass", "filter"), default="auto",
                     help="frame 0: pass a glued-on T-pose through unchanged (auto), always pass, or filter it")
+    ap.add_argument("--neutral", metavar="FRAME|auto",
+                    help="take this frame (or auto: the one closest to the take's mean pose) as the neutral pose, "
+                         "as recalibrate does live; default: the first frame filtered")
     ap.add_argument("--performer", metavar="ID", help="use this performer's overrides from the config")
     ap.add_argument("--precision", type=int, default=6, help="decimals written per channel (default 6)")
     ap.add_argument("--no-progress", action="store_true", help="never show a progress bar")
@@ -145,8 +148,14 @@ def _cmd_apply(args: argparse.Namespace) -> int:
 
         bar = tqdm(total=clip.n_frames, unit="frame", desc=Path(args.input).name, file=sys.stderr, leave=False)
     try:
+        neutral: int | str | None = args.neutral
+        if isinstance(neutral, str) and neutral != "auto":
+            try:
+                neutral = int(neutral)
+            except ValueError:
+                raise UsageError(f"--neutral {neutral!r}: a frame number or auto") from None
         out, result = apply_clip(clip, chain, first_frame=args.first_frame,
-                                 progress=bar.update if bar is not None else None)
+                                 progress=bar.update if bar is not None else None, neutral=neutral)
     finally:
         if bar is not None:
             bar.close()
@@ -154,7 +163,8 @@ def _cmd_apply(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - t0
     speed = clip.duration / elapsed if elapsed > 0 else float("inf")
     print(f"{args.input} -> {args.output}: {out.n_frames} frames, look-ahead {result.lookahead_ms:.1f} ms, "
-          f"{elapsed:.2f} s ({speed:.0f}x real time)")
+          f"{elapsed:.2f} s ({speed:.0f}x real time)"
+          + (f", neutral pose: frame {result.neutral}" if result.neutral is not None else ""))
     if args.report:
         from .quality import apply_report
 

@@ -22,11 +22,13 @@ from numpy.typing import NDArray
 from . import quat as Q
 from .bvh import BvhClip
 from .config import ChainConfig
+from .errors import UsageError
 from .filters.segments import sample_rows
 from .pipeline import Pipeline
 from .pose import FrameBlock
 
-__all__ = ["apply_frames", "apply_clip", "retime_offline", "source_times", "looks_like_tpose", "ApplyResult"]
+__all__ = ["apply_frames", "apply_clip", "retime_offline", "source_times", "looks_like_tpose", "ApplyResult",
+           "neutral_frame"]
 
 F64 = NDArray[np.float64]
 
@@ -45,11 +47,26 @@ def looks_like_tpose(frames: FrameBlock) -> bool:
     return first > math.radians(5.0) and first > 3.0 * rest
 
 
+def neutral_frame(frames: FrameBlock, skip_first: bool | None = None) -> int:
+    """A robust neutral pose for ``apply --neutral auto``: the frame closest to the take's mean pose (the
+    sum over joints of the angle to each joint's mean rotation), leaving out a glued-on T-pose first frame
+    (``skip_first`` defaults to :func:`looks_like_tpose`). A mean pose is what the performer keeps coming
+    back to; the first frame of a take is often mid-movement."""
+    if skip_first is None:
+        skip_first = looks_like_tpose(frames)
+    lo = 1 if skip_first and len(frames) > 1 else 0
+    rot, _ = Q.continuous(frames.rot[lo:])
+    mean = Q.normalize(rot.sum(axis=0))  # (J, 4): the chordal mean, on a hemisphere-continuous take
+    cost = Q.angle_between(rot, np.broadcast_to(mean, rot.shape)).sum(axis=1)
+    return lo + int(np.argmin(cost))
+
+
 @dataclass(frozen=True)
 class ApplyResult:
     frames: FrameBlock
     lookahead_ms: float
     passed_first: bool
+    neutral: int | None = None  # the frame taken as the neutral pose, when one was given
 
 
 def apply_frames(
@@ -60,13 +77,20 @@ def apply_frames(
     pass_first: bool = False,
     block: int = 2048,
     progress: Callable[[int], None] | None = None,
+    neutral: int | None = None,
 ) -> ApplyResult:
     """Run a clip through the pipeline and the offline timing scales.
 
     ``pass_first`` keeps frame 0 as it is and filters the rest (for a glued-on T-pose, which would
-    otherwise ring through every filter with a look-ahead).
+    otherwise ring through every filter with a look-ahead). ``neutral`` is a frame of ``frames`` to take
+    as the neutral pose before the first frame goes in — what ``recalibrate`` does live (exaggerate's
+    ``neutral`` base); without it the first frame filtered is the neutral pose.
     """
     pipe = Pipeline(frames.layout.skeleton, chain, fps, frames.layout.aux_size)
+    if neutral is not None:
+        if not 0 <= neutral < len(frames):
+            raise UsageError(f"--neutral {neutral}: the take has frames 0 to {len(frames) - 1}")
+        pipe.calibrate(frames.data[neutral])
     body = frames[1:] if pass_first else frames
     outs = []
     for at in range(0, len(body), block):
@@ -80,7 +104,7 @@ def apply_frames(
     timing = chain.filters["timing"]
     if "timing" in chain.order and (timing["scale"] != 1.0 or timing["range"]):
         out = retime_offline(out, fps, float(timing["scale"]), timing["range"] or None)
-    return ApplyResult(out, pipe.lookahead_ms, pass_first)
+    return ApplyResult(out, pipe.lookahead_ms, pass_first, neutral)
 
 
 def source_times(n_in: int, fps: float, scale: float, span: tuple[float, float] | None) -> F64:
@@ -112,13 +136,18 @@ def apply_clip(
     *,
     first_frame: str = "auto",
     progress: Callable[[int], None] | None = None,
+    neutral: int | str | None = None,
 ) -> tuple[BvhClip, ApplyResult]:
     """Stylise a BVH take; returns the new clip (same hierarchy and channel layout) and the run's facts.
 
     ``first_frame``: ``"auto"`` passes a detected glued-on T-pose through unchanged, ``"pass"`` always
-    passes frame 0 through, ``"filter"`` filters it like any other frame."""
+    passes frame 0 through, ``"filter"`` filters it like any other frame. ``neutral``: a frame number, or
+    ``"auto"`` (:func:`neutral_frame`), to take as the neutral pose (``apply --neutral``)."""
     pass_first = first_frame == "pass" or (first_frame == "auto" and looks_like_tpose(clip.frames))
-    result = apply_frames(clip.frames, chain, clip.fps, pass_first=pass_first, progress=progress)
+    at = neutral_frame(clip.frames, pass_first) if neutral == "auto" else neutral
+    if isinstance(at, str):
+        raise UsageError(f"--neutral {at}: a frame number or auto")
+    result = apply_frames(clip.frames, chain, clip.fps, pass_first=pass_first, progress=progress, neutral=at)
     ref = None
     if len(result.frames) != clip.n_frames:
         timing = chain.filters["timing"]

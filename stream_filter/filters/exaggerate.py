@@ -188,13 +188,14 @@ class Exaggerate(Filter):
         wj, wc = self.take_weights(n)
         aj = 1.0 + wj * (column(amount) - 1.0)  # float, (J,) or (n, J)
         identity = not ramping and amount == 1.0 and root_gain == 1.0
-        cap_half = np.radians(max_deg) * 0.5 if isinstance(max_deg, float) else np.radians(max_deg) * 0.5
+        cap_half = np.radians(max_deg) * 0.5
         # the heading joints: tilt by their own gain, yaw by root_yaw (times their weight)
         h = self.heading
         wh = np.full(len(h), wj) if isinstance(wj, float) else wj[..., h]  # (H,) or (n, H) while ramping
         a_tilt = 1.0 + wh * (column(amount) - 1.0)
         a_yaw = 1.0 + wh * column(yaw_w) * (column(amount) - 1.0)
-        g = _Gains(identity, root_gain, aj, cap_half, 1.0 + wc * (column(amount) - 1.0), a_tilt, a_yaw)
+        split = bool(len(h)) and not (np.all(a_tilt == 1.0) and np.all(a_yaw == 1.0))
+        g = _Gains(identity, root_gain, aj, cap_half, 1.0 + wc * (column(amount) - 1.0), a_tilt, a_yaw, split)
         self._steady = None if ramping else g
         return g
 
@@ -279,7 +280,7 @@ class Exaggerate(Filter):
                     q = Q.mul(q_b, Q.exp(saturate(Q.log_canonical(Q.mul_conj(q_b, rot)), k, g.cap_half)))
             if not isinstance(aj, float):
                 q = np.where((aj == 1.0)[..., None], rot, q)  # weight 0: the input, bit for bit
-            if len(self.heading):
+            if g.split:
                 q[:, self.heading] = self._heading(rot, q_b, g)
             out[:, lay.rot] = q.reshape(n, 4 * j)
         if self.base == "mean":
@@ -371,3 +372,4 @@ class _Gains(NamedTuple):
     gc: Any  # curve gains
     a_tilt: F64  # (H,) or (n, H) gains of the heading joints' tilt
     a_yaw: F64  # ... and of their yaw
+    split: bool  # whether the heading joints need the split at all (else their own gain, 1, applies)

@@ -84,6 +84,19 @@ for _i, _terms in enumerate((
         _R[_a * 4 + _b, _i] += _v
 
 
+_EPS: Final = np.zeros((9, 3))  # a × b = vec(a bᵀ) @ _EPS (the Levi-Civita symbol as a matrix)
+for (_a, _b, _c), _v in (((1, 2, 0), 1), ((2, 1, 0), -1), ((2, 0, 1), 1), ((0, 2, 1), -1), ((0, 1, 2), 1),
+                         ((1, 0, 2), -1)):
+    _EPS[_a * 3 + _b, _c] = _v
+
+
+def cross(a: F64, b: F64) -> F64:
+    """``a × b`` for ``(..., 3)`` arrays, broadcast: one outer product and one matmul (``np.cross`` costs
+    several times more per call on small arrays)."""
+    outer = a[..., :, None] * b[..., None, :]
+    return (outer.reshape(*outer.shape[:-2], 9) @ _EPS)
+
+
 def rotmats(q: F64) -> F64:
     """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` (xyzw)."""
     outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16)
@@ -166,7 +179,7 @@ def _axis_angle_quat(axis: F64, angle: F64) -> F64:
 
 def _between(u: F64, v: F64) -> tuple[F64, F64]:
     """Axis and angle of the shortest rotation turning direction ``u`` into ``v``."""
-    c = np.cross(u, v)
+    c = cross(u, v)
     s = np.sqrt(np.vecdot(c, c))
     return c / np.maximum(s, 1e-18)[..., None], np.arctan2(s, np.vecdot(u, v))
 
@@ -182,7 +195,7 @@ def two_bone_ik(hip: F64, knee: F64, ankle: F64, target: F64, bend: F64) -> tupl
     d = np.clip(dist, np.abs(a - b) + 1e-9, a + b - 1e-9)
     along = to / np.maximum(dist, 1e-12)[..., None]
     # the knee goes to the side that makes the flexion about ``bend`` positive: u × l = d·a·sin α·(m × along)
-    side = _unit(np.cross(along, bend))
+    side = _unit(cross(along, bend))
     cos_a = np.clip((a * a + d * d - b * b) / (2.0 * a * d), -1.0, 1.0)
     new_knee = hip + a[..., None] * (cos_a[..., None] * along + np.sqrt(1.0 - cos_a * cos_a)[..., None] * side)
     new_ankle = hip + d[..., None] * along
@@ -315,6 +328,7 @@ class Safety(Filter):
         self._width = self._c_feet + 12
         self._cache = RowCache(self._input_rows, self._width, self.history + 2 * self.spread + self.lookahead + 512)
         self._floor: F64 | None = None
+        self._yaw_in: F64 | None = None
         self._flex_lo: F64 | None = None
         self._flex_hi: F64 | None = None
 
@@ -338,7 +352,7 @@ class Safety(Filter):
         at = self._c_flex
         if "hinges" not in self.off:
             u, low = self._hinge_vectors(m)
-            c = np.cross(u, low)
+            c = cross(u, low)
             acc = self._axis_sum + np.cumsum(c, axis=0)  # (n, 4, 3): running sum of upper × lower
             self._axis_sum = acc[-1].copy()
             axis = _unit(acc)
@@ -400,7 +414,7 @@ class Safety(Filter):
         root = out[:, 0:3]
         raw_rot = lay.rot_view(raw)
         p = self.params
-
+        self._yaw_in = None
         if p["heading"] and "heading" not in self.off:
             self._keep_heading(rot, raw_rot)
         m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
@@ -412,9 +426,7 @@ class Safety(Filter):
                 if not self._uncross(m, m_in, rot, raw_rot, pin, full):
                     break
                 m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
-            moved = self._pin_feet(m, m_in, pin, cache, n, rot, root, raw_rot)
-            if moved:
-                m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
+            self._pin_feet(m, m_in, pin, cache, n, rot, root, raw_rot)  # keeps m's positions current
         if p["self_contact"] and "self_contact" not in self.off:
             self._guard_arms(m, m_in, rot, raw_rot)
         return out
@@ -430,6 +442,7 @@ class Safety(Filter):
             w_s = Q.mul(w_s, rot[:, k])
             w_i = Q.mul(w_i, raw_rot[:, k])
         t_s, t_i = _twist(w_s, up), _twist(w_i, up)
+        self._yaw_in = t_i  # the input's heading, for the ankles' frame
         corr = Q.mul(t_i, Q.conj(t_s))  # about up: commutes with the yaw-only parents of the pelvis
         pel = chain[-1]
         rot[:, pel] = Q.mul(corr, rot[:, pel])
@@ -440,7 +453,7 @@ class Safety(Filter):
         flex_in, run_lo, run_hi = here[:, at : at + 4], here[:, at + 4 : at + 8], here[:, at + 8 : at + 12]
         axis = here[:, self._c_axis : self._c_axis + 12].reshape(len(here), 4, 3)  # the input's, so far
         u, low = self._hinge_vectors(m)
-        c = np.cross(u, low)
+        c = cross(u, low)
         flex = np.arctan2(np.vecdot(c, axis), np.vecdot(u, low))
         margin = math.radians(self.params["hinge_margin_deg"])
         inner = math.radians(MEASURE_MARGIN_DEG)
@@ -511,7 +524,7 @@ class Safety(Filter):
             axis = cache[self.history : self.history + n, self._c_axis : self._c_axis + 6].reshape(n, 2, 3)
             bend = (r[:, legs[:, 0]] @ axis[..., None])[..., 0]
         else:
-            bend = np.cross(ankle - hip, knee - hip)
+            bend = cross(ankle - hip, knee - hip)
         new_knee, new_ankle = two_bone_ik(hip, knee, ankle, target, _unit(bend))
         # thigh: turn (knee − hip) onto (new_knee − hip); shin: then turn the carried shin onto the target
         ax1, an1 = _between(_unit(knee - hip), _unit(new_knee - hip))
@@ -527,13 +540,17 @@ class Safety(Filter):
         s_loc = _axis_angle_quat(_local_axis(s_par_new, ax2), an2)
         th, sh, ft = legs[:, 0], legs[:, 1], legs[:, 2]
         rot[:, th] = np.where(pin[..., None], Q.mul(t_loc, rot[:, th]), rot[:, th])
+        # the knees where the IK put them (the self-contact guard reads the thighs; the root shift is in)
+        pos = m[..., :3, 3]
+        pos[:, sh] = np.where(pin[..., None], new_knee, knee)
         rot[:, sh] = np.where(pin[..., None], Q.mul(s_loc, rot[:, sh]), rot[:, sh])
-        # the foot's world rotation: blended towards the input's; its local from the moved parent frame
-        f_par_new = rotmats(Q.mul(d2, d1)) @ r[:, self.leg_parents[:, 2]]
-        w_styled = quat_of(r[:, ft])
-        w_input = quat_of(m_in[:, ft, :3, :3])
-        w_goal = Q.slerp(w_styled, w_input, c)
-        f_loc = Q.mul_conj(quat_of(f_par_new), w_goal)
+        # the foot's world rotation goes towards the input's: L' = (d2 d1 W_par)⁻¹ W_f (W_f⁻¹ W_in)^c, where
+        # the first factor is d1⁻¹ d2⁻¹ written in the parent's frame and W_f⁻¹ W_in is one matrix → quaternion
+        r_fpar = r[:, self.leg_parents[:, 2]]
+        undo = Q.mul(_axis_angle_quat(_local_axis(r_fpar, ax1), -an1), _axis_angle_quat(_local_axis(r_fpar, ax2), -an2))
+        rel = quat_of(np.swapaxes(r[:, ft], -1, -2) @ m_in[:, ft, :3, :3])  # (n, 2, 4)
+        rel = np.where((c >= 1.0)[..., None], rel, Q.power(rel, c))
+        f_loc = Q.mul(Q.mul(undo, rot[:, ft]), rel)
         rot[:, ft] = np.where(pin[..., None], f_loc, rot[:, ft])
         has_toe = self.toes >= 0
         if np.any(has_toe):
@@ -550,8 +567,8 @@ class Safety(Filter):
         judged where the pin will put them (``pin``: the weights of :meth:`_pin_weights`). ``free`` ``(n, 2)``
         limits the change to those legs."""
         ft = self.legs[:, 2]
-        pel = self.rig["pelvis"]
-        yaw = _twist(quat_of(m_in[:, pel, :3, :3]), self.ctx.skeleton.up_axis)
+        yaw = self._yaw_in if self._yaw_in is not None and len(self._yaw_in) == len(m) else \
+            _twist(quat_of(m_in[:, self.rig["pelvis"], :3, :3]), self.ctx.skeleton.up_axis)
         left = Q.rotate(yaw, np.broadcast_to(self.rig.left, (len(m), 3)))
         a_s, a_i = m[..., :3, 3][:, ft], m_in[..., :3, 3][:, ft]  # (n, 2, 3)
         a_s = a_s + pin[..., None] * (a_i - a_s)
