@@ -30,7 +30,8 @@ from ..pose import Layout, Skeleton
 from ..rig import heading_chain
 from ..ring import RollingArray
 
-__all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms", "saturate"]
+__all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms", "saturate",
+           "saturated_power"]
 
 F64 = NDArray[np.float64]
 
@@ -291,17 +292,46 @@ def saturate(d: F64, k: Any, cap_half: Any) -> F64:
     nothing is added, so the output is continuous through the flip. ``k = 0`` adds exactly nothing, which
     makes the cap a no-op at ``amount = 1``. For ``k < 0`` (damping) the gain is plain ``1 + k``.
     """
-    k_col = k if isinstance(k, float) else np.asarray(k)
-    c = column(cap_half) if not isinstance(cap_half, float) else cap_half
     h = np.sqrt(np.vecdot(d, d))
+    return d * _saturated_scale(h, k, cap_half)[..., None]
+
+
+def _saturated_scale(h: F64, k: Any, cap_half: Any) -> F64:
+    """The factor :func:`saturate` scales a half angle ``h`` by (see there)."""
+    c = column(cap_half) if not isinstance(cap_half, float) else cap_half
     room = np.maximum(c - h, 0.0)
-    room = room * room / (2.0 * c)
-    a = k_col * h
+    room *= room
+    room /= 2.0 * c
+    if isinstance(k, float):
+        if k <= 0.0:
+            return np.full_like(h, 1.0 + k)
+        a = k * h
+        a *= a
+        r2 = room * room
+        a *= a
+        a += r2 * r2
+        return 1.0 + k * room / np.maximum(np.sqrt(np.sqrt(a)), 1e-300)
+    a = k * h
     a *= a
     r2 = room * room
-    boosted = 1.0 + k_col * room / np.maximum(np.sqrt(np.sqrt(a * a + r2 * r2)), 1e-300)
-    scale = boosted if isinstance(k, float) and k > 0.0 else np.where(np.asarray(k_col) > 0.0, boosted, 1.0 + k_col)
-    return d * scale[..., None]
+    a *= a
+    a += r2 * r2
+    boosted = 1.0 + k * room / np.maximum(np.sqrt(np.sqrt(a)), 1e-300)
+    return np.where(k > 0.0, boosted, 1.0 + k)
+
+
+def saturated_power(r: F64, k: Any, cap_half: Any) -> F64:
+    """``exp(saturate(log_canonical(r), k, cap_half))`` fused: the relative rotations ``r`` ``(n, J, 4)``
+    raised to their saturated gain, computing each angle once (the per-frame path of exaggeration)."""
+    v = r[..., :3]
+    w = r[..., 3]
+    n = np.sqrt(np.vecdot(v, v))
+    half = np.arctan2(n, np.abs(w))
+    new = half * _saturated_scale(half, k, cap_half)
+    out = np.empty(r.shape)
+    np.multiply(v, np.copysign(np.sin(new) / (n + 1e-300), w)[..., None], out=out[..., :3])
+    np.cos(new, out=out[..., 3])
+    return out
 
 
 def align_to(q: F64, ref: F64) -> F64:

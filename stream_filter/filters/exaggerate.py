@@ -58,6 +58,7 @@ from .base import (
     frames_for_ms,
     increment_taps,
     saturate,
+    saturated_power,
 )
 
 __all__ = ["Exaggerate"]
@@ -275,9 +276,9 @@ class Exaggerate(Filter):
                 else:
                     q_b = None  # rest, none: identity rotations
                 if q_b is None:
-                    q = Q.exp(saturate(Q.log_canonical(rot), k, g.cap_half))
+                    q = saturated_power(rot, k, g.cap_half)
                 else:
-                    q = Q.mul(q_b, Q.exp(saturate(Q.log_canonical(Q.mul_conj(q_b, rot)), k, g.cap_half)))
+                    q = Q.mul(q_b, saturated_power(Q.mul_conj(q_b, rot), k, g.cap_half))
             if not isinstance(aj, float):
                 q = np.where((aj == 1.0)[..., None], rot, q)  # weight 0: the input, bit for bit
             if g.split:

@@ -5,40 +5,43 @@ Theory of operation
 Every other filter changes rotations per joint, blind to what the joints add up to. This stage compares
 its input — the stylised pose — with the pipeline's own input (the performance, ``Filter.source``) frame
 by frame, in world space, and pulls the styled pose back only where it breaks the body in a way the
-performance did not. The tests of ``../shared/docs/QUALITY-MEASURES.md`` are the contract: every part
-below answers one of its measures, with the same thresholds and a small clearance.
+performance did not. The measures of ``../shared/docs/QUALITY-MEASURES.md`` are the contract: each part
+answers one of them, with its thresholds and a small clearance.
 
-1. **Heading.** The pelvis's facing direction (its twist about up) is set to the input's: the styled
-   rotation of the pelvis is turned about up by ``yaw_in ⊗ yaw_styled⁻¹``. Turns stay the performer's
-   whatever exaggeration, anticipation or re-spacing did to the root (``heading``).
+1. **Heading.** The pelvis's facing direction (its twist about up) is set to the input's: the pelvis's
+   local rotation is turned about up by ``yaw_in ⊗ yaw_styled⁻¹`` (its parents, if any, only turn about
+   up). Turns stay the performer's whatever exaggeration, anticipation or re-spacing did (``heading``).
 2. **Hinges.** Knee and elbow flexion — the signed angle between upper and lower bone about the hinge
-   axis, as the measure defines it — is kept inside the input's own range plus ``hinge_margin_deg``: the
-   running minimum and maximum of the input's flexion (and never more than 5° short of the fold-over and
-   hyperextension thresholds the input itself does not cross). The hinge axis is the input's running
-   mean of ``upper × lower`` in the upper bone's frame. A flexion outside is rotated back about that axis
-   to the bound, a correction of the middle joint's local rotation (``hinges``).
+   axis, as the measure defines it — stays inside the input's own range plus ``hinge_margin_deg``: the
+   running minimum and maximum of the input's flexion, and never within 5° of the hyperextension and
+   fold-over thresholds unless the input itself is there. The axis is the input's running mean of
+   ``upper × lower`` in the upper bone's frame. Flexion is read from local rotations (no kinematics); one
+   outside is turned back to the bound about that axis, a correction of the middle joint (``hinges``).
 3. **Feet.** A foot point of the input within ``contact_m`` of the input's floor (the running minimum of
-   that point's height) is in contact; the pin weight fades to 0 at ``release_m`` and, with look-ahead,
-   spreads over the frames around a contact (so it rises before touch-down instead of at it). Where the
-   weight is 1 the foot is where the input put it: the ankle by analytic two-bone IK of the leg (law of
-   cosines in the plane of the styled knee), the foot's world rotation and the toe's local rotation the
-   input's. Between, the target and rotations blend. A hip too far from its target lowers the root by
-   the shortfall, so a pinned foot is reached rather than floating (``feet``).
-4. **Self-contact.** Forearm and hand points (elbow, 1/3, 2/3, wrist, and 1/3, 2/3 and the end of the
-   hand) are kept ``0.12·s + clearance`` from the styled torso polyline (pelvis → spine → neck) and hand
-   points ``0.07·s + clearance`` from the opposite thigh. Where a styled arm comes closer and the input's
-   did not, the arm's joints (clavicle to hand) are slerped towards the input's local rotations by the
-   smallest of ``1/8, 2/8, … 1`` that clears it — found for all offending frames and arms at once
-   (``self_contact``).
+   that point's height) is in contact; the pin weight fades to 0 at ``release_m`` and spreads, tapered,
+   over the frames around a contact that the history and the look-ahead show (it rises before
+   touch-down, not at it). Pinned, a foot is where the input put it: the ankle by analytic two-bone IK of
+   the leg (law of cosines, the knee in the plane normal to the hinge axis), the foot's world rotation
+   and the toe's local rotation the input's; partly pinned, target and rotations blend. A hip out of reach
+   moves the root by the shortfall, so a pinned foot is reached, not left floating. Before that, ankles
+   that would cross (left right of right in the heading frame) where the input's do not are uncrossed
+   by slerping the legs towards the input's (``feet``).
+4. **Self-contact.** Forearm and hand points (elbow, 1/3, 2/3, wrist; 1/3, 2/3 and the end of the hand)
+   are kept ``0.12·s + clearance`` from the styled torso polyline (pelvis → spine → neck) and hand points
+   ``0.07·s + clearance`` from the opposite thigh. Where a styled arm comes closer and the input's did
+   not, the arm (clavicle to hand) is slerped towards the input's local rotations by the smallest of
+   ``1/8, 2/8, … 1`` that clears it — for all offending frames and arms at once (``self_contact``).
 
-Forward kinematics is a pointer-doubling product of 4×4 transforms (``⌈log₂ depth⌉`` batched matmuls for
-all joints and frames), so a frame costs the same few dozen numpy calls whatever the skeleton. The input's
-kinematics and its running statistics are computed once per arriving frame (by absolute index), so any
-chunking of the stream gives the same bits.
+Cost: the per-frame path is a fixed few dozen numpy calls over all joints, whatever the skeleton.
+Forward kinematics is a pointer-doubling product of 4×4 transforms (``⌈log₂ depth⌉`` batched matmuls),
+done once per frame for the newly arrived input frames and the styled frames together; the input's
+running statistics are cached by absolute frame index, computed once as each frame arrives, so any
+chunking of the stream gives the same bits. The corrective branches (a hinge out of range, crossed
+ankles, an arm in the body) cost more, on the frames that need them.
 
 Rigs: the roles come from :func:`~stream_filter.rig.map_rig`. A part whose roles the rig lacks is turned
-off, logged once when the stage is built and listed in :attr:`Safety.off` (a flag the pipeline's
-description carries), never guessed. Lengths scale with the leg length (``s`` of the measures).
+off, logged once when the stage is built and listed by :meth:`Safety.describe` (``off``), never guessed.
+Lengths scale with the leg length (``s`` of the measures).
 """
 
 from __future__ import annotations
@@ -53,27 +56,35 @@ from numpy.typing import NDArray
 from .. import quat as Q
 from ..logs import get_logger
 from ..params import Param
-from ..rig import SIDES, Rig, rig_of
+from ..rig import SIDES, EndPoint, Rig, rig_of
 from .base import Filter, FilterContext, RowCache, frames_for_ms
 
-__all__ = ["Safety", "fk_transforms", "FkPlan", "two_bone_ik"]
+__all__ = ["Safety", "fk_transforms", "FkPlan", "two_bone_ik", "cross", "rotmats", "quat_of", "rotate"]
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.intp]
 log = get_logger("safety")
 
 TORSO_M: Final = 0.12  # QUALITY-MEASURES.md: self-contact, torso
 THIGH_M: Final = 0.07  # ... opposite thigh
 HYPER_DEG: Final = -10.0
 FOLD_DEG: Final = 150.0
-MEASURE_MARGIN_DEG: Final = 5.0  # stay this far inside the measures' thresholds
+FOLD_MARGIN_DEG: Final = 10.0
+INSIDE_DEG: Final = 5.0  # stay this far inside the measures' thresholds
+UNCROSS_M: Final = 0.04  # ankles kept this far apart (scaled) where the input's are not crossed
 CANDIDATES: Final = 8  # arm blend factors tried: 1/8 ... 1
-SPREAD_MS: Final = 80.0  # a contact's pin weight spreads this far into the look-ahead and the past
+SPREAD_MS: Final = 80.0  # a contact's pin weight reaches this far into the past and the look-ahead
 _FORE: Final = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 _HAND: Final = np.array([1 / 3, 2 / 3, 1.0])
 _HINGES: Final = (("left", ("thigh", "shin", "foot")), ("right", ("thigh", "shin", "foot")),
                   ("left", ("upper_arm", "forearm", "hand")), ("right", ("upper_arm", "forearm", "hand")))
 
-# the homogeneous rotation matrix of a unit quaternion as one matmul of the outer product q qᵀ (16) → (9)
+# a × b = vec(a bᵀ) @ _EPS (the Levi-Civita symbol as a matrix)
+_EPS: Final = np.zeros((9, 3))
+for (_a, _b, _c), _v in (((1, 2, 0), 1), ((2, 1, 0), -1), ((2, 0, 1), 1), ((0, 2, 1), -1), ((0, 1, 2), 1),
+                         ((1, 0, 2), -1)):
+    _EPS[_a * 3 + _b, _c] = _v
+# the rotation matrix of a unit quaternion from its outer product q qᵀ: (16) → (9)
 _R: Final = np.zeros((16, 9))
 for _i, _terms in enumerate((
     ((3, 3, 1), (0, 0, 1), (1, 1, -1), (2, 2, -1)), ((0, 1, 2), (2, 3, -2)), ((0, 2, 2), (1, 3, 2)),
@@ -84,28 +95,44 @@ for _i, _terms in enumerate((
         _R[_a * 4 + _b, _i] += _v
 
 
-_EPS: Final = np.zeros((9, 3))  # a × b = vec(a bᵀ) @ _EPS (the Levi-Civita symbol as a matrix)
-for (_a, _b, _c), _v in (((1, 2, 0), 1), ((2, 1, 0), -1), ((2, 0, 1), 1), ((0, 2, 1), -1), ((0, 1, 2), 1),
-                         ((1, 0, 2), -1)):
-    _EPS[_a * 3 + _b, _c] = _v
-
-
 def cross(a: F64, b: F64) -> F64:
-    """``a × b`` for ``(..., 3)`` arrays, broadcast: one outer product and one matmul (``np.cross`` costs
-    several times more per call on small arrays)."""
+    """``a × b`` for ``(..., 3)`` arrays, broadcast: an outer product and a matmul per element (``np.cross``
+    costs several times more per call on small arrays)."""
     outer = a[..., :, None] * b[..., None, :]
-    return (outer.reshape(*outer.shape[:-2], 9) @ _EPS)
+    return (outer.reshape(*outer.shape[:-2], 1, 9) @ _EPS)[..., 0, :]
 
 
 def rotmats(q: F64) -> F64:
-    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` (xyzw)."""
-    outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16)
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)`` (xyzw). A matmul per quaternion
+    (not one over the stack), so each result is the same whatever else is in the batch."""
+    outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 1, 16)
     return (outer @ _R).reshape(*q.shape[:-1], 3, 3)
 
 
+def rotate(q: F64, v: F64) -> F64:
+    """Rotate vectors ``v`` ``(..., 3)`` by unit quaternions ``q`` ``(..., 4)`` (through the matrix: a few calls,
+    where ``quat.rotate``'s two ``np.cross`` cost ten times more on small arrays)."""
+    return (rotmats(q) @ v[..., None])[..., 0]
+
+
 def quat_of(m: F64) -> F64:
-    """Unit quaternions ``(..., 4)`` of rotation matrices ``(..., 3, 3)`` (the largest-component method,
-    accurate over the whole sphere)."""
+    """Unit quaternions ``(..., 4)`` (``w >= 0``) of rotation matrices ``(..., 3, 3)`` — from the trace where
+    the angle is below about 145°, else by the largest diagonal component (exact over the sphere)."""
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    out = np.empty((*m.shape[:-2], 4))
+    w = 0.5 * np.sqrt(np.maximum(1.0 + tr, 0.0))
+    out[..., 3] = w
+    np.subtract(m[..., 2, 1], m[..., 1, 2], out=out[..., 0])
+    np.subtract(m[..., 0, 2], m[..., 2, 0], out=out[..., 1])
+    np.subtract(m[..., 1, 0], m[..., 0, 1], out=out[..., 2])
+    out[..., :3] /= (4.0 * np.maximum(w, 1e-12))[..., None]
+    wide = w < 0.3
+    if np.count_nonzero(wide):
+        out[wide] = _quat_of_wide(m[wide])
+    return out
+
+
+def _quat_of_wide(m: F64) -> F64:
     m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
     cand = np.stack([1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22, 1 + m00 + m11 + m22], -1)
     k = np.argmax(cand, axis=-1)
@@ -119,11 +146,13 @@ def quat_of(m: F64) -> F64:
         np.stack([s01, s02, s12, cand[..., 3]], -1),
     ], -2)
     q = np.take_along_axis(rows, k[..., None, None], axis=-2)[..., 0, :]
-    return q / np.sqrt(np.vecdot(q, q))[..., None]
+    q = q / np.sqrt(np.vecdot(q, q))[..., None]
+    return np.where(q[..., 3:4] < 0.0, -q, q)
 
 
 class FkPlan:
-    """The static part of :func:`fk_transforms` for one skeleton: the pointer-doubling steps."""
+    """The static part of :func:`fk_transforms` for one skeleton: the pointer-doubling steps and the
+    offsets in metres."""
 
     def __init__(self, parents: tuple[int, ...], offsets: F64, scale: float) -> None:
         j = len(parents)
@@ -134,11 +163,23 @@ class FkPlan:
         depth = np.zeros(j, dtype=np.intp)
         for i, p in enumerate(parents):
             depth[i] = depth[p] + 1 if p >= 0 else 0
-        self.steps: list[NDArray[np.intp]] = []
-        for _ in range(max(1, math.ceil(math.log2(int(depth.max()) + 1))) if j > 1 else 0):
+        self.steps: list[I64] = []
+        for _ in range(math.ceil(math.log2(int(depth.max()) + 1)) if j > 1 else 0):
             self.steps.append(ptr[:j].copy())
             ptr = ptr[ptr]
         self.roots = np.array([i for i, p in enumerate(parents) if p < 0], dtype=np.intp)
+        self._template: F64 | None = None
+
+    def template(self, n: int) -> F64:
+        """``(n, J + 1, 4, 4)`` with the constant parts of every transform filled in (a fresh array)."""
+        t = self._template
+        if t is None:
+            t = np.zeros((1, self.n + 1, 4, 4))
+            t[:, :, 3, 3] = 1.0
+            t[:, self.n] = np.eye(4)
+            t[0, : self.n, :3, 3] = self.offsets
+            self._template = t
+        return np.repeat(t, n, axis=0) if n != 1 else t.copy()
 
 
 def fk_transforms(rot: F64, root: F64, plan: FkPlan, pos: F64 | None = None) -> F64:
@@ -151,55 +192,88 @@ def fk_transforms(rot: F64, root: F64, plan: FkPlan, pos: F64 | None = None) -> 
     matmuls cover every joint of every frame."""
     n = len(rot)
     j = plan.n
-    a = np.zeros((n, j + 1, 4, 4))
+    a = plan.template(n)
     a[:, :j, :3, :3] = rotmats(rot)
     t = a[..., :3, 3]  # (n, J + 1, 3), a view
-    t[:, :j] = plan.offsets if pos is None else pos * plan.scale
+    if pos is not None:
+        t[:, :j] = pos * plan.scale
     t[:, plan.roots] = root[:, None] * plan.scale
-    a[:, :, 3, 3] = 1.0
-    a[:, j, 0, 0] = a[:, j, 1, 1] = a[:, j, 2, 2] = 1.0
     body = a[:, :j]
     for ptr in plan.steps:
         body[:] = a[:, ptr] @ body
     return body
 
 
+def _clip(x: Any, lo: Any, hi: Any) -> Any:
+    """``np.clip`` as two ufuncs (its wrapper costs more than the work on small arrays)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 def _unit(v: F64) -> F64:
-    n = np.sqrt(np.vecdot(v, v))
-    return v / np.maximum(n, 1e-12)[..., None]
+    return v / np.maximum(np.sqrt(np.vecdot(v, v)), 1e-12)[..., None]
 
 
 def _axis_angle_quat(axis: F64, angle: F64) -> F64:
     """Quaternions rotating by ``angle`` about unit ``axis``."""
     out = np.empty((*angle.shape, 4))
-    out[..., :3] = axis * np.sin(0.5 * angle)[..., None]
-    out[..., 3] = np.cos(0.5 * angle)
+    np.multiply(axis, np.sin(0.5 * angle)[..., None], out=out[..., :3])
+    np.cos(0.5 * angle, out=out[..., 3])
     return out
 
 
-def _between(u: F64, v: F64) -> tuple[F64, F64]:
-    """Axis and angle of the shortest rotation turning direction ``u`` into ``v``."""
-    c = cross(u, v)
-    s = np.sqrt(np.vecdot(c, c))
-    return c / np.maximum(s, 1e-18)[..., None], np.arctan2(s, np.vecdot(u, v))
+def _turn_world(u: F64, v: F64) -> F64:
+    """The shortest rotation taking unit direction ``u`` to unit ``v``: ``normalize(u × v, 1 + u·v)``."""
+    out = np.empty((*u.shape[:-1], 4))
+    out[..., :3] = cross(u, v)
+    out[..., 3] = 1.0 + np.vecdot(u, v)
+    out /= np.sqrt(np.vecdot(out, out))[..., None]
+    return out
 
 
-def two_bone_ik(hip: F64, knee: F64, ankle: F64, target: F64, bend: F64) -> tuple[F64, F64]:
-    """Analytic two-bone IK: the new knee position and the new ankle position for a hip → knee → ankle
-    chain reaching for ``target`` (all ``(..., 3)``), keeping bone lengths: the knee in the plane normal to ``bend``, the hinge axis (the knee goes where its flexion about it is positive). The ankle reaches
-    the target where it is within reach, else the chain points at it, straight (or folded, if too near)."""
-    a = np.sqrt(np.vecdot(knee - hip, knee - hip))
-    b = np.sqrt(np.vecdot(ankle - knee, ankle - knee))
+def _in_frame(q: F64, r_frame: F64) -> F64:
+    """A world rotation ``q`` written in the frame whose world rotation matrix is ``r_frame``: the same angle
+    about the axis turned by ``r_frameᵀ`` (``R⁻¹ q R``)."""
+    out = np.empty(q.shape)
+    out[..., :3] = (np.swapaxes(r_frame, -1, -2) @ q[..., :3, None])[..., 0]
+    out[..., 3] = q[..., 3]
+    return out
+
+
+def two_bone_ik(hip: F64, a: F64, b: F64, target: F64, bend: F64) -> tuple[F64, F64]:
+    """Analytic two-bone IK of a hip → knee → ankle chain with bone lengths ``a`` and ``b``: the new knee
+    and ankle positions reaching for ``target`` (``(..., 3)``). The knee lies in the plane normal to
+    ``bend`` (the unit hinge axis), on the side where its flexion about it is positive:
+    ``upper × lower = d·a·sin α·(m × along)``, so the knee goes along ``m = along × bend``. Out of reach the
+    chain points at the target, straight (too near: folded)."""
     to = target - hip
     dist = np.sqrt(np.vecdot(to, to))
-    d = np.clip(dist, np.abs(a - b) + 1e-9, a + b - 1e-9)
+    d = _clip(dist, np.abs(a - b) + 1e-9, a + b - 1e-9)
     along = to / np.maximum(dist, 1e-12)[..., None]
-    # the knee goes to the side that makes the flexion about ``bend`` positive: u × l = d·a·sin α·(m × along)
     side = _unit(cross(along, bend))
-    cos_a = np.clip((a * a + d * d - b * b) / (2.0 * a * d), -1.0, 1.0)
-    new_knee = hip + a[..., None] * (cos_a[..., None] * along + np.sqrt(1.0 - cos_a * cos_a)[..., None] * side)
-    new_ankle = hip + d[..., None] * along
-    return new_knee, new_ankle
+    cos_a = _clip((a * a + d * d - b * b) / (2.0 * a * d), -1.0, 1.0)
+    knee = hip + a[..., None] * (cos_a[..., None] * along + np.sqrt(1.0 - cos_a * cos_a)[..., None] * side)
+    return knee, hip + d[..., None] * along
+
+
+def _twist(q: F64, up: int) -> F64:
+    """The twist of ``q`` about axis ``up`` (swing–twist, as the heading measure takes it)."""
+    t = np.zeros_like(q)
+    t[..., up] = q[..., up]
+    t[..., 3] = q[..., 3]
+    n = np.sqrt(np.vecdot(t, t))
+    ok = n > 1e-12
+    return np.where(ok[..., None], t / np.where(ok, n, 1.0)[..., None], Q.IDENTITY)
+
+
+def _seg_dist(p: F64, a: F64, b: F64) -> F64:
+    """Distances ``(..., P, S)`` from points ``p`` ``(..., P, 3)`` to segments ``a → b`` ``(..., S, 3)``
+    (leading axes broadcast)."""
+    ab = (b - a)[..., None, :, :]
+    ap = p[..., :, None, :] - a[..., None, :, :]
+    den = np.vecdot(ab, ab)
+    u = _clip(np.vecdot(ap, ab) / np.where(den > 1e-18, den, 1.0), 0.0, 1.0)
+    d = ap - u[..., None] * ab
+    return np.sqrt(np.vecdot(d, d))
 
 
 class Safety(Filter):
@@ -209,12 +283,12 @@ class Safety(Filter):
         Param("enabled", "bool", False, live=False, doc="the body-safety pass on or off"),
         Param("lookahead_ms", "float", 0.0, lo=0.0, hi=1000.0, live=False, unit="ms",
               doc="its own look-ahead: more of the input's future for contact detection (the stages before "
-                  "it already lend theirs)"),
+                  "it lend theirs anyway)"),
         Param("heading", "bool", True, doc="keep the input's facing direction (pelvis yaw)"),
         Param("hinges", "bool", True, doc="keep knee and elbow flexion inside the input's range (+ margin)"),
         Param("hinge_margin_deg", "float", 10.0, lo=0.0, hi=45.0, unit="deg",
               doc="how far past the input's own flexion range a knee or elbow may go"),
-        Param("feet", "bool", True, doc="pin the feet where the input plants them (two-bone IK of the legs)"),
+        Param("feet", "bool", True, doc="pin feet where the input plants them (two-bone IK); uncross ankles"),
         Param("contact_m", "float", 0.06, lo=0.01, hi=0.3, unit="m",
               doc="a foot point this close to the input's floor is in contact, pinned (scaled by leg length)"),
         Param("release_m", "float", 0.12, lo=0.02, hi=0.5, unit="m",
@@ -247,17 +321,16 @@ class Safety(Filter):
         rig = self.rig
         sk = self.ctx.skeleton
         self.s = rig.scale
+        self.up_axis = sk.up_axis
         up = np.zeros(3)
         up[sk.up_axis] = 1.0
         self.up = up
+        both = lambda *roles: tuple(f"{s}_{r}" for s in SIDES for r in roles)  # noqa: E731
         needs = {
             "heading": ("pelvis",),
-            "hinges": tuple(f"{s}_{r}" for s in SIDES for r in ("thigh", "shin", "foot", "upper_arm", "forearm",
-                                                                 "hand")),
-            "feet": tuple(f"{s}_{r}" for s in SIDES for r in ("thigh", "shin", "foot")),
-            "self_contact": ("pelvis", "neck", *(f"{s}_{r}" for s in SIDES
-                                                 for r in ("upper_arm", "forearm", "hand", "hand_end", "thigh",
-                                                           "shin"))),
+            "hinges": both("thigh", "shin", "foot", "upper_arm", "forearm", "hand"),
+            "feet": ("pelvis", *both("thigh", "shin", "foot")),
+            "self_contact": ("pelvis", "neck", *both("upper_arm", "forearm", "hand", "hand_end", "thigh", "shin")),
         }
         for part, roles in needs.items():
             lacks = rig.lacks(*roles)
@@ -265,30 +338,36 @@ class Safety(Filter):
                 self.off[part] = "the rig has no " + ", ".join(lacks)
         if "self_contact" not in self.off and len(rig.spine) < 2:
             self.off["self_contact"] = "the rig has no torso polyline (pelvis to neck)"
-        for part, why in self.off.items():
-            log.info("safety: %s off on this skeleton (%d joints): %s", part, sk.n_joints, why)
-        j = sk.n_joints
+        if "feet" not in self.off and "hinges" in self.off:
+            self.off["feet"] = "the knee hinge axes are needed (hinges are off on this rig)"
+        off = self._plan.offsets
         if "hinges" not in self.off:
-            self.hinge = np.array([[rig[f"{s}_{r}"] for r in roles] for s, roles in _HINGES], dtype=np.intp)
-            self.hinge_parent = np.array([sk.parents[m] for m in self.hinge[:, 1]], dtype=np.intp)
-            prior = np.tile(rig.left, (4, 1)) * 1e-6
-            self._axis_sum = prior
+            h = np.array([[rig[f"{s}_{r}"] for r in roles] for s, roles in _HINGES], dtype=np.intp)
+            self.hinge = h
+            self.hinge_parent = np.array([sk.parents[m] for m in h[:, 1]], dtype=np.intp)
+            # flexion from local rotations where each hinge is parent → child → grandchild (else kinematics)
+            self.hinge_local = all(sk.parents[m] == u and sk.parents[lo] == m for u, m, lo in h)
+            self.u_rest = off[h[:, 1]]  # the upper bone in its own frame (rest offsets: rotations are local)
+            self.l_rest = off[h[:, 2]]
+            self._axis_sum = np.tile(rig.left, (4, 1)) * 1e-6  # running Σ upper × lower, a faint prior
+            self._flex_lo: F64 | None = None
+            self._flex_hi: F64 | None = None
         if "feet" not in self.off:
             legs = np.array([[rig[f"{s}_{r}"] for r in ("thigh", "shin", "foot")] for s in SIDES], dtype=np.intp)
             self.legs = legs
             self.leg_parents = np.array([[sk.parents[k] for k in row] for row in legs], dtype=np.intp)
+            self.bone_a = np.linalg.norm(off[legs[:, 1]], axis=-1)  # (2,): thigh and shin lengths, m
+            self.bone_b = np.linalg.norm(off[legs[:, 2]], axis=-1)
+            if not all(sk.parents[k] == t and sk.parents[f] == k for t, k, f in legs):
+                self.off["feet"] = "the legs have joints between hip, knee and ankle"
             toes = [rig.roles.get(f"{s}_toe") for s in SIDES]
-            self.toes = np.array([t if t is not None else -1 for t in toes], dtype=np.intp)
-            # the foot points: ankle, toe, toe end (as end points on their joints)
+            self.toes = np.array([t for t in toes if t is not None], dtype=np.intp)
+            self.toe_of = np.array([i for i, t in enumerate(toes) if t is not None], dtype=np.intp)
             pts = []
             for s in SIDES:
-                row = [rig.point(f"{s}_foot")]
-                for r in ("toe", "toe_end"):
-                    if f"{s}_{r}" in rig:
-                        row.append(rig.point(f"{s}_{r}"))
-                while len(row) < 3:
-                    row.append(row[-1])
-                pts.append(row)
+                row = [rig.point(f"{s}_foot")] + [rig.point(f"{s}_{r}") for r in ("toe", "toe_end")
+                                                  if f"{s}_{r}" in rig]
+                pts.append((row + [row[-1]] * 3)[:3])
             self.foot_joint = np.array([[p.joint for p in row] for row in pts], dtype=np.intp)
             self.foot_off = np.array([[p.offset * sk.unit_m for p in row] for row in pts])
         if "self_contact" not in self.off:
@@ -296,41 +375,42 @@ class Safety(Filter):
             chains = []
             for s in SIDES:
                 top = rig.roles.get(f"{s}_clavicle", rig[f"{s}_upper_arm"])
-                hand = rig[f"{s}_hand"]
-                path = [hand]
+                path = [rig[f"{s}_hand"]]
                 while path[-1] != top:
                     path.append(sk.parents[path[-1]])
                 chains.append(list(reversed(path)))
-            depth = max(len(c) for c in chains)
-            self.arm_chain = np.array([[c[0]] * (depth - len(c)) + c for c in chains], dtype=np.intp)
-            self.arm_pad = np.array([[k < depth - len(c) for k in range(depth)] for c in chains])
-            self.arm_top_parent = np.array([sk.parents[c[0]] for c in chains], dtype=np.intp)
-            self.hand_end = [rig.point(f"{s}_hand_end") for s in SIDES]
-            self.elbows = np.array([rig[f"{s}_forearm"] for s in SIDES], dtype=np.intp)
-            self.elbow_at = np.array([list(c).index(e) for c, e in zip(self.arm_chain, self.elbows, strict=True)],
-                                     dtype=np.intp)
-            self.wrists = np.array([rig[f"{s}_hand"] for s in SIDES], dtype=np.intp)
-            self.wrist_at = np.full(2, self.arm_chain.shape[1] - 1, dtype=np.intp)
-            self.thigh_opp = np.array([[rig[f"{s}_thigh"], rig[f"{s}_shin"]] for s in reversed(SIDES)],
-                                      dtype=np.intp)
-        if "heading" not in self.off:
+            if len({len(c) for c in chains}) != 1:
+                self.off["self_contact"] = "the arms have different numbers of joints"
+            else:
+                self.arm_chain = np.array(chains, dtype=np.intp)  # (2, D): top (clavicle) ... hand
+                self.arm_top_parent = np.array([sk.parents[c[0]] for c in chains], dtype=np.intp)
+                self.elbows = np.array([rig[f"{s}_forearm"] for s in SIDES], dtype=np.intp)
+                self.elbow_at = np.array([c.index(e) for c, e in zip(chains, self.elbows, strict=True)],
+                                         dtype=np.intp)
+                self.wrists = np.array([rig[f"{s}_hand"] for s in SIDES], dtype=np.intp)
+                ends: list[EndPoint] = [rig.point(f"{s}_hand_end") for s in SIDES]
+                self.end_joint = np.array([e.joint for e in ends], dtype=np.intp)
+                self.end_off = np.array([e.offset * sk.unit_m for e in ends])[..., None]  # (2, 3, 1)
+                self.thigh_opp = np.array([[rig[f"{s}_thigh"], rig[f"{s}_shin"]] for s in reversed(SIDES)],
+                                          dtype=np.intp)
+        if "heading" not in self.off or "feet" not in self.off:
             chain = [rig["pelvis"]]
             while sk.parents[chain[-1]] >= 0:
                 chain.append(sk.parents[chain[-1]])
-            self.heading_chain = np.array(list(reversed(chain)), dtype=np.intp)
-        # the input's kinematics and running statistics, once per arriving frame
+            self.heading_chain = [int(k) for k in reversed(chain)]
+        for part, why in self.off.items():  # said once, when the stage is built
+            log.info("safety: %s off on this skeleton (%d joints): %s", part, sk.n_joints, why)
+        # the input, once per arriving frame: transforms (16 J) | flexion, running min, max (12) | hinge axis
+        # (12) | foot-point heights (6) | their running floor (6)
+        j = sk.n_joints
         self._nj = j
-        # cache columns: world transforms (16 J) | flexion, running min, running max (3 × 4) | hinge axis
-        # (4 × 3) | foot-point heights (6) | their running floor (6)
         self._c_flex = 16 * j
         self._c_axis = self._c_flex + 12
         self._c_feet = self._c_axis + 12
-        self._width = self._c_feet + 12
-        self._cache = RowCache(self._input_rows, self._width, self.history + 2 * self.spread + self.lookahead + 512)
+        self._c_arms = self._c_feet + 12  # the input arms' torso and opposite-thigh distances (2 + 2)
+        self._width = self._c_arms + 4
+        self._cache = RowCache(None, self._width, self.history + self.spread + self.lookahead + 512)
         self._floor: F64 | None = None
-        self._yaw_in: F64 | None = None
-        self._flex_lo: F64 | None = None
-        self._flex_hi: F64 | None = None
 
     def describe(self) -> dict[str, Any]:
         """What is on, and what is off on this rig and why (the flag the operator sees)."""
@@ -340,294 +420,335 @@ class Safety(Filter):
                 "off": dict(self.off)}
 
     # -- the input, per arriving frame --------------------------------------------------------------------
-    def _input_rows(self, rows: F64) -> F64:
-        """For input rows: world transforms, the hinge flexions with their running range, the foot-point
-        heights with their running floor and the hinge axis state. In stream order (running state)."""
-        lay = self.ctx.layout
+    def _input_rows(self, rows: F64, m: F64, arms: tuple[F64, F64] | None) -> F64:
+        """Cache rows for newly arrived input rows and their transforms ``m``: the transforms, the hinge
+        flexions with their running range and axis, the foot-point heights with their running floor.
+        Called in stream order (it carries the running state)."""
         n = len(rows)
-        m = fk_transforms(lay.rot_view(rows), rows[:, 0:3], self._plan, lay.pos_view(rows))
         out = np.empty((n, self._width))
-        j = self._nj
-        out[:, : 16 * j] = m.reshape(n, 16 * j)
-        at = self._c_flex
+        out[:, : self._c_flex] = m.reshape(n, -1)
         if "hinges" not in self.off:
-            u, low = self._hinge_vectors(m)
+            u, low = self._hinge_vectors(self.ctx.layout.rot_view(rows), m)
             c = cross(u, low)
-            acc = self._axis_sum + np.cumsum(c, axis=0)  # (n, 4, 3): running sum of upper × lower
+            acc = self._axis_sum + np.cumsum(c, axis=0)  # (n, 4, 3): running Σ upper × lower
             self._axis_sum = acc[-1].copy()
             axis = _unit(acc)
             flex = np.arctan2(np.vecdot(c, axis), np.vecdot(u, low))
-            lo = np.minimum.accumulate(flex, axis=0)
-            hi = np.maximum.accumulate(flex, axis=0)
             if self._flex_lo is not None and self._flex_hi is not None:
-                lo = np.minimum(lo, self._flex_lo)
-                hi = np.maximum(hi, self._flex_hi)
+                lo = np.minimum(np.minimum.accumulate(flex, axis=0) if n > 1 else flex, self._flex_lo)
+                hi = np.maximum(np.maximum.accumulate(flex, axis=0) if n > 1 else flex, self._flex_hi)
+            else:
+                lo = np.minimum.accumulate(flex, axis=0)
+                hi = np.maximum.accumulate(flex, axis=0)
             self._flex_lo, self._flex_hi = lo[-1].copy(), hi[-1].copy()
+            at = self._c_flex
             out[:, at : at + 4] = flex
             out[:, at + 4 : at + 8] = lo
             out[:, at + 8 : at + 12] = hi
             out[:, self._c_axis : self._c_axis + 12] = axis.reshape(n, 12)
-        at = self._c_feet
         if "feet" not in self.off:
-            h = self._foot_points(m) @ self.up  # (n, 2, 3)
+            mj = m[:, self.foot_joint]  # (n, 2, 3, 4, 4)
+            h = (mj[..., :3, 3] + (mj[..., :3, :3] @ self.foot_off[..., None])[..., 0]) @ self.up
             h = h.reshape(n, 6)
-            fl = np.minimum.accumulate(h, axis=0)
+            fl = np.minimum.accumulate(h, axis=0) if n > 1 or self._floor is None else h
             if self._floor is not None:
                 fl = np.minimum(fl, self._floor)
             self._floor = fl[-1].copy()
-            out[:, at : at + 6] = h
-            out[:, at + 6 : at + 12] = fl
+            out[:, self._c_feet : self._c_feet + 6] = h
+            out[:, self._c_feet + 6 : self._c_feet + 12] = fl
+        if arms is not None:
+            out[:, self._c_arms : self._c_arms + 2] = arms[0]
+            out[:, self._c_arms + 2 : self._c_arms + 4] = arms[1]
         return out
 
-    def _hinge_vectors(self, m: F64) -> tuple[F64, F64]:
-        """Upper and lower bone of each hinge in the upper bone's frame: ``(n, 4, 3)`` each."""
+    def _hinge_vectors(self, rot: F64, m: F64 | None) -> tuple[F64, F64]:
+        """Upper and lower bone of each hinge in the upper bone's frame, ``(n, 4, 3)`` each: from the middle
+        joint's local rotation where the hinge is a plain chain (else from the transforms ``m``)."""
+        if self.hinge_local:
+            return np.broadcast_to(self.u_rest, (len(rot), 4, 3)), rotate(rot[:, self.hinge[:, 1]], self.l_rest)
+        assert m is not None
         p = m[..., :3, 3]
         up, mid, low = p[:, self.hinge[:, 0]], p[:, self.hinge[:, 1]], p[:, self.hinge[:, 2]]
-        r = m[:, self.hinge[:, 0], :3, :3]
-        rt = np.swapaxes(r, -1, -2)
+        rt = np.swapaxes(m[:, self.hinge[:, 0], :3, :3], -1, -2)
         return (rt @ (mid - up)[..., None])[..., 0], (rt @ (low - mid)[..., None])[..., 0]
-
-    def _foot_points(self, m: F64) -> F64:
-        """World positions ``(n, 2, 3, 3)`` of each foot's ankle, toe and toe end."""
-        mj = m[:, self.foot_joint]  # (n, 2, 3, 4, 4)
-        return mj[..., :3, 3] + (mj[..., :3, :3] @ self.foot_off[..., None])[..., 0]
 
     # -- the pass ------------------------------------------------------------------------------------------
     def process(self, data: F64, start: int, n: int) -> F64:
         x = self.center(data, n)
         if not self.enabled:
             return x
-        assert self._cache is not None
+        cache_rc = self._cache
+        assert cache_rc is not None
         lay = self.ctx.layout
         ahead = self.source_ahead if self.source is not None else self.lookahead
         lo_f = start - self.history
         src = self.source(lo_f, start + n + ahead) if self.source is not None else data
-        self._cache.update(src, lo_f)
-        cache = self._cache.window(lo_f, start + n + ahead)
-        self._cache.trim(start + n - self.history)
-        here = cache[self.history : self.history + n]
-        raw = src[self.history : self.history + n]
-        j = self._nj
-        m_in = here[:, : 16 * j].reshape(n, j, 4, 4)
         out = x.copy()
         rot = lay.rot_view(out)
         root = out[:, 0:3]
-        raw_rot = lay.rot_view(raw)
+        raw_rot = lay.rot_view(src[self.history : self.history + n])
         p = self.params
-        self._yaw_in = None
+        cache_rc.start_at(lo_f)  # the first call: the cache starts with the copies before frame 0
+        new_from = cache_rc.end - lo_f  # the source rows not cached yet
+        fresh = src[new_from:]
+        cached_here = cache_rc.end >= start + n  # this call's own frames arrived earlier (look-ahead)
+
+        yaw_in = None
+        if (p["heading"] and "heading" not in self.off) or (p["feet"] and "feet" not in self.off):
+            yaw_in = self._heading_of(raw_rot)
         if p["heading"] and "heading" not in self.off:
-            self._keep_heading(rot, raw_rot)
-        m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
-        if p["hinges"] and "hinges" not in self.off and self._limit_hinges(m, here, rot):
+            assert yaw_in is not None
+            self._keep_heading(rot, yaw_in)
+        if p["hinges"] and "hinges" not in self.off and self.hinge_local and cached_here:
+            here = cache_rc.window(start, start + n)
+            self._limit_hinges(rot, here, None)
+        # one pass of kinematics for the new input frames and the styled frames together
+        both = np.concatenate([fresh, out]) if len(fresh) else out
+        m_all = fk_transforms(lay.rot_view(both), both[:, 0:3], self._plan, lay.pos_view(both))
+        guard = p["self_contact"] and "self_contact" not in self.off
+        # the arms' distances of the new input frames and of the styled ones, in one go
+        dist = self._distances(m_all) if guard else None
+        nf = len(fresh)
+        if nf:
+            cache_rc.append(self._input_rows(fresh, m_all[:nf], None if dist is None else
+                                             (dist[0][:nf], dist[1][:nf])))
+        m = m_all[nf:]
+        cache = cache_rc.window(lo_f, start + n + ahead)
+        cache_rc.trim(start + n - self.history)
+        here = cache[self.history : self.history + n]
+        m_in = here[:, : self._c_flex].reshape(n, self._nj, 4, 4)
+        stale = ""
+        if p["hinges"] and "hinges" not in self.off and not (self.hinge_local and cached_here) \
+                and self._limit_hinges(rot, here, m):
             m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
+            stale = "arms"
         if p["feet"] and "feet" not in self.off:
+            assert yaw_in is not None
             pin = self._pin_weights(cache, n)
             for full in (False, True):  # the estimated share, then the input's legs where that fell short
-                if not self._uncross(m, m_in, rot, raw_rot, pin, full):
+                if not self._uncross(m, m_in, rot, raw_rot, pin, yaw_in, full):
                     break
                 m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
-            self._pin_feet(m, m_in, pin, cache, n, rot, root, raw_rot)  # keeps m's positions current
-        if p["self_contact"] and "self_contact" not in self.off:
-            self._guard_arms(m, m_in, rot, raw_rot)
+                stale = stale or "legs"
+            if self._pin_feet(m, m_in, pin, here, rot, root, raw_rot):  # keeps m's positions current
+                stale = stale or "legs"
+        if guard:
+            assert dist is not None
+            self._guard_arms(m, m_in, rot, raw_rot, here, (dist[0][nf:], dist[1][nf:]), stale)
         return out
 
     # 1. heading ---------------------------------------------------------------------------------------------
-    def _keep_heading(self, rot: F64, raw_rot: F64) -> None:
-        """Turn the pelvis about up so that its world yaw is the input's."""
-        up = self.ctx.skeleton.up_axis
+    def _heading_of(self, rot: F64) -> F64:
+        """The pelvis's twist about up from local rotations (the root-to-pelvis chain)."""
         chain = self.heading_chain
-        w_s = rot[:, chain[0]]
-        w_i = raw_rot[:, chain[0]]
-        for k in chain[1:]:  # the root-to-pelvis path: one or two joints
-            w_s = Q.mul(w_s, rot[:, k])
-            w_i = Q.mul(w_i, raw_rot[:, k])
-        t_s, t_i = _twist(w_s, up), _twist(w_i, up)
-        self._yaw_in = t_i  # the input's heading, for the ankles' frame
-        corr = Q.mul(t_i, Q.conj(t_s))  # about up: commutes with the yaw-only parents of the pelvis
-        pel = chain[-1]
+        w = rot[:, chain[0]]
+        for k in chain[1:]:  # one joint on CMU and Unity rigs, two on Blender and Biped ones
+            w = Q.mul(w, rot[:, k])
+        return _twist(w, self.up_axis)
+
+    def _keep_heading(self, rot: F64, yaw_in: F64) -> None:
+        """Turn the pelvis about up so that its world yaw is the input's."""
+        corr = Q.mul(yaw_in, Q.conj(self._heading_of(rot)))  # about up: commutes with yaw-only parents
+        pel = self.heading_chain[-1]
         rot[:, pel] = Q.mul(corr, rot[:, pel])
 
     # 2. hinges ----------------------------------------------------------------------------------------------
-    def _limit_hinges(self, m: F64, here: F64, rot: F64) -> bool:
+    def _limit_hinges(self, rot: F64, here: F64, m: F64 | None) -> bool:
         at = self._c_flex
         flex_in, run_lo, run_hi = here[:, at : at + 4], here[:, at + 4 : at + 8], here[:, at + 8 : at + 12]
         axis = here[:, self._c_axis : self._c_axis + 12].reshape(len(here), 4, 3)  # the input's, so far
-        u, low = self._hinge_vectors(m)
+        u, low = self._hinge_vectors(rot, m)
         c = cross(u, low)
         flex = np.arctan2(np.vecdot(c, axis), np.vecdot(u, low))
         margin = math.radians(self.params["hinge_margin_deg"])
-        inner = math.radians(MEASURE_MARGIN_DEG)
+        inner = math.radians(INSIDE_DEG)
         lo = np.minimum(flex_in, np.maximum(run_lo - margin, math.radians(HYPER_DEG) + inner))
-        hi_cap = np.maximum(run_hi, math.radians(FOLD_DEG)) + math.radians(10.0) - inner
+        hi_cap = np.maximum(run_hi, math.radians(FOLD_DEG)) + math.radians(FOLD_MARGIN_DEG) - inner
         hi = np.maximum(flex_in, np.minimum(run_hi + margin, hi_cap))
-        want = np.clip(flex, lo, hi)
-        delta = want - flex
+        delta = _clip(flex, lo, hi) - flex
         if not np.count_nonzero(delta):
             return False
-        # rotate the lower bone about the hinge axis: a correction of the middle joint's local rotation,
-        # the axis carried from the upper bone's frame into the middle joint's parent frame
-        r_up = m[:, self.hinge[:, 0], :3, :3]
-        r_par = m[:, self.hinge_parent, :3, :3]
-        a_world = (r_up @ axis[..., None])[..., 0]
-        a_par = (np.swapaxes(r_par, -1, -2) @ a_world[..., None])[..., 0]
-        corr = _axis_angle_quat(a_par, delta)
+        # turn the lower bone about the hinge axis (upper bone's frame) by delta: a correction of the middle
+        # joint's local rotation, the axis carried into the middle joint's parent frame
+        if self.hinge_local:  # a plain chain: the parent frame is the upper bone's
+            a_par = axis
+        else:
+            assert m is not None
+            r_up = m[:, self.hinge[:, 0], :3, :3]
+            r_par = m[:, self.hinge_parent, :3, :3]
+            a_par = (np.swapaxes(r_par, -1, -2) @ (r_up @ axis[..., None]))[..., 0]
         mids = self.hinge[:, 1]
-        rot[:, mids] = Q.mul(corr, rot[:, mids])
+        rot[:, mids] = Q.mul(_axis_angle_quat(a_par, delta), rot[:, mids])
         return True
 
     # 3. feet ------------------------------------------------------------------------------------------------
     def _pin_weights(self, cache: F64, n: int) -> F64:
         """Pin weight ``(n, 2)`` of each foot: 1 in contact, fading to 0 at ``release_m``, spread over the
-        frames around a contact that the look-ahead and the history show."""
+        frames around a contact that the history and the look-ahead show. Each output frame judges heights
+        against the floor as known when it is output (the input ``ahead`` frames later), so any chunking
+        gives the same weights."""
         at = self._c_feet
         h = cache[:, at : at + 6]
-        ahead = len(cache) - self.history - n  # input frames past the last output frame
+        ahead = len(cache) - self.history - n
         s = self.s
-        c0, c1 = self.params["contact_m"] * s, max(self.params["release_m"], self.params["contact_m"] + 1e-3) * s
-        # each output frame judges heights against the floor as known when it is output (streaming: the
-        # input ``ahead`` frames later), so any chunking gives the same weights
+        c0 = self.params["contact_m"] * s
+        c1 = max(self.params["release_m"], self.params["contact_m"] + 1e-3) * s
         rows = self.history + np.arange(n)
         floor = cache[rows + ahead, at + 6 : at + 12]  # (n, 6)
-        back, fwd = self.spread, min(self.spread, ahead)
-        k = np.arange(-back, fwd + 1)
-        idx = rows[:, None] + k[None, :]  # (n, K)
-        u = np.clip((h[idx] - floor[:, None] - c0) / (c1 - c0), 0.0, 1.0)
+        k = np.arange(-self.spread, min(self.spread, ahead) + 1)
+        u = _clip((h[rows[:, None] + k] - floor[:, None] - c0) * (1.0 / (c1 - c0)), 0.0, 1.0)  # (n, K, 6)
         w = 1.0 - u * u * (3.0 - 2.0 * u)  # smoothstep fade
         w = w.reshape(n, len(k), 2, 3).max(axis=3)  # a foot is pinned as much as its lowest point
-        # a contact's pin reaches out in time, tapered with distance: it rises before touch-down
-        taper = 1.0 - np.abs(k) / (self.spread + 1.0)
-        return (w * taper[None, :, None]).max(axis=1)
+        w *= (1.0 - np.abs(k) / (self.spread + 1.0))[None, :, None]  # tapered with distance in time
+        return w.max(axis=1)
 
-    def _pin_feet(self, m: F64, m_in: F64, c: F64, cache: F64, n: int, rot: F64, root: F64,
-                  raw_rot: F64) -> bool:
-        if not np.count_nonzero(c):
-            return False
-        legs = self.legs
-        p = m[..., :3, 3]
-        pi = m_in[..., :3, 3]
-        hip, knee, ankle = p[:, legs[:, 0]], p[:, legs[:, 1]], p[:, legs[:, 2]]  # (n, 2, 3)
-        target = ankle + c[..., None] * (pi[:, legs[:, 2]] - ankle)
-        # a hip out of reach lowers (moves) the root by the shortfall, weighted by the pin
-        reach = np.sqrt(np.vecdot(knee - hip, knee - hip)) + np.sqrt(np.vecdot(ankle - knee, ankle - knee))
-        to = target - hip
-        dist = np.sqrt(np.vecdot(to, to))
-        short = np.maximum(dist - 0.999 * reach, 0.0) * c
-        if np.count_nonzero(short):
-            shift = (to / np.maximum(dist, 1e-12)[..., None] * short[..., None]).sum(axis=1)  # (n, 3)
-            root += shift / self._plan.scale
-            hip = hip + shift[:, None]
-            knee = knee + shift[:, None]
-            ankle = ankle + shift[:, None]
-            m[..., :3, 3] += shift[:, None]
-        r = m[..., :3, :3]
-        if "hinges" not in self.off:
-            axis = cache[self.history : self.history + n, self._c_axis : self._c_axis + 6].reshape(n, 2, 3)
-            bend = (r[:, legs[:, 0]] @ axis[..., None])[..., 0]
-        else:
-            bend = cross(ankle - hip, knee - hip)
-        new_knee, new_ankle = two_bone_ik(hip, knee, ankle, target, _unit(bend))
-        # thigh: turn (knee − hip) onto (new_knee − hip); shin: then turn the carried shin onto the target
-        ax1, an1 = _between(_unit(knee - hip), _unit(new_knee - hip))
-        d1 = _axis_angle_quat(ax1, an1)  # world
-        carried = new_knee + Q.rotate(d1, ankle - knee)
-        ax2, an2 = _between(_unit(carried - new_knee), _unit(new_ankle - new_knee))
-        d2 = _axis_angle_quat(ax2, an2)
-        pin = c > 0.0
-        r_thigh_par = r[:, self.leg_parents[:, 0]]
-        r_shin_par = r[:, self.leg_parents[:, 1]]
-        t_loc = _axis_angle_quat(_local_axis(r_thigh_par, ax1), an1)
-        s_par_new = rotmats(d1) @ r_shin_par  # the shin's parent frame after the thigh turned
-        s_loc = _axis_angle_quat(_local_axis(s_par_new, ax2), an2)
-        th, sh, ft = legs[:, 0], legs[:, 1], legs[:, 2]
-        rot[:, th] = np.where(pin[..., None], Q.mul(t_loc, rot[:, th]), rot[:, th])
-        # the knees where the IK put them (the self-contact guard reads the thighs; the root shift is in)
-        pos = m[..., :3, 3]
-        pos[:, sh] = np.where(pin[..., None], new_knee, knee)
-        rot[:, sh] = np.where(pin[..., None], Q.mul(s_loc, rot[:, sh]), rot[:, sh])
-        # the foot's world rotation goes towards the input's: L' = (d2 d1 W_par)⁻¹ W_f (W_f⁻¹ W_in)^c, where
-        # the first factor is d1⁻¹ d2⁻¹ written in the parent's frame and W_f⁻¹ W_in is one matrix → quaternion
-        r_fpar = r[:, self.leg_parents[:, 2]]
-        undo = Q.mul(_axis_angle_quat(_local_axis(r_fpar, ax1), -an1), _axis_angle_quat(_local_axis(r_fpar, ax2), -an2))
-        rel = quat_of(np.swapaxes(r[:, ft], -1, -2) @ m_in[:, ft, :3, :3])  # (n, 2, 4)
-        rel = np.where((c >= 1.0)[..., None], rel, Q.power(rel, c))
-        f_loc = Q.mul(Q.mul(undo, rot[:, ft]), rel)
-        rot[:, ft] = np.where(pin[..., None], f_loc, rot[:, ft])
-        has_toe = self.toes >= 0
-        if np.any(has_toe):
-            toes = self.toes[has_toe]
-            ct = c[:, has_toe]
-            rot[:, toes] = np.where((ct > 0)[..., None], Q.slerp(rot[:, toes], raw_rot[:, toes], ct), rot[:, toes])
-        return True
-
-    def _uncross(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, pin: F64, full: bool,
-                 free: NDArray[np.bool_] | None = None) -> bool:
-        """Where the styled ankles cross (left right of right in the pelvis heading frame) and the input's do
-        not, slerp both legs towards the input's by the share that uncrosses them (the separation taken as
-        linear in the share, with a fifth more for what it is not; ``full``: all the way). The ankles are
-        judged where the pin will put them (``pin``: the weights of :meth:`_pin_weights`). ``free`` ``(n, 2)``
-        limits the change to those legs."""
+    def _uncross(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, pin: F64, yaw_in: F64, full: bool) -> bool:
+        """Where the styled ankles would cross (left right of right in the heading frame), judged where the
+        pin will put them, and the input's do not, slerp both legs towards the input's by the share that
+        uncrosses them (the separation taken as linear in the share, with a fifth more; ``full``: all the
+        way)."""
         ft = self.legs[:, 2]
-        yaw = self._yaw_in if self._yaw_in is not None and len(self._yaw_in) == len(m) else \
-            _twist(quat_of(m_in[:, self.rig["pelvis"], :3, :3]), self.ctx.skeleton.up_axis)
-        left = Q.rotate(yaw, np.broadcast_to(self.rig.left, (len(m), 3)))
+        left = rotate(yaw_in, self.rig.left)
         a_s, a_i = m[..., :3, 3][:, ft], m_in[..., :3, 3][:, ft]  # (n, 2, 3)
         a_s = a_s + pin[..., None] * (a_i - a_s)
         sep_s = np.vecdot(a_s[:, 0] - a_s[:, 1], left)
-        sep_i = np.vecdot(m_in[:, ft[0], :3, 3] - m_in[:, ft[1], :3, 3], left)
-        goal = np.minimum(0.04 * self.s, sep_i)
+        sep_i = np.vecdot(a_i[:, 0] - a_i[:, 1], left)
+        goal = np.minimum(UNCROSS_M * self.s, sep_i)
         need = (sep_s < goal) & (sep_i >= 0.0)
         if not np.count_nonzero(need):
             return False
         f = np.flatnonzero(need)
         share = np.ones(len(f)) if full else \
-            np.clip(1.2 * (goal[f] - sep_s[f]) / np.maximum(sep_i[f] - sep_s[f], 1e-9), 0.0, 1.0)
+            _clip(1.2 * (goal[f] - sep_s[f]) / np.maximum(sep_i[f] - sep_s[f], 1e-9), 0.0, 1.0)
         joints = self.legs.reshape(-1)
-        if free is not None:
-            share = share[:, None] * np.repeat(free[f], self.legs.shape[1], axis=1)  # (P, 6)
-            if not np.count_nonzero(share):
-                return False
+        rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share[:, None])
+        return True
+
+    def _pin_feet(self, m: F64, m_in: F64, c: F64, here: F64, rot: F64, root: F64, raw_rot: F64) -> bool:
+        """Two-bone IK of both legs towards the pinned ankle targets (see the module docstring); whether any
+        leg moved."""
+        pin = c > 0.0
+        if not np.count_nonzero(pin):
+            return False
+        legs = self.legs
+        pos = m[..., :3, 3]
+        pl = pos[:, legs]  # (n, 2, 3 joints, 3)
+        hip, knee, ankle = pl[:, :, 0], pl[:, :, 1], pl[:, :, 2]
+        target = ankle + c[..., None] * (m_in[..., :3, 3][:, legs[:, 2]] - ankle)
+        # a hip out of reach moves the root by the shortfall, weighted by the pin
+        to = target - hip
+        dist = np.sqrt(np.vecdot(to, to))
+        short = np.maximum(dist - 0.999 * (self.bone_a + self.bone_b), 0.0) * c
+        if np.count_nonzero(short):
+            shift = (to * (short / np.maximum(dist, 1e-12))[..., None]).sum(axis=1)  # (n, 3)
+            root += shift / self._plan.scale
+            pos += shift[:, None]
+            hip = hip + shift[:, None]
+            knee = knee + shift[:, None]
+            ankle = ankle + shift[:, None]
+        r = m[..., :3, :3]
+        r_legs = r[:, legs]  # (n, 2, 3, 3, 3)
+        axis = here[:, self._c_axis : self._c_axis + 6].reshape(-1, 2, 3, 1)  # knees' hinge axes, thigh frame
+        bend = (r_legs[:, :, 0] @ axis)[..., 0]
+        new_knee, new_ankle = two_bone_ik(hip, self.bone_a, self.bone_b, target, _unit(bend))
+        # thigh: (knee − hip) onto (new_knee − hip); shin: the carried shin onto (new_ankle − new_knee). A turn
+        # from unit u to v is normalize(u × v, 1 + u·v); written in a frame, its axis is turned into it.
+        ba, bb = self.bone_a[:, None], self.bone_b[:, None]
+        u1, v1 = (knee - hip) / ba, (new_knee - hip) / ba
+        d1 = _turn_world(u1, v1)
+        t_loc = _in_frame(d1, r[:, self.leg_parents[:, 0]])  # in the thigh's parent frame
+        r1 = rotmats(d1)
+        u2 = (r1 @ ((ankle - knee) / bb)[..., None])[..., 0]
+        v2 = (new_ankle - new_knee) / bb
+        d2 = _turn_world(u2, v2)
+        # the shin's parent is the thigh, turned by d1: the shin's local turn is d2 written in r1 · r_thigh
+        s_loc = _in_frame(d2, r1 @ r_legs[:, :, 0])
+        th, sh, ft = legs[:, 0], legs[:, 1], legs[:, 2]
+        every = bool(pin.all())
+        p4 = pin[..., None]
+        # the foot's world rotation towards the input's: L' = (d2 d1 W_shin)⁻¹ W_foot (W_foot⁻¹ W_in)^c, and
+        # (d2 d1 W_shin)⁻¹ W_foot = L_foot turned back by (d2 d1)⁻¹ written in the shin's frame
+        rel = quat_of(np.swapaxes(r_legs[:, :, 2], -1, -2) @ m_in[:, ft, :3, :3])  # W_foot⁻¹ W_in
+        full = c >= 1.0
+        partial = not bool(full.all())
+        if partial:
+            rel = np.where(full[..., None], rel, Q.power(rel, c))
+        back = _in_frame(Q.conj(Q.mul(d2, d1)), r_legs[:, :, 1])
+        new_th = Q.mul(t_loc, rot[:, th])
+        new_sh = Q.mul(s_loc, rot[:, sh])
+        new_ft = Q.mul(Q.mul(back, rot[:, ft]), rel)
+        if every:
+            rot[:, th], rot[:, sh], rot[:, ft] = new_th, new_sh, new_ft
         else:
-            share = np.broadcast_to(share[:, None], (len(f), len(joints)))
-        rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share)
+            rot[:, th] = np.where(p4, new_th, rot[:, th])
+            rot[:, sh] = np.where(p4, new_sh, rot[:, sh])
+            rot[:, ft] = np.where(p4, new_ft, rot[:, ft])
+        if len(self.toes):
+            ct = c[:, self.toe_of]
+            q_toe = rot[:, self.toes]
+            raw_toe = raw_rot[:, self.toes]
+            if partial:
+                rot[:, self.toes] = np.where((ct >= 1.0)[..., None], raw_toe,
+                                             np.where((ct > 0.0)[..., None], Q.slerp(q_toe, raw_toe, ct), q_toe))
+            else:
+                rot[:, self.toes] = raw_toe
+        # the knees where the IK put them (the self-contact guard reads the thighs)
+        pos[:, legs[:, 1]] = new_knee if every else np.where(p4, new_knee, knee)
         return True
 
     # 4. self-contact ----------------------------------------------------------------------------------------
-    def _arm_points(self, m: F64) -> tuple[F64, F64]:
-        """Forearm and hand points ``(n, 2, 7, 3)`` of both arms, and the hand points alone ``(n, 2, 3, 3)``."""
-        p = m[..., :3, 3]
-        e, w = p[:, self.elbows], p[:, self.wrists]
-        ends = np.stack([self._end(m, he) for he in self.hand_end], axis=1)  # (n, 2, 3)
-        fore = e[:, :, None] + _FORE[None, None, :, None] * (w - e)[:, :, None]
-        hand = w[:, :, None] + _HAND[None, None, :, None] * (ends - w)[:, :, None]
-        return np.concatenate([fore, hand], axis=2), hand
-
-    def _end(self, m: F64, e: Any) -> F64:
-        mj = m[:, e.joint]
-        return mj[..., :3, 3] + mj[..., :3, :3] @ (e.offset * self.ctx.skeleton.unit_m)
-
     def _distances(self, m: F64) -> tuple[F64, F64]:
         """Per frame and arm: the arm's distance to the torso polyline and the hand's to the opposite
         thigh, ``(n, 2)`` each."""
-        p = m[..., :3, 3]
-        pts, hand = self._arm_points(m)
-        poly = p[:, self.spine]
-        d_t = _seg_dist(pts, poly[:, None, :-1], poly[:, None, 1:]).min(axis=(2, 3))
-        a = p[:, self.thigh_opp[:, 0]][:, :, None]
-        b = p[:, self.thigh_opp[:, 1]][:, :, None]
-        d_h = _seg_dist(hand, a, b).min(axis=(2, 3))
+        pos = m[..., :3, 3]
+        e, w = pos[:, self.elbows], pos[:, self.wrists]
+        mj = m[:, self.end_joint]
+        end = mj[..., :3, 3] + (mj[..., :3, :3] @ self.end_off)[..., 0]
+        return self._point_distances(pos, e, w, end)
+
+    def _thigh_distances(self, m: F64) -> F64:
+        """Per frame and arm, the hand's distance to the opposite thigh ``(n, 2)``."""
+        pos = m[..., :3, 3]
+        w = pos[:, self.wrists]
+        mj = m[:, self.end_joint]
+        end = mj[..., :3, 3] + (mj[..., :3, :3] @ self.end_off)[..., 0]
+        hand = w[..., None, :] + _HAND[:, None] * (end - w)[..., None, :]
+        th_a = pos[:, self.thigh_opp[:, 0]][:, :, None]
+        th_b = pos[:, self.thigh_opp[:, 1]][:, :, None]
+        return _seg_dist(hand, th_a, th_b).min(axis=(-1, -2))
+
+    def _point_distances(self, pos: F64, e: F64, w: F64, end: F64) -> tuple[F64, F64]:
+        """Torso and opposite-thigh distances for elbows ``e``, wrists ``w`` and hand ends ``end``
+        ``(..., 2, 3)``; ``pos`` the frames' joint positions (leading axis the same)."""
+        fore = e[..., None, :] + _FORE[:, None] * (w - e)[..., None, :]
+        hand = w[..., None, :] + _HAND[:, None] * (end - w)[..., None, :]
+        pts = np.concatenate([fore, hand], axis=-2)  # (..., 2, 7, 3)
+        poly = pos[:, self.spine]
+        extra = (1,) * (pts.ndim - 4)
+        seg_a = poly[:, :-1].reshape(len(poly), *extra, 1, -1, 3)
+        seg_b = poly[:, 1:].reshape(len(poly), *extra, 1, -1, 3)
+        d_t = _seg_dist(pts, seg_a, seg_b).min(axis=(-1, -2))
+        th_a = pos[:, self.thigh_opp[:, 0]].reshape(len(poly), *extra, 2, 1, 3)
+        th_b = pos[:, self.thigh_opp[:, 1]].reshape(len(poly), *extra, 2, 1, 3)
+        d_h = _seg_dist(hand, th_a, th_b).min(axis=(-1, -2))
         return d_t, d_h
 
-    def _guard_arms(self, m: F64, m_in: F64, rot: F64, raw_rot: F64) -> None:
+    def _guard_arms(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, here: F64, dist: tuple[F64, F64],
+                    stale: str) -> None:
         s = self.s
         cl = self.params["clearance_m"] * s
         r_t, r_h = TORSO_M * s, THIGH_M * s
-        d_t, d_h = self._distances(m)
-        bad = (d_t < r_t + cl) | (d_h < r_h + cl)
-        if not np.count_nonzero(bad):
+        d_t, d_h = dist
+        if stale == "arms":  # a hinge correction after the kinematics moved the arms
+            d_t, d_h = self._distances(m)
+        elif stale == "legs":  # the legs moved (pinned, uncrossed): the hands' distances to the thighs again
+            d_h = self._thigh_distances(m)
+        close_t, close_h = d_t < r_t + cl, d_h < r_h + cl
+        if not (np.count_nonzero(close_t) or np.count_nonzero(close_h)):
             return
-        di_t, di_h = self._distances(m_in)
+        di_t, di_h = here[:, self._c_arms : self._c_arms + 2], here[:, self._c_arms + 2 : self._c_arms + 4]
         # act where the input's arm stayed clear of what the styled one enters (else the input did it too)
-        need = ((d_t < r_t + cl) & (di_t >= r_t)) | ((d_h < r_h + cl) & (di_h >= r_h))
+        need = (close_t & (di_t >= r_t)) | (close_h & (di_h >= r_h))
         if not np.count_nonzero(need):
             return
         f, arm = np.nonzero(need)
@@ -635,73 +756,37 @@ class Safety(Filter):
         goal_h = np.minimum(r_h + cl, di_h[f, arm])
         chain = self.arm_chain[arm]  # (P, D)
         q_s = rot[f[:, None], chain]  # (P, D, 4)
-        q_i = raw_rot[f[:, None], chain]
-        t = np.arange(1, CANDIDATES + 1) / CANDIDATES  # (K,)
-        q_t = Q.slerp(q_s[:, None], q_i[:, None], t[None, :, None])  # (P, K, D, 4)
-        pad = self.arm_pad[arm][:, None, :, None]
-        q_t = np.where(pad, q_s[:, None], q_t)
-        # the arm under each candidate: its chain from the (styled) parent of its top joint
+        t = np.arange(1, CANDIDATES + 1) / CANDIDATES
+        q_t = Q.slerp(q_s[:, None], raw_rot[f[:, None], chain][:, None], t[None, :, None])  # (P, K, D, 4)
+        # the arm under each candidate, down its chain from the (styled) parent of its top joint
         par = m[f, self.arm_top_parent[arm]]  # (P, 4, 4)
-        offs = self._plan.offsets[chain]  # (P, D, 3)
         k_n = len(t)
-        world = np.broadcast_to(par[:, None], (len(f), k_n, 4, 4))
-        r_w = world[..., :3, :3]
-        p_w = world[..., :3, 3]
+        r_w = np.broadcast_to(par[:, None, :3, :3], (len(f), k_n, 3, 3))
+        p_w = np.broadcast_to(par[:, None, :3, 3], (len(f), k_n, 3))
+        offs = self._plan.offsets[chain]  # (P, D, 3)
+        mats = rotmats(q_t)  # (P, K, D, 3, 3)
         pos_d = []
-        rot_d = []
-        for d in range(chain.shape[1]):  # down the arm: a few links, all offending arms and candidates at once
+        for d in range(chain.shape[1]):  # a few links, all offending arms and candidates at once
             p_w = p_w + (r_w @ offs[:, None, d, :, None])[..., 0]
-            r_w = r_w @ rotmats(q_t[:, :, d])
+            r_w = r_w @ mats[:, :, d]
             pos_d.append(p_w)
-            rot_d.append(r_w)
         pos_all = np.stack(pos_d, axis=2)  # (P, K, D, 3)
-        rot_all = np.stack(rot_d, axis=2)
-        rows_p = np.arange(len(f))
-        elbow = pos_all[rows_p, :, self.elbow_at[arm]]  # (P, K, 3)
-        wrist = pos_all[rows_p, :, self.wrist_at[arm]]
-        hand_rot = rot_all[rows_p, :, self.wrist_at[arm]]
-        # the hand's end: rigidly on the hand as the styled pose has it (fingers keep their pose)
+        rows = np.arange(len(f))
+        elbow = pos_all[rows, :, self.elbow_at[arm]]  # (P, K, 3)
+        wrist = p_w
+        # the hand's end rides rigidly on the hand (the fingers keep their styled pose)
         m_hand = m[f, self.wrists[arm]]
-        end_s = np.stack([self._end(m, he) for he in self.hand_end], axis=1)[f, arm]  # (P, 3)
-        rel = (np.swapaxes(m_hand[:, :3, :3], -1, -2) @ (end_s - m_hand[:, :3, 3])[..., None])[..., 0]
-        end = wrist + (hand_rot @ rel[:, None, :, None])[..., 0]
-        fore = elbow[:, :, None] + _FORE[None, None, :, None] * (wrist - elbow)[:, :, None]
-        hand = wrist[:, :, None] + _HAND[None, None, :, None] * (end - wrist)[:, :, None]
-        pts = np.concatenate([fore, hand], axis=2)  # (P, K, 7, 3)
-        p = m[..., :3, 3]
-        poly = p[f][:, self.spine]  # (P, S, 3)
-        dt = _seg_dist(pts, poly[:, None, :-1], poly[:, None, 1:]).min(axis=(2, 3))  # (P, K)
-        opp = self.thigh_opp[arm]
-        a = p[f, opp[:, 0]][:, None, None]
-        b = p[f, opp[:, 1]][:, None, None]
-        dh = _seg_dist(hand, a, b).min(axis=(2, 3))
+        mj = m[f, self.end_joint[arm]]
+        end_s = mj[:, :3, 3] + (mj[:, :3, :3] @ self.end_off[arm])[..., 0]
+        rel = (np.swapaxes(m_hand[:, :3, :3], -1, -2) @ (end_s - m_hand[:, :3, 3])[..., None])  # (P, 3, 1)
+        end = wrist + (r_w @ rel[:, None])[..., 0]
+        pos_f = m[f, :, :3, 3]  # (P, J, 3)
+        # both arms' slots, this arm's in its own (the other's points far away are never nearest)
+        far = np.full((len(f), k_n, 2, 3), 1e6)
+        e2, w2, n2 = far.copy(), far.copy(), far
+        e2[rows, :, arm], w2[rows, :, arm], n2[rows, :, arm] = elbow, wrist, end
+        dt, dh = self._point_distances(pos_f, e2, w2, n2)
+        dt, dh = dt[rows, :, arm], dh[rows, :, arm]  # (P, K)
         ok = (dt >= goal_t[:, None] - 1e-9) & (dh >= goal_h[:, None] - 1e-9)
         ok[:, -1] = True  # the input's own arm: as far as this pass goes
-        pick = np.argmax(ok, axis=1)
-        chosen = q_t[np.arange(len(f)), pick]  # (P, D, 4)
-        rot[f[:, None], chain] = chosen
-
-
-def _twist(q: F64, up: int) -> F64:
-    t = np.zeros_like(q)
-    t[..., up] = q[..., up]
-    t[..., 3] = q[..., 3]
-    n = np.sqrt(np.vecdot(t, t))
-    ok = n > 1e-12
-    return np.where(ok[..., None], t / np.where(ok, n, 1.0)[..., None], Q.IDENTITY)
-
-
-def _local_axis(r_par: F64, axis: F64) -> F64:
-    """A world axis expressed in the frame whose world rotation matrix is ``r_par``."""
-    return (np.swapaxes(r_par, -1, -2) @ axis[..., None])[..., 0]
-
-
-def _seg_dist(p: F64, a: F64, b: F64) -> F64:
-    """Distances ``(..., P, S)`` from points ``p`` ``(..., P, 3)`` to segments ``a → b`` ``(..., S, 3)`` (the
-    leading axes broadcast)."""
-    ab = (b - a)[..., None, :, :]
-    ap = p[..., :, None, :] - a[..., None, :, :]
-    den = np.vecdot(ab, ab)
-    u = np.clip(np.vecdot(ap, ab) / np.where(den > 1e-18, den, 1.0), 0.0, 1.0)
-    d = ap - u[..., None] * ab
-    return np.sqrt(np.vecdot(d, d))
+        rot[f[:, None], chain] = q_t[rows, np.argmax(ok, axis=1)]
