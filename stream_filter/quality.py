@@ -24,7 +24,7 @@ from .offline import ApplyResult, apply_clip
 __all__ = ["QualityRow", "quality_rows", "markdown_table", "PRESETS", "UNEVEN_TERRAIN", "STYLISING",
            "longest_hold", "apply_report"]
 
-PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos")
+PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos", "live")
 #: presets that must also stylise (QUALITY-MEASURES.md: wrist amplitude >= x1.3, head >= x1.5)
 STYLISING: Final = frozenset({"cartoony"})
 #: clips without a flat floor, left out of the foot measures. None of the shared clips: the mocap README

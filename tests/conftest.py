@@ -13,7 +13,7 @@ from stream_filter.bvh import BvhClip, read_bvh
 ROOT = Path(__file__).resolve().parent.parent
 MOCAP = mocap_dir()
 CLIP_FILES = sorted(MOCAP.glob("*.bvh"))
-PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos")
+PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos", "live")
 
 if not CLIP_FILES:  # pragma: no cover - a broken checkout, not a skipped test
     raise RuntimeError(f"no BVH clips found in {MOCAP}; tests read the shared CMU data")

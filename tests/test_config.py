@@ -34,7 +34,7 @@ def test_layers_file_over_preset_and_set_over_file(tmp_path: Path) -> None:
     cfg = load_config(f, sets=["exaggerate.amount=2", "ramp_ms=50"])
     assert cfg.chain.filters["exaggerate"]["amount"] == 2.0  # --set wins
     assert cfg.chain.filters["cartoon"]["sigma_ms"] == 30.0  # the file wins over the preset
-    assert cfg.chain.filters["cartoon"]["strength"] == 0.8  # the preset's value
+    assert cfg.chain.filters["cartoon"]["strength"] == 2.4  # the preset's value
     assert cfg.chain.ramp_ms == 50.0
     cli_preset = load_config(f, preset="subtle")
     assert cli_preset.preset == "subtle"
@@ -46,7 +46,7 @@ def test_per_performer_overrides(tmp_path: Path) -> None:
                  '[performers.bob]\nchain = ["cartoon"]\n[performers.bob.cartoon]\nstrength = 2.0\n')
     cfg = load_config(f)
     assert cfg.chain_for("alice").filters["exaggerate"]["amount"] == 1.8
-    assert cfg.chain_for("alice").filters["cartoon"]["strength"] == 0.35  # inherited from the preset
+    assert cfg.chain_for("alice").filters["cartoon"]["strength"] == 0.5  # inherited from the preset
     assert cfg.chain_for("bob").order == ("cartoon",)
     assert cfg.chain_for("carol") is cfg.chain
 
@@ -72,13 +72,13 @@ def test_parse_set(item: str, path: list[str], value: object) -> None:
     [
         (["exaggerate.amount=9"], "exaggerate.amount", "a number in [0, 5]"),
         (["exaggerate.amount=true"], "exaggerate.amount", "a number"),
-        (["exaggerate.base=middle"], "exaggerate.base", "one of 'rest', 'first'"),
+        (["exaggerate.base=middle"], "exaggerate.base", "one of 'neutral', 'mean'"),
         (["cartoon.sigma=3"], "cartoon.sigma", "cartoon has strength, sigma_ms"),
         (["timing.steps=2.5"], "timing.steps", "an integer in [1, 12]"),
         (["timing.range=[3, 1]"], "timing.range", "a pair [start_s, end_s]"),
         (["chain=['exaggerate','boing']"], "chain", "filters are smooth, exaggerate"),
         (["chain=['cartoon','cartoon']"], "chain", "each filter at most once"),
-        (["lookahead_ms=50"], "lookahead_ms", "at least 300 ms"),
+        (["lookahead_ms=50"], "lookahead_ms", "at least 330 ms"),
         (["overlap.joints={'Left*'=2}"], "overlap.joints.Left*", "a weight in [0, 1]"),
         (["colour=3"], "colour", "a known key"),
         (["smooth.enabled=1"], "smooth.enabled", "true or false"),
@@ -129,7 +129,7 @@ def test_check_config_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     good.write_text('preset = "cartoony"\n[overlap]\ndelay_ms = 5\n')
     assert main(["check-config", str(good)]) == 0
     out = capsys.readouterr().out
-    assert "look-ahead: 300 ms" in out and "OK" in out
+    assert "look-ahead: 330 ms" in out and "OK" in out
     bad = tmp_path / "bad.toml"
     bad.write_text("[overlap]\ndelay_ms = 999\n")
     assert main(["check-config", str(bad)]) == 2

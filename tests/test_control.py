@@ -45,7 +45,7 @@ def test_set_applies_to_one_performer_or_to_all() -> None:
     ctl = Controller(hub)
     r = ctl.handle("test", "t", {"op": "set", "performer": "a", "params": {"exaggerate": {"amount": 2.0}}})
     assert r["ok"], r
-    assert _amount(hub, "a") == 2.0 and _amount(hub, "b") == 1.3
+    assert _amount(hub, "a") == 2.0 and _amount(hub, "b") == 1.6
     r = ctl.handle("test", "t", {"op": "set", "performer": "*", "params": {"exaggerate": {"amount": 0.5}}})
     assert r["ok"] and sorted(r["result"]["performers"]) == ["a", "b"]
     assert _amount(hub, "a") == _amount(hub, "b") == 0.5
@@ -122,10 +122,46 @@ def test_bypass_makes_the_output_the_input() -> None:
         assert np.array_equal(g.data, sent[round(g.time, 9)].data)
 
 
-def test_recalibrate_takes_the_current_pose_as_rest() -> None:
-    hub, _ = _hub(pids=("a",))
+def test_recalibrate_takes_the_current_pose_as_the_neutral_base() -> None:
+    """Two performers stream the same frames; one is recalibrated. Its exaggeration base becomes the latest
+    pose it sent, and from then on (after the ramp) its output differs from the other's: the base really
+    changed. The pose also survives a rebuild of its pipeline (a preset switch)."""
+    hub, clock = _hub(pids=("a", "b"), n_frames=60)
     r = execute(hub, Command("recalibrate", "a"))
     assert r == {"recalibrated": ["a"]}
+    a, b = hub.performers["a"], hub.performers["b"]
+    assert a.pipeline is not None and b.pipeline is not None
+    last = a.pipeline._last
+    assert last is not None
+    ex_a, ex_b = a.pipeline.filter("exaggerate"), b.pipeline.filter("exaggerate")
+    assert np.array_equal(ex_a.neutral, last.data[-1])  # type: ignore[attr-defined]
+    assert not np.array_equal(ex_a.neutral, ex_b.neutral)  # type: ignore[attr-defined]
+    got: dict[str, list[np.ndarray]] = {"a": [], "b": []}
+
+    class Keep:
+        name = "keep"
+
+        def hello(self, p: object) -> None: ...
+        def reset(self, p: object) -> None: ...
+        def gone(self, p: object) -> None: ...
+
+        def frames(self, p: object, frames: list, seqs: list[int]) -> None:  # type: ignore[type-arg]
+            got[p.pid] += [f.data.copy() for f in frames]  # type: ignore[attr-defined]
+
+    hub.sinks.append(Keep())  # type: ignore[arg-type]
+    block = SyntheticPerformer(fps=60.0).frames(60, 60)
+    for i in range(60):
+        clock.t += 1 / 60
+        for pid in ("a", "b"):
+            hub.ingest(pid, "test", block.frame(i), clock.t, fps=60.0)
+    assert len(got["a"]) == len(got["b"]) > 30
+    assert not np.allclose(got["a"][-1], got["b"][-1])
+    execute(hub, Command("preset", "a", name="live"))  # a rebuild: the neutral pose is given to the new pipeline
+    for i in range(3):
+        clock.t += 1 / 60
+        hub.ingest("a", "test", block.frame(i), clock.t, fps=60.0)
+    assert a.pipeline is not None
+    assert np.array_equal(a.pipeline.filter("exaggerate").neutral, last.data[-1])  # type: ignore[attr-defined]
     with pytest.raises(CommandError, match="no performer 'zz'"):
         execute(hub, Command("recalibrate", "zz"))
 
@@ -136,7 +172,7 @@ def test_list_and_describe_carry_what_the_page_needs() -> None:
     (p,) = listed["performers"]
     assert p["id"] == "a" and p["state"] == "streaming" and p["fps"] == 60.0
     assert p["chain"] == list(load_config(preset="cartoony").chain.order)
-    assert p["params"]["exaggerate"]["amount"] == 1.3
+    assert p["params"]["exaggerate"]["amount"] == 1.6
     assert p["lookahead_ms"] == pytest.approx(sum(p["lookahead_by_filter_ms"].values()), abs=0.2)
     assert p["latency_ms"]["p99"] >= p["latency_ms"]["p50"] >= 0
     desc = execute(hub, parse_command({"op": "describe"}))

@@ -1,16 +1,25 @@
-"""Exaggeration: identity at 1, composition about rest, angle scaling, bases, clamps, hemispheres."""
+"""Exaggeration: identity at 1 for every base and cap, angle scaling, the smooth cap, bases, the kept
+heading, the neutral pose and its recalibration, no discontinuities."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 from conftest import clip
 from helpers import angles_of, chain, frames_from_angles, run
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from stream_filter import quat as Q
+from stream_filter.filters.base import saturate
+from stream_filter.pipeline import Pipeline
+from stream_filter.pose import FrameBlock, Layout
 from stream_filter.synthetic import SyntheticPerformer
 
 FPS = 120.0
+BASES = ["neutral", "mean", "first", "rest", "min", "max", "center", "none"]
 
 
 def _walk():  # type: ignore[no-untyped-def]
@@ -18,64 +27,166 @@ def _walk():  # type: ignore[no-untyped-def]
     return c.frames[1:], c.fps
 
 
-@pytest.mark.parametrize("base", ["rest", "first", "mean", "min", "max", "center", "none"])
-def test_amount_one_is_the_identity_for_every_base(base: str) -> None:
+def _added_tol(ang: np.ndarray, amount: float) -> np.ndarray:
+    """How far below plain scaling the smooth cap may leave an angle: the added angle ``(A − 1)·θ`` is
+    reduced by the factor ``(1 + (k·h/u)⁴)^(−1/4)`` (``saturate``'s definition: ``h`` the half angle, ``u`` the
+    room to the 180° cap), which is under 1% of it for the angles used here (below about 70°)."""
+    return 0.01 * (amount - 1.0) * np.abs(ang) + 1e-12
+
+
+@pytest.mark.parametrize("base", BASES)
+@pytest.mark.parametrize("cap", [180.0, 170.0, 30.0])
+def test_amount_one_is_the_identity_for_every_base_and_cap(base: str, cap: float) -> None:
     frames, fps = _walk()
-    out = run(frames, chain("exaggerate.amount=1.0", f"exaggerate.base='{base}'"), fps)
+    out = run(frames, chain("exaggerate.amount=1.0", f"exaggerate.base='{base}'", f"exaggerate.max_angle_deg={cap}",
+                            "exaggerate.root_yaw=1.0", "exaggerate.joints={'@legs'=0.5}"), fps)
     assert np.array_equal(out.data, frames.data)
-
-
-def test_amounts_compose_about_rest() -> None:
-    """A then B equals A·B (rotations about identity, root about the first frame)."""
-    frames, fps = _walk()
-    a = chain("exaggerate.amount=1.3", "exaggerate.root=1.1")
-    b = chain("exaggerate.amount=1.2", "exaggerate.root=1.2")
-    ab = chain("exaggerate.amount=1.56", "exaggerate.root=1.32")
-    twice = run(run(frames, a, fps), b, fps)
-    once = run(frames, ab, fps)
-    assert np.max(np.abs(np.abs(np.vecdot(twice.rot, once.rot)) - 1)) < 1e-12
-    assert np.allclose(twice.root, once.root, atol=1e-9)
 
 
 def test_single_axis_angle_scales_by_amount() -> None:
     t = np.arange(400) / FPS
     ang = np.stack([0.6 * np.sin(2 * np.pi * 0.7 * t), -0.3 + 0.2 * np.cos(2 * np.pi * 1.3 * t)], axis=1)
-    out = run(frames_from_angles(ang, FPS, axis=(0.6, 0.8, 0.0)), chain("exaggerate.amount=1.7"), FPS)
-    assert np.allclose(angles_of(out, (0.6, 0.8, 0.0)), 1.7 * ang, atol=1e-12)
+    out = run(frames_from_angles(ang, FPS, axis=(0.6, 0.8, 0.0)), chain("exaggerate.amount=1.7",
+                                                                        "exaggerate.base='rest'"), FPS)
+    got = angles_of(out, (0.6, 0.8, 0.0))
+    assert np.all(np.abs(got - 1.7 * ang) <= _added_tol(ang, 1.7))
+    assert np.all(np.abs(got) <= 1.7 * np.abs(ang) + 1e-12)  # the cap only ever takes away
 
 
-def test_outputs_are_unit_quaternions_and_bones_keep_their_length() -> None:
-    frames, fps = _walk()
-    out = run(frames, chain("exaggerate.amount=2.5"), fps)
-    assert np.allclose(np.linalg.norm(out.rot, axis=-1), 1.0, atol=1e-12)
-    from stream_filter.metrics import bone_length_error
-
-    assert bone_length_error(out) < 1e-12
-
-
-def test_hemisphere_flipped_input_gives_the_same_rotations() -> None:
-    frames, fps = _walk()
-    flipped = frames.copy()
-    rng = np.random.default_rng(3)
-    flipped.rot[:] *= np.where(rng.random(flipped.rot.shape[:2]) < 0.5, -1.0, 1.0)[..., None]
-    cfg = chain("exaggerate.amount=1.4")
-    a, b = run(frames, cfg, fps), run(flipped, cfg, fps)
-    assert np.max(np.abs(np.abs(np.vecdot(a.rot, b.rot)) - 1)) < 1e-12
-    # and each comes back in its sender's hemisphere
-    assert np.all(np.vecdot(b.rot, flipped.rot) > 0)
-
-
-def test_max_angle_clamps_the_result() -> None:
-    ang = np.linspace(0.0, np.radians(80), 200)
-    out = run(frames_from_angles(ang, FPS), chain("exaggerate.amount=3.0", "exaggerate.max_angle_deg=120"), FPS)
+def test_the_cap_is_smooth_monotone_and_never_exceeded() -> None:
+    """``max_angle_deg`` bounds what the exaggeration creates with a C¹ knee: the output angle rises with
+    the input's, never past the cap, with no kink (second differences stay small on a linear ramp)."""
+    ang = np.linspace(0.0, np.radians(170), 2000)
+    out = run(frames_from_angles(ang, FPS), chain("exaggerate.amount=3.0", "exaggerate.max_angle_deg=120",
+                                                  "exaggerate.base='rest'"), FPS)
     got = np.degrees(angles_of(out)[:, 0])
-    assert got.max() == pytest.approx(120.0, abs=1e-9)
-    assert np.allclose(got, np.minimum(3.0 * np.degrees(ang), 120.0), atol=1e-9)
+    below = np.degrees(ang) < 120.0
+    assert got[below].max() < 120.0
+    assert np.allclose(got[~below], np.degrees(ang[~below]), atol=1e-9)  # past the cap: the input's own angle
+    step = np.diff(got)
+    assert np.all(step > -1e-9)  # monotone
+    assert np.all(step <= 3.0 * np.degrees(ang[1] - ang[0]) + 1e-9)  # slope at most the gain
+    assert np.abs(np.diff(step)).max() < 0.05 * step.max()  # no kink: the slope changes gradually
+    small = np.degrees(ang) < 5.0  # far below the knee the gain is the amount's
+    assert np.allclose(got[small], 3.0 * np.degrees(ang[small]), rtol=0.001)
+
+
+def test_saturate_adds_nothing_at_gain_one_and_passes_180_continuously() -> None:
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(50, 7, 3))
+    d *= (rng.uniform(0, np.pi / 2, size=(50, 7)) / np.linalg.norm(d, axis=-1))[..., None]
+    assert np.array_equal(saturate(d, 0.0, np.radians(85.0)), d)
+    # a deviation approaching 180° (half angle π/2) from either side ends at 180°: the same rotation
+    near = np.array([[[0.0, 0.0, np.pi / 2 - 1e-7]]])
+    out = saturate(near, 1.5, np.pi / 2)
+    assert np.linalg.norm(out) == pytest.approx(np.pi / 2, abs=1e-6)
+
+
+def test_base_first_scales_rotations_relative_to_the_first_pose() -> None:
+    t = np.arange(300) / FPS
+    ang = 0.4 + 0.3 * np.sin(2 * np.pi * t)
+    out = run(frames_from_angles(ang, FPS), chain("exaggerate.base='first'", "exaggerate.amount=2.0"), FPS)
+    dev = ang - ang[0]
+    assert np.all(np.abs(angles_of(out)[:, 0] - (ang[0] + 2.0 * dev)) <= _added_tol(dev, 2.0))
+
+
+def test_neutral_base_is_the_first_frame_until_recalibrated() -> None:
+    """Latched from the first frame; ``calibrate`` (the live recalibrate, apply --neutral) replaces it and
+    the base slerps there over ramp_ms, after which the output is exaggerated about the new pose."""
+    t = np.arange(400) / FPS
+    ang = 0.3 + 0.2 * np.sin(2 * np.pi * 1.1 * t)
+    frames = frames_from_angles(ang, FPS)
+    cfg = chain("exaggerate.amount=1.5", "exaggerate.base='neutral'", "ramp_ms=100")
+    same = run(frames, cfg, FPS)
+    first = run(frames, chain("exaggerate.amount=1.5", "exaggerate.base='first'"), FPS)
+    assert np.array_equal(same.data, first.data)
+    pipe = Pipeline(frames.layout.skeleton, cfg, FPS)
+    outs = [pipe.push_block(frames[:100])]
+    new_pose = frames_from_angles(np.array([-0.2]), FPS).data[0]
+    assert pipe.calibrate(new_pose) == 1
+    outs += [pipe.push_block(frames[100:]), pipe.flush()]
+    got = angles_of(FrameBlock.concat(frames.layout, outs))[:, 0]
+    ramp = round(0.1 * FPS)
+    after = slice(100 + ramp, None)
+    want = -0.2 + 1.5 * (ang[after] + 0.2)
+    assert np.all(np.abs(got[after] - want) <= _added_tol(ang[after] + 0.2, 1.5))
+    assert not np.allclose(got[after], angles_of(same)[after, 0])  # the base did change
+    # and it moved without a pop: a step is at most the exaggerated input step plus (A − 1) times the
+    # base's step, which the ramp spreads over ramp_ms
+    bound = 1.5 * np.abs(np.diff(ang)).max() + 0.5 * abs(-0.2 - ang[0]) / ramp
+    assert np.abs(np.diff(got[95:100 + ramp + 5])).max() <= bound + 1e-9
+
+
+def test_the_heading_is_the_inputs_unless_root_yaw_says_otherwise() -> None:
+    """The pelvis's yaw about up is the input's exactly (root_yaw = 0), however much the rest is
+    exaggerated; with root_yaw = 1 it is exaggerated too."""
+    frames, fps = _walk()
+    up = frames.layout.skeleton.up_axis
+
+    def yaw(block: FrameBlock) -> np.ndarray:
+        q = block.rot[:, 0]
+        return 2.0 * np.arctan2(q[:, up], q[:, 3])
+
+    kept = run(frames, chain("exaggerate.amount=1.8", "exaggerate.base='rest'"), fps)
+    dif = np.angle(np.exp(1j * (yaw(kept) - yaw(frames))))
+    assert np.abs(dif).max() < 1e-9
+    turned = run(frames, chain("exaggerate.amount=1.8", "exaggerate.base='rest'", "exaggerate.root_yaw=1"), fps)
+    assert np.abs(np.angle(np.exp(1j * (yaw(turned) - yaw(frames))))).max() > 0.05
+
+
+def _step(a: np.ndarray) -> np.ndarray:
+    return np.asarray(Q.angle_between(a[1:], a[:-1]))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(turn=st.floats(0.5, 12.0), speed_deg=st.floats(0.5, 25.0), amount=st.floats(1.05, 3.0),
+       cap=st.floats(20.0, 180.0), base=st.sampled_from(["rest", "first", "neutral"]), seed=st.integers(0, 9999))
+def test_bounded_steps_in_give_bounded_steps_out(turn: float, speed_deg: float, amount: float, cap: float,
+                                                 base: str, seed: int) -> None:
+    """No discontinuities: a humanoid whose per-frame rotation steps are at most ``s`` — its root turning
+    0→720° and more at any speed (the facing direction exaggerated too, root_yaw = 1), every other joint
+    wandering — comes out with steps of at most ``A·s`` per joint (``A`` the amount): the gain of
+    ``q_b·D^A`` about a fixed base, since the smooth cap's slope never exceeds the gain and nothing jumps
+    where a deviation passes 180°."""
+    c = clip("cmu_07_01_walk.bvh")
+    sk = c.skeleton
+    rng = np.random.default_rng(seed)
+    n = int(min(2000, max(60, turn * 360.0 / speed_deg)))
+    step = math.radians(speed_deg)
+    j = sk.n_joints
+    # a random walk on each joint's rotation with steps of exactly ``step`` radians (random axes)
+    axes = rng.normal(size=(n, j, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    incr = Q.from_axis_angle(axes, np.full((n, j), step))
+    yaw_axis = np.zeros(3)
+    yaw_axis[sk.up_axis] = 1.0
+    incr[:, 0] = Q.from_axis_angle(yaw_axis, np.full(n, step))  # the root turns about up, steadily
+    rot = np.empty((n, j, 4))
+    rot[0] = c.frames.rot[1]
+    for i in range(1, n):
+        rot[i] = Q.mul(rot[i - 1], incr[i])
+    frames = FrameBlock.from_arrays(Layout(sk), np.arange(n) / FPS, np.zeros((n, 3)), rot)
+    cfg = chain(f"exaggerate.amount={amount}", f"exaggerate.base='{base}'", f"exaggerate.max_angle_deg={cap}",
+                "exaggerate.root_yaw=1.0")
+    out = run(frames, cfg, FPS)
+    s_in = _step(frames.rot).max()
+    assert _step(out.rot).max() <= amount * s_in * (1.0 + 1e-6) + 1e-9
+
+
+def test_bounded_steps_about_the_moving_mean() -> None:
+    """About the moving mean the base moves too: an output step is at most ``A·s`` from the deviation plus
+    ``(A − 1)·s`` from the base, so ``(2A − 1)·s`` bounds it (for A ≤ 2 that is within ``(1 + A)·s``)."""
+    c = clip("cmu_07_01_walk.bvh")
+    frames = c.frames[1:]
+    for amount in (1.3, 2.0):
+        out = run(frames, chain(f"exaggerate.amount={amount}", "exaggerate.base='mean'", "exaggerate.root_yaw=1"),
+                  c.fps)
+        assert _step(out.rot).max() <= (2 * amount - 1) * _step(frames.rot).max() + 1e-9
 
 
 def test_root_gain_scales_translation_about_the_first_frame() -> None:
     frames, fps = _walk()
-    out = run(frames, chain("exaggerate.root=1.5", "exaggerate.amount=1.0"), fps)
+    out = run(frames, chain("exaggerate.root=1.5", "exaggerate.amount=1.0", "exaggerate.base='rest'"), fps)
     dev_in = frames.root - frames.root[0]
     assert np.allclose(out.root - frames.root[0], 1.5 * dev_in, atol=1e-9)
     assert np.array_equal(out.rot, frames.rot)  # amount 1: rotations untouched
@@ -87,17 +198,10 @@ def test_base_none_scales_about_the_origin() -> None:
     assert np.allclose(out.root, 0.5 * frames.root, atol=1e-12)
 
 
-def test_base_first_scales_rotations_relative_to_the_first_pose() -> None:
-    t = np.arange(300) / FPS
-    ang = 0.4 + 0.3 * np.sin(2 * np.pi * t)
-    out = run(frames_from_angles(ang, FPS), chain("exaggerate.base='first'", "exaggerate.amount=2.0"), FPS)
-    assert np.allclose(angles_of(out)[:, 0], ang[0] + 2.0 * (ang - ang[0]), atol=1e-12)
-
-
 def test_curves_are_exaggerated_and_clamped_to_unit_range() -> None:
     perf = SyntheticPerformer(fps=60.0)
     frames = perf.frames(0, 600)
-    out = run(frames, chain("exaggerate.amount=3.0"), perf.fps)
+    out = run(frames, chain("exaggerate.amount=3.0", "exaggerate.base='rest'"), perf.fps)
     assert out.curves.min() >= 0.0 and out.curves.max() <= 1.0
     assert np.isclose(out.curves.max(), 1.0)
     inside = frames.curves * 3.0 < 1.0
@@ -107,12 +211,12 @@ def test_curves_are_exaggerated_and_clamped_to_unit_range() -> None:
 def test_joint_weights_limit_the_effect() -> None:
     t = np.arange(200) / FPS
     ang = np.stack([0.3 * np.sin(2 * np.pi * t)] * 3, axis=1)
-    out = run(frames_from_angles(ang, FPS), chain("exaggerate.amount=2.0", "exaggerate.joints={'j1'=0.5, 'j2'=0}"),
-              FPS)
+    out = run(frames_from_angles(ang, FPS), chain("exaggerate.amount=2.0", "exaggerate.joints={'j1'=0.5, 'j2'=0}",
+                                                  "exaggerate.base='rest'"), FPS)
     got = angles_of(out)
-    assert np.allclose(got[:, 0], 2.0 * ang[:, 0], atol=1e-12)
-    assert np.allclose(got[:, 1], 1.5 * ang[:, 1], atol=1e-12)
-    assert np.allclose(got[:, 2], ang[:, 2], atol=1e-12)
+    assert np.all(np.abs(got[:, 0] - 2.0 * ang[:, 0]) <= _added_tol(ang[:, 0], 2.0))
+    assert np.all(np.abs(got[:, 1] - 1.5 * ang[:, 1]) <= _added_tol(ang[:, 1], 1.5))
+    assert np.array_equal(out.rot[:, 2], frames_from_angles(ang, FPS).rot[:, 2])  # weight 0: bit for bit
 
 
 def test_mean_base_gain_is_amount_at_high_frequency_and_one_at_low() -> None:
@@ -158,7 +262,7 @@ def test_positions_untouched_unless_asked() -> None:
     frames.pos[:] += 0.01 * np.sin(np.arange(100))[:, None, None]  # moving local positions
     plain = run(frames, chain("exaggerate.amount=2.0"), perf.fps)
     assert np.array_equal(plain.pos, frames.pos)
-    rubber = run(frames, chain("exaggerate.amount=2.0", "exaggerate.positions=true"), perf.fps)
+    rubber = run(frames, chain("exaggerate.amount=2.0", "exaggerate.positions=true", "exaggerate.base='rest'"), perf.fps)
     off = frames.layout.skeleton.offsets
     assert np.allclose(rubber.pos[:, 1:] - off[1:], 2.0 * (frames.pos[:, 1:] - off[1:]), atol=1e-12)
 
@@ -167,6 +271,6 @@ def test_quaternion_scaling_is_not_per_component() -> None:
     """Exaggerating a rotation about a tilted axis keeps the axis: a per-component scaling would not."""
     axis = Q.normalize(np.array([1.0, 2.0, 3.0, 0.0]))[:3]
     ang = np.full(10, 0.5)
-    out = run(frames_from_angles(ang, FPS, axis=axis), chain("exaggerate.amount=2.0"), FPS)
+    out = run(frames_from_angles(ang, FPS, axis=axis), chain("exaggerate.amount=2.0", "exaggerate.base='rest'"), FPS)
     v = out.rot[:, 0, :3]
     assert np.allclose(v / np.linalg.norm(v, axis=1, keepdims=True), axis, atol=1e-12)

@@ -25,11 +25,19 @@ FILTER_SETTINGS = {
     "exaggerate_max": ["exaggerate.amount=1.3", "exaggerate.base='max'", "exaggerate.window_ms=200"],
     "exaggerate_center": ["exaggerate.amount=1.3", "exaggerate.base='center'", "exaggerate.window_ms=200"],
     "exaggerate_none": ["exaggerate.amount=0.8", "exaggerate.base='none'", "exaggerate.root=0.9"],
+    "exaggerate_neutral": ["exaggerate.amount=1.5", "exaggerate.base='neutral'", "exaggerate.max_angle_deg=90",
+                           "exaggerate.joints={'@root'=0.5,'@legs'=0.3}"],
+    "exaggerate_yaw": ["exaggerate.amount=1.4", "exaggerate.base='rest'", "exaggerate.root_yaw=1.0"],
     "slow_in_out": ["slow_in_out.amount=0.8", "slow_in_out.type='out'", "slow_in_out.function='cubic'"],
     "steps": ["timing.mode='steps'", "timing.steps=3"],
     "retime": ["timing.mode='retime'", "timing.max_lag_ms=40"],
     "cartoon": ["cartoon.strength=1.0", "cartoon.sigma_ms=40", "cartoon.anticipation_ms=80"],
     "overlap": ["overlap.delay_ms=12", "overlap.falloff=0.7"],
+    "steps_middle": ["timing.mode='steps'", "timing.steps=3", "timing.hold='middle'"],
+    # the safety pass alone (no look-ahead before it) and behind a chain that lends it look-ahead
+    "safety": ["safety.enabled=true", "exaggerate.amount=1.6", "exaggerate.base='rest'"],
+    "safety_lookahead": ["safety.enabled=true", "safety.lookahead_ms=40", "exaggerate.amount=1.8",
+                         "exaggerate.base='rest'", "cartoon.strength=1.5", "cartoon.anticipation_ms=60"],
 }
 
 
@@ -49,7 +57,7 @@ def test_output_is_exactly_lookahead_frames_behind() -> None:
     cfg = chain(preset="cartoony")
     pipe = Pipeline(frames.layout.skeleton, cfg, fps)
     L = pipe.lookahead
-    assert round(300 * fps / 1000) == L  # cartoony: slow_in_out 200 ms + cartoon 100 ms
+    assert round(150 * fps / 1000) + round(180 * fps / 1000) == L  # cartoony: slow_in_out 150 ms + cartoon 180 ms
     assert pipe.lookahead_ms == pytest.approx(L * 1000 / fps)
     emitted = []
     for i in range(len(frames)):

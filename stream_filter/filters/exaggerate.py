@@ -72,7 +72,7 @@ class Exaggerate(Filter):
     PARAMS = (
         Param("amount", "float", 1.0, lo=0.0, hi=5.0, doc="gain on each joint's deviation from the base"),
         Param(
-            "base", "choice", "mean", choices=("mean", "neutral", "first", "rest", "min", "max", "center", "none"),
+            "base", "choice", "neutral", choices=("neutral", "mean", "first", "rest", "min", "max", "center", "none"),
             live=False, doc="what the deviation is measured from: mean = the recent motion, neutral = a pose "
                             "latched at calibration (recalibrate, apply --neutral), rest = identity rotations",
         ),

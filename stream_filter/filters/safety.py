@@ -430,7 +430,9 @@ class Safety(Filter):
         if "hinges" not in self.off:
             u, low = self._hinge_vectors(self.ctx.layout.rot_view(rows), m)
             c = cross(u, low)
-            acc = self._axis_sum + np.cumsum(c, axis=0)  # (n, 4, 3): running Σ upper × lower
+            # (n, 4, 3): running Σ upper × lower, summed one frame after another from the carried state (so
+            # a block adds in the same order as frame-at-a-time processing)
+            acc = np.cumsum(np.concatenate([self._axis_sum[None], c]), axis=0)[1:]
             self._axis_sum = acc[-1].copy()
             axis = _unit(acc)
             flex = np.arctan2(np.vecdot(c, axis), np.vecdot(u, low))
