@@ -1,0 +1,172 @@
+"""The body-safety pass: feet pinned by IK on a walk with known contacts, hinges in range, arms out of the
+body, the heading kept, rigs it cannot map, and the primitives it is built from."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from conftest import clip
+from helpers import chain, chain_skeleton, frames_from_angles, run
+from scipy.spatial.transform import Rotation
+
+from stream_filter import quat as Q
+from stream_filter.filters.safety import cross, fk_transforms, FkPlan, quat_of, rotmats, two_bone_ik
+from stream_filter.metrics import bone_length_error, body_reference, forward_kinematics
+from stream_filter.pose import FrameBlock, Layout
+from stream_filter.rig import map_rig
+
+FPS = 120.0
+
+
+# -- primitives ---------------------------------------------------------------------------------------------
+def test_primitives_agree_with_scipy() -> None:
+    rng = np.random.default_rng(2)
+    q = Q.normalize(rng.normal(size=(200, 4)))
+    assert np.allclose(rotmats(q), Rotation.from_quat(q).as_matrix(), atol=1e-12)
+    back = quat_of(Rotation.from_quat(q).as_matrix())
+    assert np.allclose(np.abs(np.vecdot(back, q)), 1.0, atol=1e-12)  # the same rotation, any angle
+    a, b = rng.normal(size=(2, 50, 3))
+    assert np.allclose(cross(a, b), np.cross(a, b), atol=1e-12)
+
+
+def test_pointer_doubling_kinematics_equals_the_level_walk() -> None:
+    c = clip("cmu_13_26_direct_traffic_wave.bvh")
+    frames = c.frames[:50]
+    pos, _ = forward_kinematics(frames)
+    sk = frames.layout.skeleton
+    m = fk_transforms(frames.rot, frames.root, FkPlan(sk.parents, sk.offsets, sk.unit_m))
+    assert np.allclose(m[..., :3, 3], pos * sk.unit_m, atol=1e-9)
+
+
+def test_two_bone_ik_reaches_with_the_bone_lengths_and_bends_about_the_axis() -> None:
+    rng = np.random.default_rng(4)
+    hip = rng.normal(size=(100, 3))
+    target = hip + rng.normal(size=(100, 3)) * 0.3
+    bend = np.cross(target - hip, rng.normal(size=(100, 3)))
+    bend /= np.linalg.norm(bend, axis=-1, keepdims=True)
+    a, b = np.full(100, 0.45), np.full(100, 0.42)
+    knee, ankle = two_bone_ik(hip, a, b, target, bend)
+    reach = np.linalg.norm(target - hip, axis=-1)
+    ok = (reach < 0.87 - 1e-6) & (reach > 0.03 + 1e-6)
+    assert np.allclose(ankle[ok], target[ok], atol=1e-9)
+    assert np.allclose(np.linalg.norm(knee - hip, axis=-1), a)
+    assert np.allclose(np.linalg.norm(ankle - knee, axis=-1), b)
+    flex = np.vecdot(np.cross(knee - hip, ankle - knee), bend)  # positive about the hinge axis
+    assert np.all(flex[ok] > 0)
+
+
+# -- a synthetic walk with known contacts -------------------------------------------------------------------
+def _synthetic_walk(seconds: float = 4.0) -> tuple[FrameBlock, np.ndarray]:
+    """The CMU skeleton walking in a straight line along its forward axis, its pelvis bobbing: each foot
+    alternately planted at a known point on the floor (flat, the foot's rest orientation) for 60% of a
+    1.2 s stride and swung in an arc to the next. Leg angles from an independent planar solve (law of
+    cosines, scipy's align_vectors for the bone rotations). Returns the frames and the per-frame, per-foot
+    "planted" flags."""
+    c = clip("cmu_07_01_walk.bvh")
+    sk = c.skeleton
+    rig = map_rig(sk)
+    n = int(seconds * FPS)
+    t = np.arange(n) / FPS
+    rest = np.zeros((sk.n_joints, 3))  # rest positions relative to the root joint
+    for i, p in enumerate(sk.parents):
+        rest[i] = sk.offsets[i] + (rest[p] if p >= 0 else 0.0)
+    fwd = np.asarray(rig.forward)
+    up = np.zeros(3)
+    up[sk.up_axis] = 1.0
+    u = sk.unit_m
+    stride, period, stance = 0.6 / u, 1.2, 0.6
+    rot = np.zeros((n, sk.n_joints, 4))
+    rot[..., 3] = 1.0
+    # the pelvis 7 cm below its rest height, bobbing ±1.5 cm, moving forward one stride per period
+    root = np.outer(stride * t / period, fwd) + np.outer((-0.07 + 0.015 * np.cos(4 * np.pi * t / period)) / u, up)
+    planted = np.zeros((n, 2), dtype=bool)
+    for k, side in enumerate(("left", "right")):
+        th, kn, an = rig[f"{side}_thigh"], rig[f"{side}_shin"], rig[f"{side}_foot"]
+        off_k, off_a = sk.offsets[kn].copy(), sk.offsets[an].copy()
+        a, b = np.linalg.norm(off_k), np.linalg.norm(off_a)
+        phase = (t / period + 0.5 * k) % 1.0
+        cycle = np.floor(t / period + 0.5 * k)
+        plant_at = (cycle - 0.5 * k + 0.3) * stride  # the hip passes from 0.3 stride behind it to 0.3 ahead
+        on = phase < stance
+        planted[:, k] = on
+        s = np.clip((phase - stance) / (1 - stance), 0, 1)
+        along = np.where(on, plant_at, plant_at + stride * (3 * s**2 - 2 * s**3))
+        lift = np.where(on, 0.0, 0.15 / u * np.sin(np.pi * s))
+        lateral = rest[an] - (rest[an] @ fwd) * fwd - (rest[an] @ up) * up
+        ankle = lateral + np.outer(along, fwd) + np.outer(rest[an] @ up + lift, up)  # the floor: its rest height
+        hip = root + rest[th]
+        d = np.linalg.norm(ankle - hip, axis=1)
+        assert np.all(d < a + b), "the synthetic pelvis must let the legs reach"
+        cos_a = (a * a + d * d - b * b) / (2 * a * d)
+        along_leg = (ankle - hip) / d[:, None]
+        side_v = np.cross(along_leg, np.cross(fwd, along_leg))  # the knee goes forward
+        side_v /= np.linalg.norm(side_v, axis=1, keepdims=True)
+        knee = hip + a * (cos_a[:, None] * along_leg + np.sqrt(1 - cos_a**2)[:, None] * side_v)
+        for i in range(n):
+            r_th, _ = Rotation.align_vectors([knee[i] - hip[i]], [off_k])
+            r_shin_world, _ = Rotation.align_vectors([ankle[i] - knee[i]], [r_th.apply(off_a)])
+            rot[i, th] = r_th.as_quat()
+            rot[i, kn] = (r_th.inv() * r_shin_world * r_th).as_quat()
+            rot[i, an] = (r_shin_world * r_th).inv().as_quat()  # the foot keeps its rest (flat) orientation
+    frames = FrameBlock.from_arrays(Layout(sk), t, root, rot)
+    return frames, planted
+
+
+def test_planted_feet_stay_within_5_mm_and_bones_keep_their_length() -> None:
+    """Exaggerated hard (legs and pelvis included, about the rest pose) the legs swing wildly; with the
+    safety pass the planted ankles stay where the walk planted them."""
+    frames, planted = _synthetic_walk()
+    sk = frames.layout.skeleton
+    rig = map_rig(sk)
+    cfg = chain("exaggerate.amount=1.8", "exaggerate.base='rest'", "safety.enabled=true")
+    loose = run(frames, chain("exaggerate.amount=1.8", "exaggerate.base='rest'"), FPS)
+    out = run(frames, cfg, FPS)
+    p_in, p_out, p_loose = (forward_kinematics(b)[0] * sk.unit_m for b in (frames, out, loose))
+    for k, side in enumerate(("left", "right")):
+        a = rig[f"{side}_foot"]
+        on = planted[:, k]
+        err = np.linalg.norm(p_out[on, a] - p_in[on, a], axis=-1)
+        assert err.max() < 0.005, (side, err.max())
+        assert np.linalg.norm(p_loose[on, a] - p_in[on, a], axis=-1).max() > 0.05  # it had work to do
+    assert bone_length_error(out) < 1e-9
+
+
+# -- hinges, arms, heading ----------------------------------------------------------------------------------
+def test_hinges_stay_in_the_inputs_range_and_arms_out_of_the_body() -> None:
+    """The issue's broken look — exaggeration about the T-pose rest, which folds elbows and pushes hanging
+    arms through the torso — made body-safe: the measures' hyperextension, fold-over and torso contact are
+    the input's."""
+    c = clip("cmu_02_05_punch_strike.bvh")
+    frames = c.frames[1:]
+    ref = body_reference(frames, c.fps, drop_first=False)
+    bad = ref.report(run(frames, chain("exaggerate.amount=1.6", "exaggerate.base='rest'"), c.fps))
+    good = ref.report(run(frames, chain("exaggerate.amount=1.6", "exaggerate.base='rest'", "safety.enabled=true"),
+                          c.fps))
+    assert bad.torso_contact.output > 0.2 and good.torso_contact.output <= good.torso_contact.input + 0.01
+    assert good.fold_over.output <= good.fold_over.input + 0.01
+    assert good.hyperextension.output <= good.hyperextension.input + 0.01
+    assert good.heading_error_deg.output < 1e-6
+
+
+def test_a_rig_it_cannot_map_turns_the_pass_off_and_says_so(caplog: pytest.LogCaptureFixture) -> None:
+    t = np.arange(100) / FPS
+    frames = frames_from_angles(np.stack([0.3 * np.sin(t)] * 4, 1), FPS, skeleton=chain_skeleton(4))
+    cfg = chain("safety.enabled=true", "exaggerate.amount=1.5", "exaggerate.base='rest'")
+    from stream_filter.pipeline import Pipeline
+
+    with caplog.at_level(logging.INFO, logger="stream_filter.safety"):
+        pipe = Pipeline(frames.layout.skeleton, cfg, FPS)
+    desc = pipe.filter("safety").describe()  # type: ignore[attr-defined]
+    assert desc["on"] == [] and set(desc["off"]) == {"heading", "hinges", "feet", "self_contact"}
+    assert sum("off on this skeleton" in r.getMessage() for r in caplog.records) == 4  # once each, at build
+    out = run(frames, cfg, FPS)
+    plain = run(frames, chain("exaggerate.amount=1.5", "exaggerate.base='rest'"), FPS)
+    assert np.array_equal(out.data, plain.data)  # nothing guessed: the pass leaves the pose alone
+
+
+def test_disabled_the_pass_is_the_identity() -> None:
+    c = clip("cmu_07_01_walk.bvh")
+    out = run(c.frames, chain("safety.enabled=false"), c.fps)
+    assert np.array_equal(out.data, c.frames.data)
