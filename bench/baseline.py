@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from stream_filter import quat as Q
 from stream_filter.easing import easing_scalar
 from stream_filter.filters import FILTERS
-from stream_filter.filters.base import Filter, FilterContext
+from stream_filter.filters.base import Filter, FilterContext, saturated_power
 from stream_filter.filters.cartoon import Cartoon
 from stream_filter.filters.exaggerate import Exaggerate
 from stream_filter.filters.overlap import Overlap
@@ -43,7 +43,7 @@ class NumpyKernels:
 
     @staticmethod
     def power(q: F64, a: float, max_half: float) -> F64:
-        return Q.power(q, a, max_half)
+        return saturated_power(q[None, None], a - 1.0, max_half)[0, 0]
 
     @staticmethod
     def slerp(a: F64, b: F64, t: float) -> F64:
@@ -73,7 +73,10 @@ class MathKernels:
     def power(q: F64, a: float, max_half: float) -> Quat:
         qx, qy, qz, qw = (float(v) for v in q)
         nv = math.sqrt(qx * qx + qy * qy + qz * qz)
-        half = min(math.atan2(nv, abs(qw)) * a, max_half)
+        h = math.atan2(nv, abs(qw))
+        k = a - 1.0  # the smooth cap of filters.base.saturate, one angle at a time
+        room = max(max_half - h, 0.0) ** 2 / (2.0 * max_half)
+        half = h * (1.0 + k * room / max(((k * h) ** 4 + room**4) ** 0.25, 1e-300) if k > 0 else a)
         s = math.sin(half) / (nv + 1e-300)
         if qw < 0:
             s = -s
@@ -144,8 +147,9 @@ class LoopExaggerate(Exaggerate):
     K: ClassVar[Any] = NumpyKernels
 
     def process(self, data: F64, start: int, n: int) -> F64:
-        if self.base != "rest" or self.rest_rot is not None or float(self.ramps["root"].current) != 1.0:
-            raise NotImplementedError("the loop baseline covers base = rest, root gain 1")
+        if self.base != "rest" or float(self.ramps["root"].current) != 1.0 or len(self.heading) and any(
+                _weights(self)[j] != 0.0 for j in self.heading):
+            raise NotImplementedError("the loop baseline covers base = rest, root gain 1, the root at weight 0")
         x = self.center(data, n)
         out = x.copy()
         amount = float(self.ramps["amount"].current)
@@ -155,7 +159,8 @@ class LoopExaggerate(Exaggerate):
         curve_w = [float(w) for w in self.weights.value[lay.n_joints :]]
         for i in range(n):
             for j, wj in enumerate(_weights(self)):
-                rot[i, j] = self.K.power(rot[i, j], 1.0 + wj * (amount - 1.0), max_half)
+                if wj != 0.0:  # weight 0 keeps the input's rotation
+                    rot[i, j] = self.K.power(rot[i, j], 1.0 + wj * (amount - 1.0), max_half)
             for c, wc in enumerate(curve_w):  # curves about 0, clamped to [0, 1]
                 col = lay.curves.start + c
                 out[i, col] = min(max((1.0 + wc * (amount - 1.0)) * float(x[i, col]), 0.0), 1.0)

@@ -21,6 +21,15 @@ from .baseline import loop_filters
 from .run import Context, Row, median_us, suite, temp_path
 
 LONG_CLIP = "cmu_13_26_direct_traffic_wave.bvh"
+#: the cartoony chain as it was before issue 10 (exaggeration about the rest pose, no safety pass), over the
+#: neutral preset: the baseline of the safety pass's cost goal, and what the per-joint loops implement (the
+#: root at weight 0, where the loops leave it)
+PREVIOUS_CARTOONY = [
+    "exaggerate.amount=1.3", "exaggerate.base='rest'", "exaggerate.max_angle_deg=170",
+    "exaggerate.joints={'@legs'=0.5,'@root'=0}", "slow_in_out.amount=0.6", "slow_in_out.max_segment_ms=200",
+    "cartoon.strength=0.8", "cartoon.sigma_ms=40", "cartoon.anticipation_ms=100", "cartoon.joints={'@legs'=0.3}",
+    "overlap.delay_ms=10", "overlap.falloff=0.8", "overlap.joints={'@legs'=0.0}",
+]
 
 
 def _per_frame_ns(pipe: Pipeline, frames: FrameBlock, warm: int, count: int) -> tuple[list[int], list[FrameBlock]]:
@@ -60,37 +69,45 @@ def _frames_for(name: str, ctx: Context, n: int) -> tuple[FrameBlock, float]:
 def chain_cost(ctx: Context) -> list[Row]:
     rows: list[Row] = []
     cfg = load_config(preset="cartoony")
+    previous = load_config(preset="neutral", sets=PREVIOUS_CARTOONY)
+    unsafe = load_config(preset="cartoony", sets=["safety.enabled=false"])
     count = 800 if ctx.quick else 3000
     loop_count = {"numpy": 30 if ctx.quick else 150, "math": 60 if ctx.quick else 300}
     warm = 200
     for skel, label in (("cmu31", "31-joint CMU"), ("human55", "55-joint humanoid")):
         frames, fps = _frames_for(skel, ctx, warm + count)
         sk = frames.layout.skeleton
-        # the vectorised chain on many frames (best of three passes of the median)
-        meds = []
+        # the vectorised chains on many frames, interleaved (best of three passes of the median each)
+        meds: dict[str, list[float]] = {"new": [], "previous": [], "unsafe": []}
         for _ in range(1 if ctx.quick else 3):
-            ns, _ = _per_frame_ns(Pipeline(sk, cfg.chain, fps), frames, warm, count)
-            meds.append(median_us(ns))
-        vec_us = min(meds)
+            for key, c in (("new", cfg), ("previous", previous), ("unsafe", unsafe)):
+                ns, _ = _per_frame_ns(Pipeline(sk, c.chain, fps), frames, warm, count)
+                meds[key].append(median_us(ns))
+        vec_us, prev_us, unsafe_us = min(meds["new"]), min(meds["previous"]), min(meds["unsafe"])
         rows.append(Row("chain", f"cartoony chain per frame, {label}", vec_us, "us",
                         goal="<= 100 us", ok=vec_us <= 100.0,
-                        note=f"median of {count} single-frame pushes, best of {len(meds)} passes: "
-                             + ", ".join(f"{m:.1f}" for m in meds)))
+                        note=f"median of {count} single-frame pushes, best of {len(meds['new'])} passes: "
+                             + ", ".join(f"{m:.1f}" for m in meds["new"])))
+        ratio = vec_us / prev_us
+        rows.append(Row("chain", "  vs the previous cartoony (about the rest pose, no safety pass)", ratio, "x",
+                        baseline="previous cartoony", baseline_value=prev_us, ratio=ratio, goal="<= 1.5x",
+                        ok=ratio <= 1.5, note=f"previous {prev_us:.1f} us; cartoony without its safety pass "
+                                              f"{unsafe_us:.1f} us (the pass: {vec_us - unsafe_us:.1f} us)"))
         for kind, what in (("numpy", "per-joint Python loop (numpy per joint)"),
                            ("math", "per-joint Python loop (plain-float math)")):
-            # correctness first: the loop must produce the same frames as the vectorised chain
+            # correctness first: the loop must produce the same frames as the vectorised chain it mirrors
             n_loop = loop_count[kind]
-            loop_ns, loop_out = _per_frame_ns(Pipeline(sk, cfg.chain, fps, registry=loop_filters(kind)),
+            loop_ns, loop_out = _per_frame_ns(Pipeline(sk, previous.chain, fps, registry=loop_filters(kind)),
                                               frames, warm, n_loop)
-            check = Pipeline(sk, cfg.chain, fps)
+            check = Pipeline(sk, previous.chain, fps)
             ref = FrameBlock.concat(frames.layout, [check.push_block(frames[i : i + 1]) for i in range(warm + n_loop)])
             got = FrameBlock.concat(frames.layout, loop_out)
             same = len(got) == len(ref) and bool(np.allclose(got.data, ref.data, rtol=0, atol=1e-9))
             loop_us = median_us(loop_ns)
-            ratio = loop_us / vec_us
+            ratio = loop_us / prev_us
             goal = ">= 20x" if kind == "numpy" else None
-            rows.append(Row("chain", f"  vs {what}", ratio, "x", baseline=f"loop/{kind}", baseline_value=loop_us,
-                            ratio=ratio, goal=goal, ok=(ratio >= 20.0) if goal else None,
+            rows.append(Row("chain", f"  previous cartoony vs {what}", ratio, "x", baseline=f"loop/{kind}",
+                            baseline_value=loop_us, ratio=ratio, goal=goal, ok=(ratio >= 20.0) if goal else None,
                             note=f"loop median {loop_us:.0f} us over {n_loop} frames; same output: {same}"))
         neutral = load_config(preset="neutral")
         ns, _ = _per_frame_ns(Pipeline(sk, neutral.chain, fps), frames, warm, count // 2)

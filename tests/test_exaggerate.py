@@ -262,7 +262,8 @@ def test_positions_untouched_unless_asked() -> None:
     frames.pos[:] += 0.01 * np.sin(np.arange(100))[:, None, None]  # moving local positions
     plain = run(frames, chain("exaggerate.amount=2.0"), perf.fps)
     assert np.array_equal(plain.pos, frames.pos)
-    rubber = run(frames, chain("exaggerate.amount=2.0", "exaggerate.positions=true", "exaggerate.base='rest'"), perf.fps)
+    rubber = run(frames, chain("exaggerate.amount=2.0", "exaggerate.positions=true", "exaggerate.base='rest'"),
+                 perf.fps)
     off = frames.layout.skeleton.offsets
     assert np.allclose(rubber.pos[:, 1:] - off[1:], 2.0 * (frames.pos[:, 1:] - off[1:]), atol=1e-12)
 

@@ -4,6 +4,7 @@ clip, offline and live; its lag is what it declares; cartoony stylises; the same
 
 from __future__ import annotations
 
+import itertools
 from functools import cache
 from pathlib import Path
 
@@ -79,7 +80,7 @@ def _anticipation_overshoot(c: BvhClip, out: FrameBlock) -> tuple[float, float]:
         ho = (ko.at(f"{side}_hand") - ko.at("pelvis")) @ ko.up
         v = np.diff(hi)
         turns = np.flatnonzero(np.sign(v[1:]) != np.sign(v[:-1])) + 1
-        for a, b in zip(turns[:-1], turns[1:], strict=True):
+        for a, b in itertools.pairwise(turns):
             amp = hi[b] - hi[a]
             if abs(amp) < 0.15:
                 continue

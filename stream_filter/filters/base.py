@@ -285,8 +285,8 @@ def saturate(d: F64, k: Any, cap_half: Any) -> F64:
 
         g = k·h·u / ((k·h)⁴ + u⁴)^¼
 
-    So ``g ≈ k·h`` far below the cap (within 1% up to a third of it); ``h + g < c`` below it and ``g = 0`` from it on: the exaggeration never
-    pushes an angle past the cap, and deviations the input already has beyond it pass unchanged (the cap
+    So ``g = k·h·(1 + (k·h/u)⁴)^(−¼) ≈ k·h`` far below the cap; ``h + g < c`` below it and ``g = 0`` from it
+    on: the exaggeration never pushes an angle past the cap, and deviations the input already has beyond it pass unchanged (the cap
     is on what the filter *adds*). ``g`` is C¹ in ``h`` (``u`` and ``u'`` vanish at ``c``), the output angle
     is monotone with slope in ``[0, 1 + k]``, and at a deviation of 180° (where the log map's axis flips)
     nothing is added, so the output is continuous through the flip. ``k = 0`` adds exactly nothing, which

@@ -324,7 +324,7 @@ class Exaggerate(Filter):
             dev = Q.log_canonical(yaw if yaw_b is None else Q.mul_conj(yaw_b, yaw))
             yaw_x = Q.exp(saturate(dev, g.a_yaw - 1.0, g.cap_half))
             yaw = yaw_x if yaw_b is None else Q.mul(yaw_b, yaw_x)
-        twist, swing = _split(tilt_x, self._up)
+        _, swing = _split(tilt_x, self._up)
         out = Q.mul(yaw, swing)
         same = (g.a_tilt == 1.0) & (g.a_yaw == 1.0)
         return np.where(same[..., None], q, out)

@@ -325,7 +325,9 @@ class Safety(Filter):
         up = np.zeros(3)
         up[sk.up_axis] = 1.0
         self.up = up
-        both = lambda *roles: tuple(f"{s}_{r}" for s in SIDES for r in roles)  # noqa: E731
+        def both(*roles: str) -> tuple[str, ...]:
+            return tuple(f"{s}_{r}" for s in SIDES for r in roles)
+
         needs = {
             "heading": ("pelvis",),
             "hinges": both("thigh", "shin", "foot", "upper_arm", "forearm", "hand"),
