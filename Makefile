@@ -46,7 +46,10 @@ bench: $(STAMP)
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache .hypothesis
 
-# regenerate the generated blocks of the docs (the tests fail when they drift)
+# regenerate the generated blocks of the docs (the tests fail when they drift) and the filmstrips (PNG, with
+# the docs extra: matplotlib)
 docs: $(STAMP)
+	@$(BIN)/python -c 'import matplotlib' 2>/dev/null || $(BIN)/pip install --quiet -e '.[docs]'
 	$(BIN)/python -m stream_filter.reference --write docs/FILTERS.md
 	$(BIN)/python -m stream_filter.quality --write docs/QUALITY.md
+	$(BIN)/python -m stream_filter.filmstrip --write docs/filmstrips

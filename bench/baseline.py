@@ -147,8 +147,8 @@ class LoopExaggerate(Exaggerate):
     K: ClassVar[Any] = NumpyKernels
 
     def process(self, data: F64, start: int, n: int) -> F64:
-        if self.base != "rest" or float(self.ramps["root"].current) != 1.0 or len(self.heading) and any(
-                _weights(self)[j] != 0.0 for j in self.heading):
+        if self.base != "rest" or float(self.ramps["root"].current) != 1.0 or (len(self.heading) and any(
+                _weights(self)[j] != 0.0 for j in self.heading)):
             raise NotImplementedError("the loop baseline covers base = rest, root gain 1, the root at weight 0")
         x = self.center(data, n)
         out = x.copy()

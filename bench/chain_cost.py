@@ -115,9 +115,9 @@ def chain_cost(ctx: Context) -> list[Row]:
                         note="pipeline and buffering overhead with every filter idle"))
     # the floor: what a frame costs whatever the skeleton (numpy calls and interpreter work per stage)
     tiny = _tiny_frames(warm + count)
-    meds = [median_us(_per_frame_ns(Pipeline(tiny.layout.skeleton, cfg.chain, 120.0), tiny, warm, count)[0])
+    tiny_meds = [median_us(_per_frame_ns(Pipeline(tiny.layout.skeleton, cfg.chain, 120.0), tiny, warm, count)[0])
             for _ in range(1 if ctx.quick else 3)]
-    rows.append(Row("chain", "cartoony chain per frame, 2-joint skeleton (the fixed cost)", min(meds), "us",
+    rows.append(Row("chain", "cartoony chain per frame, 2-joint skeleton (the fixed cost)", min(tiny_meds), "us",
                     note="what a frame costs with almost no per-joint work: the rest of the rows above is "
                          "this plus a fraction of a microsecond per joint"))
     return rows

@@ -114,7 +114,8 @@ def _describe(cfg: Config) -> str:
     lines = [f"configuration {cfg.source}" + (f" (preset {cfg.preset})" if cfg.preset else "")]
     lines.append("chain: " + " -> ".join(chain.order))
     budget = "auto" if chain.lookahead_ms is None else f"{chain.lookahead_ms:g} ms budget"
-    lines.append(f"look-ahead: {sum(needs.values())} ms ({budget}); ramp {chain.ramp_ms:g} ms")
+    lines.append(f"look-ahead: {sum(needs.values())} ms ({budget}); declared lag {chain.declared_lag_ms():.0f} ms; "
+                 f"ramp {chain.ramp_ms:g} ms")
     for name in chain.order:
         params = chain.filters[name]
         shown = ", ".join(f"{k}={v}" for k, v in params.items() if k != "joints" or v)

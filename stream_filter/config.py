@@ -98,6 +98,11 @@ class ChainConfig:
     def total_lookahead_ms(self) -> int:
         return sum(self.needs_ms().values())
 
+    def declared_lag_ms(self) -> float:
+        """The chain's total lag by design: its look-ahead plus what filters delay on purpose (overlap's
+        follow-through, steps holding their first pose; see ``Filter.lag_ms_for``)."""
+        return self.total_lookahead_ms() + sum(FILTERS[n].lag_ms_for(self.filters[n]) for n in self.order)
+
     def params(self, name: str) -> Mapping[str, Any]:
         return self.filters[name]
 

@@ -8,7 +8,8 @@ and never half-applied. Commands (JSON objects; ``performer`` omitted or ``"*"``
 * ``{"op": "preset", "performer": P, "name": "subtle"}`` — switch style; parameters that need no rebuild
   ramp, a chain whose look-ahead or order differs rebuilds the performer's pipeline (it warms up again);
 * ``{"op": "bypass", "performer": P, "on": true}`` — A/B: output the raw input (stages keep running);
-* ``{"op": "recalibrate", "performer": P}`` — take the current pose as the ``rest`` base of exaggeration;
+* ``{"op": "recalibrate", "performer": P}`` — take the latest pose as the performer's neutral pose (the
+  ``neutral`` base of exaggeration, every preset's);
 * ``{"op": "list"}`` — performers, their state, chain, parameters, look-ahead, latency and counters;
 * ``{"op": "describe"}`` — every filter's parameter specs (range, unit, live or structural) and the presets.
 

@@ -21,8 +21,8 @@ from .docgen import replace_block
 from .metrics import BodyReport, body_reference, criteria_failed, passes, quality_report, stylises
 from .offline import ApplyResult, apply_clip
 
-__all__ = ["QualityRow", "quality_rows", "markdown_table", "PRESETS", "UNEVEN_TERRAIN", "STYLISING",
-           "longest_hold", "apply_report"]
+__all__ = ["QualityRow", "quality_rows", "markdown_table", "summary_table", "PRESETS", "UNEVEN_TERRAIN",
+           "STYLISING", "longest_hold", "apply_report", "AMPLITUDE_CLIPS"]
 
 PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos", "live")
 #: presets that must also stylise (QUALITY-MEASURES.md: wrist amplitude >= x1.3, head >= x1.5)
@@ -48,6 +48,7 @@ class QualityRow:
     clip: str
     preset: str
     report: BodyReport
+    lookahead_ms: float
     hold: int
     failures: tuple[str, ...]
     shortfalls: tuple[str, ...]  # stylising presets: wrist/head amplitude below the goal
@@ -81,7 +82,8 @@ def quality_rows(paths: Iterable[Path], presets: Iterable[str] = PRESETS) -> lis
             out, result = apply_clip(clip, chain)
             rep = ref.report(out.frames, result.lookahead_ms)
             hold = longest_hold(chain, clip.fps)
-            rows.append(QualityRow(path.stem, preset, rep, hold, tuple(passes(rep, hold)),
+            rows.append(QualityRow(path.stem, preset, rep, float(chain.total_lookahead_ms()), hold,
+                                   tuple(passes(rep, hold)),
                                    tuple(stylises(rep)) if preset in STYLISING else ()))
     return rows
 
@@ -139,9 +141,42 @@ def _verdict(row: QualityRow) -> str:
     return text
 
 
+#: the takes the stylisation goal is stated on (QUALITY-MEASURES.md; issue 10: the walk, the run, the wave)
+AMPLITUDE_CLIPS: Final = {"cmu_07_01_walk": "walk", "cmu_09_01_run": "run", "cmu_13_26_direct_traffic_wave": "wave"}
+
+
+def summary_table(rows: list[QualityRow]) -> str:
+    """One row per preset: its declared look-ahead, on how many clips it passes the pass rule, the largest
+    lag left beyond the look-ahead, and the wrist and head amplitudes on the walk, the run and the wave."""
+    presets = list(dict.fromkeys(r.preset for r in rows))
+    head = ["| preset | look-ahead (declared lag) ms | passes the pass rule | largest undeclared lag, frames | "
+            + " | ".join(f"wrist, {c}" for c in AMPLITUDE_CLIPS.values()) + " | "
+            + " | ".join(f"head, {c}" for c in AMPLITUDE_CLIPS.values()) + " |",
+            "|---|---:|---:|---:|" + "---:|" * (2 * len(AMPLITUDE_CLIPS))]
+    for p in presets:
+        mine = [r for r in rows if r.preset == p]
+        by_clip = {r.clip: r for r in mine}
+        ok = sum(1 for r in mine if not r.failures)
+        lag = max(abs(r.report.lag_frames.output) for r in mine)
+        amps = []
+        for part in ("wrist", "head"):
+            for c in AMPLITUDE_CLIPS:
+                r = by_clip.get(c)
+                if r is None:
+                    amps.append("—")
+                    continue
+                v = r.report.wrist_amplitude if part == "wrist" else r.report.head_amplitude
+                short = any(x.startswith(part) for x in r.shortfalls)
+                amps.append(f"**×{v:.2f}** ✗" if short else f"×{v:.2f}")
+        verdict = f"{ok} of {len(mine)}" if ok == len(mine) else f"**{ok} of {len(mine)}**"
+        head.append(f"| {p} | {mine[0].lookahead_ms:.0f} | {verdict} | {lag:.0f} | " + " | ".join(amps) + " |")
+    return "\n".join(head)
+
+
 def markdown_table(rows: list[QualityRow]) -> str:
-    """Two tables (body; feet, time and amount), one row per clip × preset. A cell shows the output's
-    value, ``input→output`` where the input's is not zero; ``**…** ✗`` fails the pass rule."""
+    """A summary per preset, then two tables (body; feet, time and amount), one row per clip × preset. A
+    cell shows the output's value, ``input→output`` where the input's is not zero; ``**…** ✗`` fails the
+    pass rule."""
     head = "| clip | preset | " + " | ".join(label for _, label, _, _ in _BODY) + " | bone-length error | verdict |"
     body = [head, "|---|---|" + "---:|" * (len(_BODY) + 1) + "---|"]
     for r in rows:
@@ -163,7 +198,8 @@ def markdown_table(rows: list[QualityRow]) -> str:
                for part, v in (("wrist", rep.wrist_amplitude), ("head", rep.head_amplitude))]
         feet.append(f"| {r.clip} | {r.preset} | " + " | ".join(cells)
                     + f" | {rep.jitter_ratio:.2f} | {rep.lag_frames.output:.0f} | {amp[0]} | {amp[1]} |")
-    return "\n".join(["**Body**", "", *body, "", "**Feet, timing and amount**", "", *feet])
+    return "\n".join(["**Summary**", "", summary_table(rows), "", "**Body**", "", *body, "",
+                      "**Feet, timing and amount**", "", *feet])
 
 
 def main(argv: list[str] | None = None) -> int:

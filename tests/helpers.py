@@ -57,3 +57,13 @@ def run_chunked(frames: FrameBlock, cfg: ChainConfig, fps: float, cuts: Sequence
     outs = [pipe.push_block(frames[a:b]) for a, b in itertools.pairwise(edges)]
     outs.append(pipe.flush())
     return FrameBlock.concat(frames.layout, outs)
+
+
+#: cartoony as it was before issue 10 (about the T-pose rest, the root's yaw exaggerated, no safety pass),
+#: over the neutral preset: a look that breaks the body, for tests of what the measures and reports flag
+BROKEN_LOOK = (
+    "exaggerate.amount=1.3", "exaggerate.base='rest'", "exaggerate.max_angle_deg=170", "exaggerate.root_yaw=1",
+    "exaggerate.joints={'@legs'=0.5}", "slow_in_out.amount=0.6", "slow_in_out.max_segment_ms=200",
+    "cartoon.strength=0.8", "cartoon.sigma_ms=40", "cartoon.anticipation_ms=100", "cartoon.joints={'@legs'=0.3}",
+    "overlap.delay_ms=10", "overlap.falloff=0.8", "overlap.joints={'@legs'=0.0}",
+)

@@ -455,11 +455,13 @@ def test_the_live_humanoid_is_measured_too() -> None:
 
 def test_the_measures_agree_on_every_rig() -> None:
     """The same world motion on another rig — other names, root, units and an arms-down rest pose — gives
-    the same figures: the measures see the body, not the rig (a stylised output, so they are not zero)."""
+    the same figures: the measures see the body, not the rig (a broken look, so they are not zero)."""
+    from helpers import BROKEN_LOOK
+
     c = clip(WALK)
-    out, res = apply_clip(c, load_config(preset="cartoony").chain)
+    out, res = apply_clip(c, load_config(preset="neutral", sets=list(BROKEN_LOOK)).chain)
     base = body_report(c.frames, out.frames, c.fps, res.lookahead_ms)
-    assert base.torso_contact.output > 0.1 and base.skate.output > 0.0
+    assert base.torso_contact.output > 0.02 and base.skate.output > 0.0
     for style in RIG_STYLES:
         r = body_report(rig_clip(c, style).frames, rig_frames(out.frames, c, style), c.fps, res.lookahead_ms)
         assert r.dropped_first == base.dropped_first and r.scale == pytest.approx(base.scale, abs=1e-12)
@@ -484,8 +486,10 @@ def test_a_reference_is_shared_across_outputs() -> None:
 
 
 def test_uneven_terrain_leaves_the_feet_out() -> None:
+    from helpers import BROKEN_LOOK
+
     c = clip(WALK)
-    out, _ = apply_clip(c, load_config(preset="cartoony").chain)
+    out, _ = apply_clip(c, load_config(preset="neutral", sets=list(BROKEN_LOOK)).chain)
     r = body_report(c.frames, out.frames, c.fps, feet=False)
     assert not r.feet and r.off["feet"] == ("the clip has no flat floor",)
     assert all(math.isnan(getattr(r, k).output) for k in ("skate", "floating", "stance_lift_m", "floor_penetration"))
@@ -562,8 +566,11 @@ def test_moving_average_high_pass_and_lag_primitives() -> None:
 
 def test_apply_report_shows_every_measure_and_flags_the_failures(tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from helpers import BROKEN_LOOK
+
     src = MOCAP / WALK
-    assert main(["apply", str(src), "-o", str(tmp_path / "o.bvh"), "--preset", "cartoony", "--report"]) == 0
+    sets = [x for item in BROKEN_LOOK for x in ("--set", item)]
+    assert main(["apply", str(src), "-o", str(tmp_path / "o.bvh"), "--preset", "neutral", *sets, "--report"]) == 0
     out = capsys.readouterr().out
     for measure in ("bone-length error", "self-contact, torso", "opposite thigh", "hyperextension", "fold-over",
                     "ankles crossed", "heading error", "heading jump", "foot contact", "foot skate", "floating",
@@ -572,7 +579,8 @@ def test_apply_report_shows_every_measure_and_flags_the_failures(tmp_path: Path,
     line = next(x for x in out.splitlines() if x.startswith("self-contact, torso"))
     assert line.split()[-3] == "0.000" and line.endswith("FAIL")
     assert "pass rule: FAILS" in out and "  self-contact, torso 0.000 ->" in out
-    assert main(["apply", str(src), "-o", str(tmp_path / "n.bvh"), "--preset", "neutral", "--report"]) == 0
-    out = capsys.readouterr().out
-    assert "pass rule: passes" in out and "FAIL" not in out
+    for preset in ("neutral", "cartoony"):  # and the presets, which pass
+        assert main(["apply", str(src), "-o", str(tmp_path / "n.bvh"), "--preset", preset, "--report"]) == 0
+        out = capsys.readouterr().out
+        assert "pass rule: passes" in out and "FAIL" not in out
 

@@ -191,6 +191,12 @@ class Filter(ABC):
         """Look-ahead in frames these (structural) parameters need; 0 unless a filter says otherwise."""
         return 0
 
+    @classmethod
+    def lag_ms_for(cls, params: Mapping[str, Any]) -> float:
+        """Lag this filter adds *beyond* its look-ahead by design, in ms (declared, so a lag measure finding
+        it is no surprise): 0 unless a filter delays on purpose (overlap, steps holding their first pose)."""
+        return 0.0
+
     def update(self, changes: Mapping[str, Any]) -> None:
         """Apply validated live changes: numbers ramp, switches take effect at the next safe point."""
         for key, value in changes.items():
@@ -286,11 +292,12 @@ def saturate(d: F64, k: Any, cap_half: Any) -> F64:
         g = k·h·u / ((k·h)⁴ + u⁴)^¼
 
     So ``g = k·h·(1 + (k·h/u)⁴)^(−¼) ≈ k·h`` far below the cap; ``h + g < c`` below it and ``g = 0`` from it
-    on: the exaggeration never pushes an angle past the cap, and deviations the input already has beyond it pass unchanged (the cap
-    is on what the filter *adds*). ``g`` is C¹ in ``h`` (``u`` and ``u'`` vanish at ``c``), the output angle
-    is monotone with slope in ``[0, 1 + k]``, and at a deviation of 180° (where the log map's axis flips)
-    nothing is added, so the output is continuous through the flip. ``k = 0`` adds exactly nothing, which
-    makes the cap a no-op at ``amount = 1``. For ``k < 0`` (damping) the gain is plain ``1 + k``.
+    on: the exaggeration never pushes an angle past the cap, and deviations the input already has beyond it
+    pass unchanged (the cap is on what the filter *adds*). ``g`` is C¹ in ``h`` (``u`` and ``u'`` vanish at
+    ``c``), the output angle is monotone with slope in ``[0, 1 + k]``, and at a deviation of 180° (where the
+    log map's axis flips) nothing is added, so the output is continuous through the flip. ``k = 0`` adds
+    exactly nothing, which makes the cap a no-op at ``amount = 1``. For ``k < 0`` (damping) the gain is plain
+    ``1 + k``.
     """
     h = np.sqrt(np.vecdot(d, d))
     return d * _saturated_scale(h, k, cap_half)[..., None]

@@ -7,7 +7,10 @@ capped at ``max_delay_ms``. Because every level's *local* rotation is older than
 keeps turning after the forearm has stopped — the "Offset" tool of the dissertation's GraphKit, made
 continuous: fractional delays slerp between the two nearest frames.
 
-Only the past is needed (no look-ahead); the root and positions are not delayed.
+Only the past is needed (no look-ahead); the root and positions are not delayed. The delay *is* lag —
+follow-through by definition comes after — so the filter declares it (:meth:`Overlap.lag_ms_for`: a
+wrist-deep joint's), and ``check-config``/``apply`` print it beside the look-ahead: a lag measure finding it
+is no surprise.
 """
 
 from __future__ import annotations
@@ -39,6 +42,16 @@ class Overlap(Filter):
         Param("joints", "weights", {}, doc="per-joint weight of the lag"),
     )
     RAMPED = ("delay_ms", "falloff")
+
+    #: the depth its declared lag is stated at: a wrist's below the pelvis on the usual humanoids
+    DECLARED_DEPTH = 6
+
+    @classmethod
+    def lag_ms_for(cls, params: Mapping[str, Any]) -> float:
+        """The lag of a joint ``DECLARED_DEPTH`` levels deep (a wrist): ``delay·(1 + f + … + f⁵)``, capped."""
+        f = float(params["falloff"])
+        levels = sum(f**k for k in range(cls.DECLARED_DEPTH))
+        return min(float(params["delay_ms"]) * levels, float(params["max_delay_ms"]))
 
     def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
         super().__init__(ctx, params)

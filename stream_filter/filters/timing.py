@@ -74,6 +74,14 @@ class Timing(Filter):
             return (cls._hold_frames(params, fps) - 1) // 2
         return 0
 
+    @classmethod
+    def lag_ms_for(cls, params: Mapping[str, Any]) -> float:
+        """Steps holding their first pose lag by half a hold on average (the middle pose: none)."""
+        if params["mode"] != "steps" or params["hold"] == "middle":
+            return 0.0
+        base = float(params["base_fps"])
+        return 0.5 * 1000.0 * int(params["steps"]) / base if base else 0.0
+
     @staticmethod
     def _hold_frames(params: Mapping[str, Any], fps: float) -> int:
         base = float(params["base_fps"]) or fps
