@@ -8,6 +8,7 @@ import pytest
 from conftest import clip
 
 from bench.baseline import loop_filters
+from bench.chain_cost import PREVIOUS_CARTOONY
 from stream_filter.config import load_config
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock
@@ -26,7 +27,7 @@ def test_loop_baseline_equals_the_vectorised_chain(kind: str, source: str) -> No
         frames, fps = c.frames[1:261], c.fps
     else:
         frames, fps = SyntheticPerformer(fps=120.0).frames(0, 260), 120.0
-    chain = load_config(preset="cartoony").chain
+    chain = load_config(preset="neutral", sets=PREVIOUS_CARTOONY).chain  # what the loops mirror
     sk = frames.layout.skeleton
     ours = _push_one_by_one(Pipeline(sk, chain, fps), frames)
     loop = _push_one_by_one(Pipeline(sk, chain, fps, registry=loop_filters(kind)), frames)

@@ -74,7 +74,7 @@ async def test_ws_control_answers_every_request_by_id_with_reasons() -> None:
 
 async def test_osc_client_changes_a_parameter_live_with_a_bounded_ramp(caplog: pytest.LogCaptureFixture) -> None:
     fps = 60.0
-    sets = ("chain=['exaggerate']", "ramp_ms=200")
+    sets = ("chain=['exaggerate']", "ramp_ms=200", "exaggerate.base='rest'")
     hello, frames = _held_pose_frames(150, fps)
     async with running_service("neutral", sets=sets) as svc:
         out: list[tuple[float, float]] = []  # (time, joint-1 angle) of every stylised frame
@@ -103,15 +103,21 @@ async def test_osc_client_changes_a_parameter_live_with_a_bounded_ramp(caplog: p
     theta = angles[0]
     assert theta == pytest.approx(THETA, abs=1e-3)
     assert np.allclose(angles[:40], theta, atol=1e-9)
-    assert angles[-1] == pytest.approx(2 * theta, abs=1e-9)
+    # amount 2 doubles the angle but for the smooth cap's knee (FILTERS.md: on half angles h, the added
+    # g = k·h·u / ((k·h)⁴ + u⁴)^¼ with k = 1 and u = (90° − h)² / 180°), a hair under twice
+    h = theta / 2.0
+    u = (90.0 - h) ** 2 / 180.0
+    doubled = 2.0 * (h + h * u / (h**4 + u**4) ** 0.25)
+    assert 0.998 * 2 * theta < doubled < 2 * theta
+    assert angles[-1] == pytest.approx(doubled, abs=1e-9)
     steps = np.diff(angles)
     moving = steps[np.abs(steps) > 1e-9]
     assert len(moving) == ramp, "the change should take exactly ramp_ms worth of frames"
-    assert moving.max() <= theta * (2.0 - 1.0) / ramp + 1e-9, "no step larger than the ramp allows"
+    assert moving.max() <= (doubled - theta) / ramp * 1.01 + 1e-9, "no step larger than the ramp allows"
     assert moving.min() > 0
     # the invalid values changed nothing, were counted, and the log names the source and the key
-    reached = int(np.argmax(angles >= 2 * theta - 1e-9))
-    assert np.all(np.abs(angles[reached:] - 2 * theta) < 1e-9)
+    reached = int(np.argmax(angles >= doubled - 1e-9))
+    assert np.all(np.abs(angles[reached:] - doubled) < 1e-9)
     assert svc.controller.stats.counts[("osc", "ok")] == 1
     assert svc.controller.stats.counts[("osc", "rejected")] == 3
     lines = [r.getMessage() for r in caplog.records if r.name == "stream_filter.control"]
