@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import CLIP_FILES, MOCAP, PRESETS, clip
 
+from stream_filter import quat as Q
 from stream_filter.bvh import read_bvh
 from stream_filter.cli import main
 
@@ -125,3 +126,32 @@ def test_a_closed_pipe_is_not_an_error() -> None:
     proc.stdout.close()
     err = proc.stderr.read()
     assert proc.wait(timeout=60) == 0 and "Traceback" not in err, err
+
+
+def test_apply_neutral_takes_that_frame_as_the_neutral_pose(tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """``--neutral FRAME`` is ``recalibrate`` before the take: the same as calibrating a pipeline with that
+    frame; ``auto`` picks the frame closest to the take's mean pose (never the glued-on T-pose)."""
+    from stream_filter.bvh import read_bvh
+    from stream_filter.config import load_config
+    from stream_filter.offline import apply_frames, neutral_frame
+
+    src = MOCAP / "cmu_07_01_walk.bvh"
+    c = read_bvh(src)
+    assert main(["apply", str(src), "-o", str(tmp_path / "a.bvh"), "--preset", "cartoony", "--neutral", "auto"]) == 0
+    auto = neutral_frame(c.frames)
+    assert f"neutral pose: frame {auto}" in capsys.readouterr().out
+    rot = c.frames.rot[1:]
+    cost = np.array([sum(Q.angle_between(rot[i], rot[j]).sum() for j in range(0, len(rot), 25))
+                     for i in range(len(rot))])  # a coarse independent check: central, not an end
+    assert 0 < auto < len(c.frames) - 1 and cost[auto - 1] <= np.percentile(cost, 25)
+    assert main(["apply", str(src), "-o", str(tmp_path / "b.bvh"), "--preset", "cartoony", "--neutral", "40"]) == 0
+    chain = load_config(preset="cartoony").chain
+    want = apply_frames(c.frames, chain, c.fps, pass_first=True, neutral=40).frames
+    got = read_bvh(tmp_path / "b.bvh").frames
+    assert Q.angle_between(got.rot, want.rot).max() < 1e-4  # the file's 6 decimals of each Euler angle
+    plain = apply_frames(c.frames, chain, c.fps, pass_first=True).frames
+    assert not np.allclose(plain.data, want.data)  # the neutral pose made a difference
+    capsys.readouterr()
+    assert main(["apply", str(src), "-o", str(tmp_path / "c.bvh"), "--neutral", "sideways"]) == 2
+    assert main(["apply", str(src), "-o", str(tmp_path / "c.bvh"), "--neutral", "99999"]) == 2

@@ -73,6 +73,7 @@ FOLD_MARGIN_DEG: Final = 10.0
 INSIDE_DEG: Final = 5.0  # stay this far inside the measures' thresholds
 UNCROSS_M: Final = 0.04  # ankles kept this far apart (scaled) where the input's are not crossed
 CANDIDATES: Final = 8  # arm blend factors tried: 1/8 ... 1
+_NONE: Final = np.zeros(0, dtype=np.intp)
 SPREAD_MS: Final = 80.0  # a contact's pin weight reaches this far into the past and the look-ahead
 _FORE: Final = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 _HAND: Final = np.array([1 / 3, 2 / 3, 1.0])
@@ -107,6 +108,23 @@ def rotmats(q: F64) -> F64:
     (not one over the stack), so each result is the same whatever else is in the batch."""
     outer = (q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 1, 16)
     return (outer @ _R).reshape(*q.shape[:-1], 3, 3)
+
+
+def _rotmats_into(q: F64, out: F64) -> None:
+    """:func:`rotmats` into ``out`` ``(..., 3, 3)`` (possibly a view), written out entry by entry: on the
+    thousands of rotations of an offline block this costs a third of the per-quaternion matmuls."""
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    out[..., 0, 0] = 1.0 - 2.0 * (yy + zz)
+    out[..., 0, 1] = 2.0 * (xy - wz)
+    out[..., 0, 2] = 2.0 * (xz + wy)
+    out[..., 1, 0] = 2.0 * (xy + wz)
+    out[..., 1, 1] = 1.0 - 2.0 * (xx + zz)
+    out[..., 1, 2] = 2.0 * (yz - wx)
+    out[..., 2, 0] = 2.0 * (xz - wy)
+    out[..., 2, 1] = 2.0 * (yz + wx)
+    out[..., 2, 2] = 1.0 - 2.0 * (xx + yy)
 
 
 def rotate(q: F64, v: F64) -> F64:
@@ -193,7 +211,7 @@ def fk_transforms(rot: F64, root: F64, plan: FkPlan, pos: F64 | None = None) -> 
     n = len(rot)
     j = plan.n
     a = plan.template(n)
-    a[:, :j, :3, :3] = rotmats(rot)
+    _rotmats_into(rot, a[:, :j, :3, :3])
     t = a[..., :3, 3]  # (n, J + 1, 3), a view
     if pos is not None:
         t[:, :j] = pos * plan.scale
@@ -479,7 +497,9 @@ class Safety(Filter):
     # -- the pass ------------------------------------------------------------------------------------------
     def process(self, data: F64, start: int, n: int) -> F64:
         x = self.center(data, n)
-        if not self.enabled:
+        p = self.params
+        if not self.enabled or not any(p[part] and part not in self.off
+                                       for part in ("heading", "hinges", "feet", "self_contact")):
             return x
         cache_rc = self._cache
         assert cache_rc is not None
@@ -522,17 +542,24 @@ class Safety(Filter):
         here = cache[self.history : self.history + n]
         m_in = here[:, : self._c_flex].reshape(n, self._nj, 4, 4)
         stale = ""
-        if p["hinges"] and "hinges" not in self.off and not (self.hinge_local and cached_here) \
-                and self._limit_hinges(rot, here, m):
-            m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
-            stale = "arms"
+        pos = lay.pos_view(out)
+
+        def refresh(f: I64) -> None:  # kinematics again for the frames a correction changed
+            m[f] = fk_transforms(rot[f], root[f], self._plan, None if pos is None else pos[f])
+
+        if p["hinges"] and "hinges" not in self.off and not (self.hinge_local and cached_here):
+            changed = self._limit_hinges(rot, here, m)
+            if len(changed):
+                refresh(changed)
+                stale = "arms"
         if p["feet"] and "feet" not in self.off:
             assert yaw_in is not None
             pin = self._pin_weights(cache, n)
             for full in (False, True):  # the estimated share, then the input's legs where that fell short
-                if not self._uncross(m, m_in, rot, raw_rot, pin, yaw_in, full):
+                changed = self._uncross(m, m_in, rot, raw_rot, pin, yaw_in, full)
+                if not len(changed):
                     break
-                m = fk_transforms(rot, root, self._plan, lay.pos_view(out))
+                refresh(changed)
                 stale = stale or "legs"
             if self._pin_feet(m, m_in, pin, here, rot, root, raw_rot):  # keeps m's positions current
                 stale = stale or "legs"
@@ -557,7 +584,8 @@ class Safety(Filter):
         rot[:, pel] = Q.mul(corr, rot[:, pel])
 
     # 2. hinges ----------------------------------------------------------------------------------------------
-    def _limit_hinges(self, rot: F64, here: F64, m: F64 | None) -> bool:
+    def _limit_hinges(self, rot: F64, here: F64, m: F64 | None) -> I64:
+        """Turn flexions outside their bounds back to them; the frames changed."""
         at = self._c_flex
         flex_in, run_lo, run_hi = here[:, at : at + 4], here[:, at + 4 : at + 8], here[:, at + 8 : at + 12]
         axis = here[:, self._c_axis : self._c_axis + 12].reshape(len(here), 4, 3)  # the input's, so far
@@ -571,7 +599,7 @@ class Safety(Filter):
         hi = np.maximum(flex_in, np.minimum(run_hi + margin, hi_cap))
         delta = _clip(flex, lo, hi) - flex
         if not np.count_nonzero(delta):
-            return False
+            return _NONE
         # turn the lower bone about the hinge axis (upper bone's frame) by delta: a correction of the middle
         # joint's local rotation, the axis carried into the middle joint's parent frame
         if self.hinge_local:  # a plain chain: the parent frame is the upper bone's
@@ -583,7 +611,7 @@ class Safety(Filter):
             a_par = (np.swapaxes(r_par, -1, -2) @ (r_up @ axis[..., None]))[..., 0]
         mids = self.hinge[:, 1]
         rot[:, mids] = Q.mul(_axis_angle_quat(a_par, delta), rot[:, mids])
-        return True
+        return np.flatnonzero(np.any(delta != 0.0, axis=1))
 
     # 3. feet ------------------------------------------------------------------------------------------------
     def _pin_weights(self, cache: F64, n: int) -> F64:
@@ -606,7 +634,7 @@ class Safety(Filter):
         w *= (1.0 - np.abs(k) / (self.spread + 1.0))[None, :, None]  # tapered with distance in time
         return w.max(axis=1)
 
-    def _uncross(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, pin: F64, yaw_in: F64, full: bool) -> bool:
+    def _uncross(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, pin: F64, yaw_in: F64, full: bool) -> I64:
         """Where the styled ankles would cross (left right of right in the heading frame), judged where the
         pin will put them, and the input's do not, slerp both legs towards the input's by the share that
         uncrosses them (the separation taken as linear in the share, with a fifth more; ``full``: all the
@@ -620,13 +648,13 @@ class Safety(Filter):
         goal = np.minimum(UNCROSS_M * self.s, sep_i)
         need = (sep_s < goal) & (sep_i >= 0.0)
         if not np.count_nonzero(need):
-            return False
+            return _NONE
         f = np.flatnonzero(need)
         share = np.ones(len(f)) if full else \
             _clip(1.2 * (goal[f] - sep_s[f]) / np.maximum(sep_i[f] - sep_s[f], 1e-9), 0.0, 1.0)
         joints = self.legs.reshape(-1)
         rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share[:, None])
-        return True
+        return f
 
     def _pin_feet(self, m: F64, m_in: F64, c: F64, here: F64, rot: F64, root: F64, raw_rot: F64) -> bool:
         """Two-bone IK of both legs towards the pinned ankle targets (see the module docstring); whether any
