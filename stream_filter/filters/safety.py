@@ -77,6 +77,9 @@ _NONE: Final = np.zeros(0, dtype=np.intp)
 SPREAD_MS: Final = 80.0  # a contact's pin weight reaches this far into the past and the look-ahead
 _FORE: Final = np.array([0.0, 1 / 3, 2 / 3, 1.0])
 _HAND: Final = np.array([1 / 3, 2 / 3, 1.0])
+#: the measure's forearm and hand points as weights of (elbow, wrist, hand end): elbow, 1/3, 2/3, wrist, then
+#: 1/3, 2/3 and the end of wrist → hand end
+_ARM_POINTS: Final = np.array([[1 - f, f, 0.0] for f in _FORE] + [[0.0, 1 - f, f] for f in _HAND])
 _HINGES: Final = (("left", ("thigh", "shin", "foot")), ("right", ("thigh", "shin", "foot")),
                   ("left", ("upper_arm", "forearm", "hand")), ("right", ("upper_arm", "forearm", "hand")))
 
@@ -281,6 +284,16 @@ def _twist(q: F64, up: int) -> F64:
     n = np.sqrt(np.vecdot(t, t))
     ok = n > 1e-12
     return np.where(ok[..., None], t / np.where(ok, n, 1.0)[..., None], Q.IDENTITY)
+
+
+def _seg_dist2(p: F64, a: F64, b: F64) -> F64:
+    """Squared distances ``(..., P, S)`` from points ``p`` ``(..., P, 3)`` to segments ``a → b``
+    ``(..., S, 3)`` (leading axes broadcast)."""
+    ab = (b - a)[..., None, :, :]
+    ap = p[..., :, None, :] - a[..., None, :, :]
+    u = np.minimum(np.maximum(np.vecdot(ap, ab) / np.maximum(np.vecdot(ab, ab), 1e-18), 0.0), 1.0)
+    d = ap - u[..., None] * ab
+    return np.vecdot(d, d)
 
 
 def _seg_dist(p: F64, a: F64, b: F64) -> F64:
@@ -751,18 +764,23 @@ class Safety(Filter):
 
     def _point_distances(self, pos: F64, e: F64, w: F64, end: F64) -> tuple[F64, F64]:
         """Torso and opposite-thigh distances for elbows ``e``, wrists ``w`` and hand ends ``end``
-        ``(..., 2, 3)``; ``pos`` the frames' joint positions (leading axis the same)."""
-        fore = e[..., None, :] + _FORE[:, None] * (w - e)[..., None, :]
-        hand = w[..., None, :] + _HAND[:, None] * (end - w)[..., None, :]
-        pts = np.concatenate([fore, hand], axis=-2)  # (..., 2, 7, 3)
+        ``(..., 2, 3)``; ``pos`` the frames' joint positions (leading axis the same). The seven arm points of
+        each arm against the torso's segments and its opposite thigh in one pass."""
+        pts = _ARM_POINTS @ np.stack([e, w, end], axis=-2)  # (..., 2, 7, 3)
         poly = pos[:, self.spine]
-        extra = (1,) * (pts.ndim - 4)
-        seg_a = poly[:, :-1].reshape(len(poly), *extra, 1, -1, 3)
-        seg_b = poly[:, 1:].reshape(len(poly), *extra, 1, -1, 3)
-        d_t = _seg_dist(pts, seg_a, seg_b).min(axis=(-1, -2))
-        th_a = pos[:, self.thigh_opp[:, 0]].reshape(len(poly), *extra, 2, 1, 3)
-        th_b = pos[:, self.thigh_opp[:, 1]].reshape(len(poly), *extra, 2, 1, 3)
-        d_h = _seg_dist(hand, th_a, th_b).min(axis=(-1, -2))
+        lead = pts.shape[:-3]
+        n_s = len(self.spine) - 1
+        extra = (1,) * (len(lead) - 1)
+        shape = (*lead, 2, n_s, 3)
+        seg_a = np.concatenate([np.broadcast_to(poly[:, :-1].reshape(len(poly), *extra, 1, n_s, 3), shape),
+                                pos[:, self.thigh_opp[:, 0]].reshape(len(poly), *extra, 2, 1, 3)
+                                * np.ones((*lead, 1, 1, 1))], axis=-2)
+        seg_b = np.concatenate([np.broadcast_to(poly[:, 1:].reshape(len(poly), *extra, 1, n_s, 3), shape),
+                                pos[:, self.thigh_opp[:, 1]].reshape(len(poly), *extra, 2, 1, 3)
+                                * np.ones((*lead, 1, 1, 1))], axis=-2)
+        d2 = _seg_dist2(pts, seg_a, seg_b)  # (..., 2, 7, S + 1)
+        d_t = np.sqrt(d2[..., :n_s].min(axis=(-1, -2)))
+        d_h = np.sqrt(d2[..., 4:, n_s].min(axis=-1))  # the hand's points (1/3, 2/3, end) to the thigh
         return d_t, d_h
 
     def _guard_arms(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, here: F64, dist: tuple[F64, F64],
