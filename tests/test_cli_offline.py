@@ -41,7 +41,7 @@ def test_apply_report_prints_the_quality_table(tmp_path: Path, capsys: pytest.Ca
     src = MOCAP / "cmu_07_01_walk.bvh"
     assert main(["apply", str(src), "-o", str(tmp_path / "o.bvh"), "--preset", "cartoony", "--report"]) == 0
     out = capsys.readouterr().out
-    assert "look-ahead 333.3 ms" in out  # cartoony: 18 + 22 frames at 120 fps (150 + 180 ms)
+    assert "look-ahead 300.0 ms" in out
     for measure in ("bone-length error", "foot skate", "jitter"):
         assert measure in out
     m = re.search(r"bone-length error.*?(\S+)\s+(\S+)\s*$", out, re.M)

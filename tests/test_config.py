@@ -34,7 +34,7 @@ def test_layers_file_over_preset_and_set_over_file(tmp_path: Path) -> None:
     cfg = load_config(f, sets=["exaggerate.amount=2", "ramp_ms=50"])
     assert cfg.chain.filters["exaggerate"]["amount"] == 2.0  # --set wins
     assert cfg.chain.filters["cartoon"]["sigma_ms"] == 30.0  # the file wins over the preset
-    assert cfg.chain.filters["cartoon"]["strength"] == 2.4  # the preset's value
+    assert cfg.chain.filters["cartoon"]["strength"] == 3.0  # the preset's value
     assert cfg.chain.ramp_ms == 50.0
     cli_preset = load_config(f, preset="subtle")
     assert cli_preset.preset == "subtle"
@@ -78,7 +78,7 @@ def test_parse_set(item: str, path: list[str], value: object) -> None:
         (["timing.range=[3, 1]"], "timing.range", "a pair [start_s, end_s]"),
         (["chain=['exaggerate','boing']"], "chain", "filters are smooth, exaggerate"),
         (["chain=['cartoon','cartoon']"], "chain", "each filter at most once"),
-        (["lookahead_ms=50"], "lookahead_ms", "at least 330 ms"),
+        (["lookahead_ms=50"], "lookahead_ms", "at least 300 ms"),
         (["overlap.joints={'Left*'=2}"], "overlap.joints.Left*", "a weight in [0, 1]"),
         (["colour=3"], "colour", "a known key"),
         (["smooth.enabled=1"], "smooth.enabled", "true or false"),
@@ -129,7 +129,7 @@ def test_check_config_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     good.write_text('preset = "cartoony"\n[overlap]\ndelay_ms = 5\n')
     assert main(["check-config", str(good)]) == 0
     out = capsys.readouterr().out
-    assert "look-ahead: 330 ms" in out and "OK" in out
+    assert "look-ahead: 300 ms" in out and "OK" in out
     bad = tmp_path / "bad.toml"
     bad.write_text("[overlap]\ndelay_ms = 999\n")
     assert main(["check-config", str(bad)]) == 2

@@ -67,10 +67,11 @@ def test_cartoony_stylises_the_walk_the_run_and_the_wave(name: str) -> None:
 
 
 def _anticipation_overshoot(c: BvhClip, out: FrameBlock) -> tuple[float, float]:
-    """Median anticipation and overshoot of the wrists' big vertical movements (≥ 15 cm between two turning
-    points of the input's pelvis-relative wrist height), each a fraction of the movement: how far the output
-    first goes the other way in the 150 ms around the start, and how far it goes past where it settles in
-    the 150 ms around the end."""
+    """Median anticipation and overshoot of the wrists' big vertical movements — at least 15 cm between two
+    turning points of the input's pelvis-relative wrist height — each a fraction of the movement, measured as
+    the output's displacement *relative to the input's*: anticipation, how far the output has gone against
+    the coming movement over the 150 ms before it starts; overshoot, how far it goes on past the input's
+    turning point over the 150 ms after it ends. The input measured against itself gives 0 for both."""
     ref = body_reference(c.frames, c.fps)
     ko, ki = Kinematics(out[1:], ref.rig), ref.k
     w = round(0.15 * c.fps)
@@ -82,25 +83,28 @@ def _anticipation_overshoot(c: BvhClip, out: FrameBlock) -> tuple[float, float]:
         turns = np.flatnonzero(np.sign(v[1:]) != np.sign(v[:-1])) + 1
         for a, b in itertools.pairwise(turns):
             amp = hi[b] - hi[a]
-            if abs(amp) < 0.15:
+            if abs(amp) < 0.15 or a < w or b + w >= len(hi):
                 continue
             sign = np.sign(amp)
-            pre = ho[max(0, a - w) : a + w // 2 + 1] * sign
-            post = ho[max(0, b - w // 2) : b + w + 1] * sign
-            found.append((max(0.0, pre[0] - pre.min()) / abs(amp), max(0.0, post.max() - post[-1]) / abs(amp)))
+            before = ((ho[a - w : a + 1] - ho[a - w]) - (hi[a - w : a + 1] - hi[a - w])) * sign
+            after = ((ho[b : b + w + 1] - ho[b]) - (hi[b : b + w + 1] - hi[b])) * sign
+            found.append((max(0.0, -before.min()) / abs(amp), max(0.0, after.max()) / abs(amp)))
     med = np.median(np.array(found), axis=0)
     return float(med[0]), float(med[1])
 
 
 def test_cartoony_anticipates_and_overshoots_on_the_wave() -> None:
-    """The cartoon filter's share of the look: on the wave, cartoony's wrists dip before and overshoot after
-    their big movements clearly more than the same preset without the cartoon filter."""
+    """The cartoon filter's share of the look: on the wave, cartoony's wrists go against their big movements
+    before they start and on past their ends at least twice as far as the same preset without the cartoon
+    filter (whose exaggeration only scales the movement), and visibly: a twentieth of the movement ahead of
+    it, a hundredth past it."""
     c = clip(WAVE)
     with_it = apply_clip(c, load_config(preset="cartoony").chain)[1].frames
     without = apply_clip(c, load_config(preset="cartoony", sets=["cartoon.strength=0"]).chain)[1].frames
     ant, over = _anticipation_overshoot(c, with_it)
     ant0, over0 = _anticipation_overshoot(c, without)
-    assert ant >= ant0 + 0.02 and over >= over0 + 0.04
+    assert _anticipation_overshoot(c, c.frames) == (0.0, 0.0)
+    assert ant >= max(2 * ant0, 0.05) and over >= max(2 * over0, 0.01)
 
 
 @pytest.mark.parametrize("preset", STYLED)

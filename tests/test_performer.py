@@ -56,12 +56,12 @@ def test_lifecycle_warming_streaming_stale_gone_and_back() -> None:
         hub.ingest("a", "test", frames.frame(i), clock.t)
     p = hub.performers["a"]
     assert p.state is State.STREAMING and p.fps == 60.0  # measured from the first 8 frames
-    assert p.counters.frames_out == 100 - round(0.15 * 60) - round(0.18 * 60)  # cartoony: 150 + 180 ms
+    assert p.counters.frames_out == 100 - round(0.3 * 60)  # cartoony: 300 ms look-ahead
     clock.t += 0.6
     hub.tick()
     assert p.state is State.STALE and p.counters.frames_out == 100  # the look-ahead was drained
-    assert len(sink.got) == 81  # ... and goes out at the stream's rate: the first of its 20 frames now
-    clock.t += 19 / 60
+    assert len(sink.got) == 83  # ... and goes out at the stream's rate: the first of its 18 frames now
+    clock.t += 17 / 60
     hub.tick()
     assert len(sink.got) == 100
     for i in range(8):  # input again: a new epoch, the rate is measured again, then a fresh pipeline

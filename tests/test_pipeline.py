@@ -57,7 +57,7 @@ def test_output_is_exactly_lookahead_frames_behind() -> None:
     cfg = chain(preset="cartoony")
     pipe = Pipeline(frames.layout.skeleton, cfg, fps)
     L = pipe.lookahead
-    assert round(150 * fps / 1000) + round(180 * fps / 1000) == L  # cartoony: slow_in_out 150 ms + cartoon 180 ms
+    assert round(150 * fps / 1000) + round(150 * fps / 1000) == L  # cartoony: slow_in_out 150 ms + cartoon 150 ms
     assert pipe.lookahead_ms == pytest.approx(L * 1000 / fps)
     emitted = []
     for i in range(len(frames)):
