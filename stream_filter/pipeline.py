@@ -126,12 +126,12 @@ class Pipeline:
         for f in self.filters:
             f.times = self._times
             ahead += f.lookahead
-            if f.WANTS_SOURCE:
+            if f.wants_source:
                 f.source = self._source
                 f.source_ahead = ahead
                 src_keep = max(src_keep, f.history + ahead + 1)
         self._src = RollingArray((self.layout.width,), src_keep) if src_keep else None
-        self._src_users = [(r, r.filter.history) for r in self.runners if r.filter.WANTS_SOURCE]
+        self._src_users = [(r, r.filter.history) for r in self.runners if r.filter.wants_source]
         self.bypass = False
         self.n_in = 0
         self.n_out = 0

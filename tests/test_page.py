@@ -82,15 +82,15 @@ async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: 
         await _open(page, demo)
         row = await page.evaluate("[...document.querySelectorAll('#performers tbody tr td')].map(t => t.textContent)")
         assert row[0] == "synthetic" and row[1] == "streaming" and row[2] == "120.0" and row[3] == "300 ms"
-        # the controls show the performer's current values from the start (cartoony: amount 1.3)
+        # the controls show the performer's current values from the start (cartoony: amount 1.6)
         shown = await page.evaluate("(() => { const e = document.querySelector('#p-exaggerate-amount');"
                                     " return [e.value, e.parentElement.querySelector('output').textContent]; })()")
-        assert shown == ["1.3", "1.30"]
+        assert shown == ["1.6", "1.60"]
         await page.wait_for("window.sfStats.messages.styled > 60 && window.sfStats.draws > 10", 10, "live views")
 
         before, n0 = _deviation_deg(await _collect(base, "synthetic", 1.0))
         assert n0 > 40
-        # a real mouse drag of the exaggeration slider to its right end (amount 1.3 -> 5)
+        # a real mouse drag of the exaggeration slider to its right end (amount 1.6 -> 5)
         await page.drag("#p-exaggerate-amount", 0.3, 1.05)
         await page.wait_for("document.querySelector('#p-exaggerate-amount').value === '5'", 5, "the slider moved")
         await asyncio.sleep(0.8)  # the ramp (200 ms) and the look-ahead (300 ms) pass

@@ -174,6 +174,7 @@ class Filter(ABC):
         #: every stage up to and including this one.
         self.source: Callable[[int, int], F64] | None = None
         self.source_ahead = 0
+        self.wants_source = self.WANTS_SOURCE  # an instance may decline (a safety pass switched off)
 
     @classmethod
     def spec(cls, name: str) -> Param:

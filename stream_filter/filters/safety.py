@@ -336,6 +336,7 @@ class Safety(Filter):
     def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
         super().__init__(ctx, params)
         self.enabled = bool(params["enabled"])
+        self.wants_source = self.enabled
         self.lookahead = self.lookahead_for(params, ctx.fps)
         self.spread = frames_for_ms(SPREAD_MS, ctx.fps)
         self.history = self.spread if self.enabled else 0
