@@ -555,7 +555,7 @@ class Safety(Filter):
         cache_rc.trim(start + n - self.history)
         here = cache[self.history : self.history + n]
         m_in = here[:, : self._c_flex].reshape(n, self._nj, 4, 4)
-        stale = ""
+        stale_arms, legs_moved = _NONE, False
         pos = lay.pos_view(out)
 
         def refresh(f: I64) -> None:  # kinematics again for the frames a correction changed
@@ -565,7 +565,7 @@ class Safety(Filter):
             changed = self._limit_hinges(rot, here, m)
             if len(changed):
                 refresh(changed)
-                stale = "arms"
+                stale_arms = changed
         if p["feet"] and "feet" not in self.off:
             assert yaw_in is not None
             pin = self._pin_weights(cache, n)
@@ -574,12 +574,12 @@ class Safety(Filter):
                 if not len(changed):
                     break
                 refresh(changed)
-                stale = stale or "legs"
+                legs_moved = True
             if self._pin_feet(m, m_in, pin, here, rot, root, raw_rot):  # keeps m's positions current
-                stale = stale or "legs"
+                legs_moved = True
         if guard:
             assert dist is not None
-            self._guard_arms(m, m_in, rot, raw_rot, here, (dist[0][nf:], dist[1][nf:]), stale)
+            self._guard_arms(m, m_in, rot, raw_rot, here, (dist[0][nf:], dist[1][nf:]), stale_arms, legs_moved)
         return out
 
     # 1. heading ---------------------------------------------------------------------------------------------
@@ -785,14 +785,15 @@ class Safety(Filter):
         return d_t, d_h
 
     def _guard_arms(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, here: F64, dist: tuple[F64, F64],
-                    stale: str) -> None:
+                    stale_arms: I64, legs_moved: bool) -> None:
         s = self.s
         cl = self.params["clearance_m"] * s
         r_t, r_h = TORSO_M * s, THIGH_M * s
         d_t, d_h = dist
-        if stale == "arms":  # a hinge correction after the kinematics moved the arms
-            d_t, d_h = self._distances(m)
-        elif stale == "legs":  # the legs moved (pinned, uncrossed): the hands' distances to the thighs again
+        if len(stale_arms):  # a hinge correction after the kinematics moved these frames' arms
+            d_t, d_h = d_t.copy(), d_h.copy()
+            d_t[stale_arms], d_h[stale_arms] = self._distances(m[stale_arms])
+        if legs_moved:  # the legs moved (pinned, uncrossed): the hands' distances to the thighs again
             d_h = self._thigh_distances(m)
         close_t, close_h = d_t < r_t + cl, d_h < r_h + cl
         if not (np.count_nonzero(close_t) or np.count_nonzero(close_h)):
