@@ -21,7 +21,7 @@ from stream_filter.bvh import BvhClip, read_bvh
 ROOT = Path(__file__).resolve().parent.parent
 MOCAP = mocap_dir()
 CLIP_FILES = sorted(MOCAP.glob("*.bvh"))
-PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos")
+PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos", "live")
 
 settings.register_profile("default", settings.get_profile("default"))
 settings.register_profile("fuzz", max_examples=20_000, deadline=None, print_blob=True,

@@ -644,7 +644,8 @@ class FrameAssembler:
         lay = self._layout
         rest = lay.identity_row()
         bad = ~np.isfinite(self._rot).all(axis=1) | ~np.isfinite(self._pos).all(axis=1)
-        norms = np.where(bad, 1.0, np.vecdot(np.nan_to_num(self._rot), np.nan_to_num(self._rot)))
+        with np.errstate(over="ignore", invalid="ignore"):  # huge finite values: their norm is inf, so bad
+            norms = np.where(bad, 1.0, np.vecdot(np.nan_to_num(self._rot), np.nan_to_num(self._rot)))
         bad |= (norms < 0.9025) | (norms > 1.1025)
         self._rot[bad] = rest[lay.rot].reshape(lay.n_joints, 4)[bad]
         assert lay.pos is not None

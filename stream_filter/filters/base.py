@@ -27,9 +27,11 @@ from .. import weights as W
 from ..errors import ConfigError
 from ..params import Param, Ramp, column
 from ..pose import Layout, Skeleton
+from ..rig import heading_chain
 from ..ring import RollingArray
 
-__all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms"]
+__all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms", "saturate",
+           "saturated_power"]
 
 F64 = NDArray[np.float64]
 
@@ -153,16 +155,26 @@ class Filter(ABC):
 
     lookahead: int = 0
     history: int = 0
+    #: the filter compares its input with the pipeline's input (the safety pass): see ``source``
+    WANTS_SOURCE: ClassVar[bool] = False
 
     def __init__(self, ctx: FilterContext, params: Mapping[str, Any]) -> None:
         self.ctx = ctx
         self.params: dict[str, Any] = dict(params)
         self.ramps: dict[str, Ramp] = {k: Ramp(self.params[k], ctx.ramp_frames) for k in self.RAMPED}
         self._ramp_list = tuple(self.ramps.values())
-        self.weights = Ramp(W.resolve(ctx.names, self.params.get("joints", {})), ctx.ramp_frames)
+        self._root_joints = heading_chain(ctx.skeleton) or (0,)
+        self.weights = Ramp(W.resolve(ctx.names, self.params.get("joints", {}), self._root_joints), ctx.ramp_frames)
         self._uniform = bool(np.all(self.weights.value == 1.0))
         #: capture times of frames [a, b) — set by the pipeline (filters never read a clock)
         self.times: Callable[[int, int], F64] = lambda a, b: np.arange(a, b) / ctx.fps
+        #: the pipeline's own input (ingested, before any filter) of frames [a, b), for a filter that sets
+        #: ``WANTS_SOURCE``; ``None`` when the filter runs alone, its input then being the source itself.
+        #: ``source_ahead`` is how many frames of it past the output frame are there: the look-ahead of
+        #: every stage up to and including this one.
+        self.source: Callable[[int, int], F64] | None = None
+        self.source_ahead = 0
+        self.wants_source = self.WANTS_SOURCE  # an instance may decline (a safety pass switched off)
 
     @classmethod
     def spec(cls, name: str) -> Param:
@@ -180,6 +192,12 @@ class Filter(ABC):
         """Look-ahead in frames these (structural) parameters need; 0 unless a filter says otherwise."""
         return 0
 
+    @classmethod
+    def lag_ms_for(cls, params: Mapping[str, Any]) -> float:
+        """Lag this filter adds *beyond* its look-ahead by design, in ms (declared, so a lag measure finding
+        it is no surprise): 0 unless a filter delays on purpose (overlap, steps holding their first pose)."""
+        return 0.0
+
     def update(self, changes: Mapping[str, Any]) -> None:
         """Apply validated live changes: numbers ramp, switches take effect at the next safe point."""
         for key, value in changes.items():
@@ -190,7 +208,7 @@ class Filter(ABC):
             if key in self.ramps:
                 self.ramps[key].set(value)
             elif key == "joints":
-                w = W.resolve(self.ctx.names, value)
+                w = W.resolve(self.ctx.names, value, self._root_joints)
                 self.weights.set(w)
                 self._uniform = bool(np.all(w == 1.0))
 
@@ -264,16 +282,64 @@ class RowCache:
             self._rows.trim(a)
 
 
-def clamp_half_angle(d: F64, max_deg: Any) -> F64:
-    """Limit half-angle vectors ``d`` ``(n, J, 3)`` to full angles of ``max_deg`` degrees (a float or
-    ``(n,)``)."""
-    lim = np.radians(column(max_deg)) / 2.0
-    norm = np.sqrt(np.vecdot(d, d))
-    over = norm > lim
-    if not np.count_nonzero(over):
-        return d
-    scale = np.where(over, lim / np.maximum(norm, 1e-300), 1.0)
-    return d * scale[..., None]
+def saturate(d: F64, k: Any, cap_half: Any) -> F64:
+    """Exaggerate deviation half-angle vectors ``d`` ``(n, J, 3)`` by ``1 + k`` with a smooth cap.
+
+    ``k = A_j − 1`` is the per-joint extra gain (a float, ``(J,)`` or ``(n, J)``), ``cap_half`` half of the
+    largest angle the exaggeration may create (radians; a float or ``(n,)``). With ``h = |d|`` the output
+    half angle is ``h + g`` where the added angle ``g`` is a smooth minimum (a 4-norm) of the plain gain
+    ``k·h`` and a room term ``u = max(c − h, 0)² / 2c`` (``c`` = ``cap_half``)::
+
+        g = k·h·u / ((k·h)⁴ + u⁴)^¼
+
+    So ``g = k·h·(1 + (k·h/u)⁴)^(−¼) ≈ k·h`` far below the cap; ``h + g < c`` below it and ``g = 0`` from it
+    on: the exaggeration never pushes an angle past the cap, and deviations the input already has beyond it
+    pass unchanged (the cap is on what the filter *adds*). ``g`` is C¹ in ``h`` (``u`` and ``u'`` vanish at
+    ``c``), the output angle is monotone with slope in ``[0, 1 + k]``, and at a deviation of 180° (where the
+    log map's axis flips) nothing is added, so the output is continuous through the flip. ``k = 0`` adds
+    exactly nothing, which makes the cap a no-op at ``amount = 1``. For ``k < 0`` (damping) the gain is plain
+    ``1 + k``.
+    """
+    h = np.sqrt(np.vecdot(d, d))
+    return d * _saturated_scale(h, k, cap_half)[..., None]
+
+
+def _saturated_scale(h: F64, k: Any, cap_half: Any) -> F64:
+    """The factor :func:`saturate` scales a half angle ``h`` by (see there)."""
+    c = column(cap_half) if not isinstance(cap_half, float) else cap_half
+    room = np.maximum(c - h, 0.0)
+    room *= room
+    room /= 2.0 * c
+    if isinstance(k, float):
+        if k <= 0.0:
+            return np.full_like(h, 1.0 + k)
+        a = k * h
+        a *= a
+        r2 = room * room
+        a *= a
+        a += r2 * r2
+        return 1.0 + k * room / np.maximum(np.sqrt(np.sqrt(a)), 1e-300)
+    a = k * h
+    a *= a
+    r2 = room * room
+    a *= a
+    a += r2 * r2
+    boosted = 1.0 + k * room / np.maximum(np.sqrt(np.sqrt(a)), 1e-300)
+    return np.where(k > 0.0, boosted, 1.0 + k)
+
+
+def saturated_power(r: F64, k: Any, cap_half: Any) -> F64:
+    """``exp(saturate(log_canonical(r), k, cap_half))`` fused: the relative rotations ``r`` ``(n, J, 4)``
+    raised to their saturated gain, computing each angle once (the per-frame path of exaggeration)."""
+    v = r[..., :3]
+    w = r[..., 3]
+    n = np.sqrt(np.vecdot(v, v))
+    half = np.arctan2(n, np.abs(w))
+    new = half * _saturated_scale(half, k, cap_half)
+    out = np.empty(r.shape)
+    np.multiply(v, np.copysign(np.sin(new) / (n + 1e-300), w)[..., None], out=out[..., :3])
+    np.cos(new, out=out[..., 3])
+    return out
 
 
 def align_to(q: F64, ref: F64) -> F64:
