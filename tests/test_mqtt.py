@@ -470,6 +470,47 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
             peer.stop()
 
 
+async def test_a_real_inbound_overflow_is_counted_and_logged_once(monkeypatch: pytest.MonkeyPatch,
+                                                                  caplog: pytest.LogCaptureFixture) -> None:
+    """A relay that falls behind a real broker: aiomqtt's inbound queue fills and it warns once per dropped
+    message; the link counts every drop and lets one line through (the filter below, on the real thing)."""
+    import logging
+
+    import protocols.mqtt.adapter as adapter
+
+    monkeypatch.setattr(adapter, "INBOUND_MAX", 32)  # a small queue, so a short flood overflows it
+    with Broker() as broker:
+        link = adapter.MqttLink("127.0.0.1", broker.port, "overflow-test", label="frames")
+        await link.subscribe("flood/#")
+        flooded = asyncio.Event()
+        got = 0
+
+        async def consume() -> None:
+            nonlocal got
+            async for _ in link.messages():
+                got += 1
+                if got == 1:
+                    await flooded.wait()  # the relay is busy: nothing is taken off the queue meanwhile
+
+        with caplog.at_level(logging.WARNING):
+            task = asyncio.create_task(consume())
+            await eventually(lambda: link.connected, 10, "the link up")
+            peer = Peer(broker.port, "nothing/#").start()
+            peer.publish("flood/x", b"first")
+            await eventually(lambda: got == 1, 10, "the first message")
+            for i in range(3000):
+                peer.publish("flood/x", b"%d" % i)
+            await eventually(lambda: link.stats.dropped_inbound >= 1000, 20, "the queue to overflow")
+            flooded.set()
+            link.stop()
+            task.cancel()
+            peer.stop()
+            await asyncio.wait({task}, timeout=3)
+    lines = [r.getMessage() for r in caplog.records if "inbound queue full" in r.getMessage()]
+    assert link.stats.dropped_inbound >= 1000 and 1 <= len(lines) <= 2, (link.stats.dropped_inbound, lines)
+    assert not [r for r in caplog.records if adapter.QUEUE_FULL in r.getMessage()]  # the raw warning never passes
+
+
 def test_the_client_libraries_overload_warning_is_counted_not_flooded() -> None:
     """aiomqtt warns once per dropped message when its inbound queue is full; the link counts them and
     lets one line through per interval."""
