@@ -56,6 +56,6 @@ clean:
 # the docs extra: matplotlib)
 docs: $(STAMP)
 	@$(BIN)/python -c 'import matplotlib' 2>/dev/null || $(BIN)/pip install --quiet -e '.[docs]'
-	$(BIN)/python -m stream_filter.reference --write docs/FILTERS.md
-	$(BIN)/python -m stream_filter.quality --write docs/QUALITY.md
-	$(BIN)/python -m stream_filter.filmstrip --write docs/filmstrips
+	$(BIN)/python -m stream_filter.docgen.parameters --write docs/FILTERS.md
+	$(BIN)/python -m stream_filter.docgen.quality --write docs/QUALITY.md
+	$(BIN)/python -m stream_filter.docgen.filmstrip --write docs/filmstrips

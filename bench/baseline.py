@@ -23,10 +23,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from stream_filter import quat as Q
-from stream_filter.easing import easing_scalar
 from stream_filter.filters import FILTERS
 from stream_filter.filters.base import Filter, FilterContext, saturated_power
 from stream_filter.filters.cartoon import Cartoon
+from stream_filter.filters.easing import easing_scalar
 from stream_filter.filters.exaggerate import Exaggerate
 from stream_filter.filters.overlap import Overlap
 from stream_filter.filters.slow_in_out import SlowInOut

@@ -10,9 +10,9 @@ import time
 import numpy as np
 
 from stream_filter import quat as Q
-from stream_filter.bvh import read_bvh, write_bvh
 from stream_filter.config import load_config
-from stream_filter.offline import apply_clip
+from stream_filter.offline.apply import apply_clip
+from stream_filter.offline.bvh import read_bvh, write_bvh
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock, Layout, Skeleton
 from stream_filter.synthetic import SyntheticPerformer

@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from stream_filter.app.service import Service
 from stream_filter.config import load_config
-from stream_filter.service import Service
 
 from .harness import Context, Row, suite
 from .relay import _cpus
@@ -38,7 +38,7 @@ def _publisher(n: int, seconds: float, port: int, ready_q: Any, result_q: Any, g
             os.sched_setaffinity(0, {cpu})
     import paho.mqtt.client as paho
 
-    from protocols.ws.codec import encode_frame_binary, encode_hello
+    from protocols.pose.codec import encode_frame_binary, encode_hello
     from stream_filter.synthetic import SyntheticPerformer
 
     perf = SyntheticPerformer(fps=FPS)

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from protocols.vmc.codec import EncoderOptions, VmcEncoder
+from stream_filter.app.service import Service
 from stream_filter.config import load_config
 from stream_filter.humanoid import HUMAN_BONES
-from stream_filter.service import Service
 
 from .codec import _frame
 from .harness import Context, Row, suite
@@ -183,7 +183,7 @@ async def _trial_python_osc(n: int, seconds: float, relay_cpu: int | None, gen_c
     d.map("/VMC/Ext/Blend/Apply", apply, needs_reply_address=True)
     server = AsyncIOOSCUDPServer(("127.0.0.1", 0), d, asyncio.get_running_loop())  # type: ignore[arg-type]
     transport, _ = await server.create_serve_endpoint()
-    from protocols.vmc.adapter import set_rcvbuf
+    from protocols.osc.udp import set_rcvbuf
 
     set_rcvbuf(transport.get_extra_info("socket"), 16 * 1024 * 1024)  # the same buffer as ours: a fair fight
     port = transport.get_extra_info("sockname")[1]

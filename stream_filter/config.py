@@ -11,7 +11,7 @@ A file may name its preset with ``preset = "cartoony"``; ``--preset`` on the com
 top level holds the chain keys (``chain``, ``lookahead_ms``, ``ramp_ms``, ``fps``), one table per filter,
 ``[performers.<id>]`` tables that override any of those for one performer, and the service's own tables
 (``[vmc]``, ``[http]``, … — their specs, validators and cross-table checks are
-:mod:`stream_filter.settings`'s, which depends on nothing here). Every error names the key, the bad value
+:mod:`stream_filter.service_config`'s, which depends on nothing here). Every error names the key, the bad value
 and what is allowed, and all errors of a file are reported together.
 """
 
@@ -28,8 +28,8 @@ from typing import Any
 from .errors import ConfigError, ConfigErrors, UsageError
 from .filters import DEFAULT_ORDER, FILTERS
 from .pose import MAX_PERFORMER_ID_BYTES, performer_id_ok
-from .settings import CHECKS as SERVICE_CHECKS
-from .settings import VALIDATORS as SERVICE_TABLES
+from .service_config import CHECKS as SERVICE_CHECKS
+from .service_config import VALIDATORS as SERVICE_TABLES
 
 __all__ = [
     "ChainConfig",

@@ -205,7 +205,7 @@ class Controller:
     def __init__(self, hub: Hub, logger: logging.Logger | None = None) -> None:
         self.hub = hub
         self.logger = logger or log
-        self.rejections = RateLimitedLog(self.logger)
+        self.rejections = RateLimitedLog(self.logger, hub.clock)
         self.stats = ControlStats()
 
     def run(self, surface: str, source: str, cmd: Command) -> dict[str, Any]:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import logging
 import re
-import time
 from collections import OrderedDict
 from collections.abc import Callable
 
@@ -54,8 +53,8 @@ class RateLimitedLog:
 
     OVERFLOW = "<other sources>"
 
-    def __init__(self, logger: logging.Logger, interval: float = 5.0,
-                 clock: Callable[[], float] = time.monotonic, max_keys: int = 4096, max_chars: int = 300) -> None:
+    def __init__(self, logger: logging.Logger, clock: Callable[[], float], interval: float = 5.0,
+                 max_keys: int = 4096, max_chars: int = 300) -> None:
         self.logger = logger
         self.interval = interval
         self.clock = clock

@@ -28,11 +28,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from stream_filter.filters.base import frames_for_ms
+
 from . import quat as Q
 from .config import ChainConfig
 from .errors import FrameError
 from .filters import FILTERS, Filter, FilterContext
-from .filters.base import frames_for_ms
 from .live import validate_changes
 from .pose import Frame, FrameBlock, Layout, Skeleton
 from .ring import RollingArray

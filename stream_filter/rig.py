@@ -5,8 +5,8 @@ the torso polyline, thighs, feet — so they need the semantic joints of whateve
 :func:`map_rig` finds them once per skeleton (per-joint Python at mapping time; the measures themselves
 are vectorised over frames):
 
-* **Names first, where they are unambiguous.** :func:`~stream_filter.weights.split_side` and
-  :func:`~stream_filter.weights.body_part` read CMU/MotionBuilder (``LeftUpLeg``, ``LHipJoint``), Unity
+* **Names first, where they are unambiguous.** :func:`~stream_filter.filters.weights.split_side` and
+  :func:`~stream_filter.filters.weights.body_part` read CMU/MotionBuilder (``LeftUpLeg``, ``LHipJoint``), Unity
   ``HumanBodyBones`` and VRM (``LeftUpperLeg``, ``leftLowerArm``), 3ds Max Biped (``Bip01 L Calf``) and
   3ds Max/Biovision (``LeftHip``, ``LeftKnee``, ``LeftCollar``), Blender/Rigify (``thigh.L``, ``shin.L``,
   ``upper_arm.R``) and ``_l``/``_r`` suffixes. Only the limb ends (hand, foot), the head, neck and pelvis
@@ -43,8 +43,9 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
+from stream_filter.filters.weights import body_part, is_twist, split_side
+
 from .pose import Skeleton
-from .weights import body_part, is_twist, split_side
 
 __all__ = [
     "SIDES",

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import HealthCheck, settings
 
 from bench.data import mocap_dir
-from stream_filter.bvh import BvhClip, read_bvh
+from stream_filter.offline.bvh import BvhClip, read_bvh
 
 ROOT = Path(__file__).resolve().parent.parent
 MOCAP = mocap_dir()

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stream_filter.app.service import Service
 from stream_filter.config import load_config
-from stream_filter.service import Service
 
 
 @contextlib.asynccontextmanager

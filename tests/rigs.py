@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from stream_filter import quat as Q
-from stream_filter.bvh import BvhClip
-from stream_filter.metrics import forward_kinematics
+from stream_filter.offline.bvh import BvhClip
+from stream_filter.offline.measures import forward_kinematics
 from stream_filter.pose import FrameBlock, Layout, Skeleton
 
 __all__ = ["blender_rig", "max_rig", "rig_clip", "rig_frames", "RIG_STYLES", "ARMS_DOWN_DEG", "BLENDER_NAMES",

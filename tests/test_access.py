@@ -15,7 +15,7 @@ from netutil import EPHEMERAL, EXE, running_service, start_cli
 from websockets.asyncio.client import connect
 from websockets.exceptions import InvalidStatus
 
-from stream_filter.access import RedactTokens
+from stream_filter.app.access import RedactTokens
 from stream_filter.config import load_config
 from stream_filter.errors import ConfigError
 
@@ -191,7 +191,7 @@ def test_a_misspelt_token_key_is_not_echoed_either() -> None:
     ("192.168.1.20", False), ("127", False),
 ])
 def test_loopback_is_decided_by_address_not_by_prefix(host: str, loopback: bool) -> None:
-    from stream_filter.settings import is_loopback
+    from stream_filter.service_config import is_loopback
 
     assert is_loopback(host) is loopback
 
@@ -224,7 +224,7 @@ def _rate_limited(max_keys: int = 4096) -> tuple[object, _Lines, list[float]]:
     lines = _Lines()
     logger.addHandler(lines)
     now = [0.0]
-    return RateLimitedLog(logger, interval=5.0, clock=lambda: now[0], max_keys=max_keys), lines, now
+    return RateLimitedLog(logger, lambda: now[0], interval=5.0, max_keys=max_keys), lines, now
 
 
 def test_rate_limits_count_per_host_not_per_port() -> None:
@@ -277,7 +277,7 @@ async def test_a_spray_of_malformed_datagrams_from_many_ports_writes_one_short_l
     """100 datagrams from 100 ports, each carrying a 29,000-tag message, wrote 2.9 MB of log."""
     import socket
 
-    from protocols.vmc import osc
+    from protocols.osc import codec as osc
 
     caplog.set_level(logging.INFO)
     tags = b"," + b"T" * 29000
@@ -315,7 +315,7 @@ async def _stream(svc: object, count: int, t0: float = 0.0) -> None:
     import math
     import socket
 
-    from protocols.vmc import osc
+    from protocols.osc import codec as osc
     from protocols.vmc.codec import BLEND_APPLY, BONE, TIME
 
     to = svc.endpoints["vmc_in"][0]  # type: ignore[attr-defined]
@@ -344,7 +344,7 @@ async def test_the_vmc_sender_binds_loopback_when_its_targets_are_loopback(caplo
 
     from netutil import UdpReceiver
 
-    from protocols.vmc import osc
+    from protocols.osc import codec as osc
     from protocols.vmc.codec import SET_REQ
 
     caplog.set_level(logging.INFO)
@@ -382,7 +382,7 @@ async def test_only_target_hosts_may_talk_back(caplog: pytest.LogCaptureFixture)
 
     from netutil import UdpReceiver
 
-    from protocols.vmc import osc
+    from protocols.osc import codec as osc
     from protocols.vmc.codec import SET_PERIOD, SET_REQ
 
     caplog.set_level(logging.INFO)
@@ -427,7 +427,7 @@ async def test_a_target_given_by_name_is_answered_by_its_address() -> None:
     reply's address against the configured *name* ignored every receiver configured by name."""
     from netutil import UdpReceiver
 
-    from protocols.vmc import osc
+    from protocols.osc import codec as osc
     from protocols.vmc.codec import SET_PERIOD
 
     rx = UdpReceiver().start()

@@ -12,10 +12,10 @@ import pytest
 from netutil import UdpReceiver, eventually, running_service
 from websockets.asyncio.client import connect
 
-from protocols.vmc import osc
-from protocols.vmc.adapter import UdpSender
+from protocols.osc import codec as osc
+from protocols.osc.udp import UdpSender
+from protocols.pose.codec import decode_message, encode_frame_binary, encode_hello
 from protocols.vmc.codec import BLEND_APPLY, BONE, TIME, FrameAssembler, VmcDecoder
-from protocols.ws.codec import decode_message, encode_frame_binary, encode_hello
 from stream_filter.humanoid import humanoid_skeleton
 from stream_filter.pose import FrameBlock, Layout
 from stream_filter.synthetic import SyntheticPerformer
@@ -219,8 +219,8 @@ async def test_an_exception_in_a_sink_or_decoder_stays_there(where: str, monkeyp
         async with running_service("neutral", sets=("chain=[]",),
                                    vmc={"performer_by": "address", "routes": {bystander: [rx.addr]}}) as svc:
             import protocols.vmc.codec as vmc_codec
-            import stream_filter.bridges.osc_control as osc_control
-            import stream_filter.bridges.ws as ws_bridge
+            import stream_filter.app.bridges.osc_control as osc_control
+            import stream_filter.app.bridges.ws as ws_bridge
 
             def boom(*_: object, **__: object) -> None:
                 raise RuntimeError(f"injected into {where}")

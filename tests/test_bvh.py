@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from conftest import MOCAP, clip
 
-from stream_filter import bvh
 from stream_filter import quat as Q
-from stream_filter.bvh import CMU_UNIT_M, BvhClip, parse_bvh, read_bvh, write_bvh
 from stream_filter.errors import BVHError
+from stream_filter.offline import bvh
+from stream_filter.offline.bvh import CMU_UNIT_M, BvhClip, parse_bvh, read_bvh, write_bvh
 from stream_filter.pose import Skeleton
 
 

@@ -7,7 +7,7 @@ import pytest
 from helpers import angles_of, chain, frames_from_angles, run
 
 from stream_filter.filters.cartoon import cartoon_mask
-from stream_filter.metrics import anticipation_overshoot, extremum_shift
+from stream_filter.offline.measures import anticipation_overshoot, extremum_shift
 
 FPS = 120.0
 SIGMA_FRAMES = 6.0

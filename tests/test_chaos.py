@@ -22,9 +22,9 @@ import pytest
 from netutil import StrictReceiver, UdpReceiver, start_cli
 from websockets.asyncio.client import connect
 
-from protocols.vmc import osc
+from protocols.osc import codec as osc
+from protocols.pose.codec import encode_frame_binary, encode_hello
 from protocols.vmc.codec import BLEND_APPLY, BLEND_VAL, BONE, TIME
-from protocols.ws.codec import encode_frame_binary, encode_hello
 from stream_filter.synthetic import SyntheticPerformer
 
 pytestmark = pytest.mark.timeout(240)

@@ -12,8 +12,8 @@ import pytest
 from conftest import CLIP_FILES, MOCAP, PRESETS, clip
 
 from stream_filter import quat as Q
-from stream_filter.bvh import read_bvh
-from stream_filter.cli import main
+from stream_filter.app.cli import main
+from stream_filter.offline.bvh import read_bvh
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -88,8 +88,8 @@ def test_console_script_and_demo_run_as_subprocesses(tmp_path: Path) -> None:
 
 def test_quality_table_in_the_docs_matches_the_code() -> None:
     """docs/QUALITY.md holds the preset-by-clip table; recompute it and compare (`make docs` rewrites it)."""
-    from stream_filter.docgen import block
-    from stream_filter.quality import markdown_table, quality_rows
+    from stream_filter.docgen.blocks import block
+    from stream_filter.docgen.quality import markdown_table, quality_rows
 
     rows = quality_rows(CLIP_FILES)
     for r in rows:
@@ -105,8 +105,8 @@ def test_quality_table_in_the_docs_matches_the_code() -> None:
 
 
 def test_parameter_reference_in_the_docs_matches_the_code() -> None:
-    from stream_filter.docgen import block
-    from stream_filter.reference import parameter_tables
+    from stream_filter.docgen.blocks import block
+    from stream_filter.docgen.parameters import parameter_tables
 
     assert block(ROOT / "docs" / "FILTERS.md", "parameters").strip() == parameter_tables().strip(), (
         "docs/FILTERS.md is out of date: run `make docs`")
@@ -234,9 +234,9 @@ def test_apply_neutral_takes_that_frame_as_the_neutral_pose(tmp_path: Path,
                                                             capsys: pytest.CaptureFixture[str]) -> None:
     """``--neutral FRAME`` is ``recalibrate`` before the take: the same as calibrating a pipeline with that
     frame; ``auto`` picks the frame closest to the take's mean pose (never the glued-on T-pose)."""
-    from stream_filter.bvh import read_bvh
     from stream_filter.config import load_config
-    from stream_filter.offline import apply_frames, neutral_frame
+    from stream_filter.offline.apply import apply_frames, neutral_frame
+    from stream_filter.offline.bvh import read_bvh
 
     src = MOCAP / "cmu_07_01_walk.bvh"
     c = read_bvh(src)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from conftest import PRESETS
 
-from stream_filter.cli import main
+from stream_filter.app.cli import main
 from stream_filter.config import load_config, parse_set, preset_names
 from stream_filter.errors import ConfigError, ConfigErrors, UsageError
 from stream_filter.filters import DEFAULT_ORDER, FILTERS

@@ -8,7 +8,7 @@ import logging
 import numpy as np
 import pytest
 
-from stream_filter.bridges.osc_control import IGNORE, command_from_osc
+from stream_filter.app.bridges.osc_control import IGNORE, command_from_osc
 from stream_filter.config import load_config, preset_names
 from stream_filter.control import Command, CommandError, Controller, execute, parse_command
 from stream_filter.errors import ConfigError

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stream_filter.easing import FUNCTIONS, TYPES, ease, easing_scalar
+from stream_filter.filters.easing import FUNCTIONS, TYPES, ease, easing_scalar
 
 # ALGORITHMS.md §1.1: D(n) = E(n) - n at n = 0.25, 0.5, 0.75
 REFERENCE = {

@@ -4,16 +4,16 @@ decoded again to the same value — or refused with the one documented error, ne
 Decoders and their one error (STYLE.md: "Bad input is data"):
 
 =============================================  =====================================================
-``protocols.vmc.osc.decode``                   DecodeError
+``protocols.osc.codec.decode``                   DecodeError
 ``protocols.vmc.codec.VmcDecoder.decode``      DecodeError (and the layout cache agrees with the general
                                                decoder); ``FrameAssembler.feed``/``poll`` never raise
-``protocols.ws.codec.decode_message``          DecodeError; ``frame_from_message`` DecodeError
+``protocols.pose.codec.decode_message``          DecodeError; ``frame_from_message`` DecodeError
 ``protocols.mqtt.codec``                       ``Topics.parse`` returns None; ``parse_status`` DecodeError
 ``stream_filter.control``                      ``parse_command`` CommandError; ``Controller.handle`` never
                                                raises and answers ``{"ok": bool, ...}``
-``stream_filter.bridges.osc_control``          ``command_from_osc`` CommandError/ConfigError;
+``stream_filter.app.bridges.osc_control``          ``command_from_osc`` CommandError/ConfigError;
                                                ``OscControl.handle`` never raises
-``stream_filter.bvh.parse_bvh``                BVHError
+``stream_filter.offline.bvh.parse_bvh``                BVHError
 ``stream_filter.config.load_config``           ConfigError / ConfigErrors / UsageError
 =============================================  =====================================================
 
@@ -54,7 +54,16 @@ from hypothesis import HealthCheck, Phase, assume, event, example, given, settin
 from hypothesis import strategies as st
 
 from protocols.mqtt.codec import NODES, Topics, parse_status, valid_level
-from protocols.vmc import osc
+from protocols.osc import codec as osc
+from protocols.pose.codec import (
+    FrameMessage,
+    Hello,
+    decode_message,
+    encode_frame_binary,
+    encode_frame_json,
+    encode_hello,
+    frame_from_message,
+)
 from protocols.vmc.codec import (
     ROOT_AUX,
     EncoderOptions,
@@ -64,22 +73,13 @@ from protocols.vmc.codec import (
     decode_general,
     vmc_skeleton,
 )
-from protocols.ws.codec import (
-    FrameMessage,
-    Hello,
-    decode_message,
-    encode_frame_binary,
-    encode_frame_json,
-    encode_hello,
-    frame_from_message,
-)
-from stream_filter.bridges.osc_control import OscControl, command_from_osc
-from stream_filter.bvh import BvhClip, parse_bvh, write_bvh
+from stream_filter.app.bridges.osc_control import OscControl, command_from_osc
 from stream_filter.config import load_config, preset_names
 from stream_filter.control import OPS, Command, CommandError, Controller, parse_command
 from stream_filter.errors import BVHError, ConfigError, DecodeError, UsageError
 from stream_filter.filters import FILTERS
 from stream_filter.hub import Hub
+from stream_filter.offline.bvh import BvhClip, parse_bvh, write_bvh
 from stream_filter.pose import MAX_PERFORMER_ID_BYTES, FrameBlock, Layout, Skeleton, performer_id_ok
 from stream_filter.synthetic import SyntheticPerformer
 
@@ -157,7 +157,7 @@ def byte_mutations(draw: st.DrawFn, base: bytes, words: list[bytes] | None = Non
 
 
 # =========================================================================================================
-# OSC (protocols/vmc/osc.py)
+# OSC (protocols/osc/codec.py)
 # =========================================================================================================
 OSC_TEXT = st.text(st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)), max_size=12)
 OSC_SCALAR: st.SearchStrategy[tuple[str, Any]] = st.one_of(
@@ -334,7 +334,7 @@ def test_vmc_layout_cache_agrees_with_the_general_decoder_and_feed_never_raises(
 
 
 # =========================================================================================================
-# Pose schema v1 (protocols/ws/codec.py), as WebSocket and MQTT carry it
+# Pose schema v1 (protocols/pose/codec.py), as WebSocket and MQTT carry it
 # =========================================================================================================
 SMALL_SKELETON = Skeleton(("Hips", "Spine", "Head"), (-1, 0, 1), np.array([[0, 1, 0], [0, 0.1, 0], [0, 0.3, 0.01]]),
                           ("Blink",), True)
@@ -634,7 +634,7 @@ def test_control_commands_parse_or_are_refused_and_handle_never_raises(msg: Any)
 
 
 # =========================================================================================================
-# OSC control (stream_filter/bridges/osc_control.py)
+# OSC control (stream_filter/app/bridges/osc_control.py)
 # =========================================================================================================
 OSC_VALUES = OSC_SCALAR.map(lambda tv: tv[1]) | _osc_args(1).map(lambda xs: tuple(_tags_and_values(xs)[1]))
 SEGMENTS = st.one_of(st.sampled_from([*sorted(FILTERS), *sorted({p.name for f in FILTERS.values() for p in f.PARAMS}),
@@ -683,7 +683,7 @@ def test_osc_control_port_never_raises(address: str, args: list[tuple[str, Any]]
 
 
 # =========================================================================================================
-# BVH (stream_filter/bvh.py): mutated real headers and motion from ../shared/data/mocap
+# BVH (stream_filter/offline/bvh.py): mutated real headers and motion from ../shared/data/mocap
 # =========================================================================================================
 def _short_take(path: Path, frames: int = 3) -> str:
     text = path.read_text(encoding="utf-8", errors="replace")

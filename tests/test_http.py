@@ -91,7 +91,7 @@ def lines_of(caplog: pytest.LogCaptureFixture, kind: str) -> list[str]:
 
 
 def test_the_host_header_is_parsed_strictly() -> None:
-    from stream_filter.access import split_host
+    from stream_filter.app.access import split_host
 
     assert split_host("127.0.0.1:8765") == ("127.0.0.1", 8765)
     assert split_host("LocalHost.") == ("localhost", None)

@@ -16,8 +16,8 @@ from netutil import running_service
 from pythonosc.udp_client import SimpleUDPClient
 from websockets.asyncio.client import connect
 
-from protocols.ws.codec import encode_frame_json, encode_hello
-from stream_filter.bridges.osc_control import OscControl
+from protocols.pose.codec import encode_frame_json, encode_hello
+from stream_filter.app.bridges.osc_control import OscControl
 from stream_filter.control import Controller
 from stream_filter.pose import FrameBlock, Layout
 
@@ -127,7 +127,7 @@ async def test_osc_client_changes_a_parameter_live_with_a_bounded_ramp(caplog: p
 async def test_osc_sources_beyond_loopback_need_the_allow_list(caplog: pytest.LogCaptureFixture) -> None:
     """Direct to the handler (no socket can come from a foreign address on this machine's loopback)."""
     async with running_service("neutral") as svc:
-        from protocols.vmc.osc import encode_message
+        from protocols.osc.codec import encode_message
 
         msg = encode_message("/stream_filter/*/bypass", [1])
         closed = OscControl(Controller(svc.hub), {"osc_prefix": "/stream_filter", "osc_allow": [],

@@ -13,13 +13,13 @@ import pytest
 from conftest import CLIP_FILES, clip
 from rigs import rig_clip
 
-from stream_filter.bvh import BvhClip
 from stream_filter.config import load_config
-from stream_filter.metrics import BodyReport, Kinematics, body_reference, passes, stylises
-from stream_filter.offline import apply_clip, apply_frames, looks_like_tpose
+from stream_filter.docgen.quality import UNEVEN_TERRAIN, longest_hold
+from stream_filter.offline.apply import apply_clip, apply_frames, looks_like_tpose
+from stream_filter.offline.bvh import BvhClip
+from stream_filter.offline.measures import BodyReport, Kinematics, body_reference, passes, stylises
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock
-from stream_filter.quality import UNEVEN_TERRAIN, longest_hold
 
 STYLED = ("subtle", "cartoony", "anime-on-twos", "live")
 WALK, RUN, WAVE = "cmu_07_01_walk.bvh", "cmu_09_01_run.bvh", "cmu_13_26_direct_traffic_wave.bvh"

@@ -1,4 +1,4 @@
-"""The QUALITY-MEASURES.md body measures (stream_filter.metrics.body_report) on poses whose answer is
+"""The QUALITY-MEASURES.md body measures (stream_filter.offline.measures.body_report) on poses whose answer is
 known by geometry, an independent forward kinematics, identity on every clip, invariance across rigs,
 the pass rule, and ``apply --report``."""
 
@@ -14,11 +14,13 @@ from conftest import CLIP_FILES, MOCAP, clip
 from rigs import BIPED_NAMES, BLENDER_NAMES, CLASSIC_NAMES, RIG_STYLES, rig_clip, rig_frames
 
 from stream_filter import quat as Q
-from stream_filter.bvh import BvhClip, parse_bvh, write_bvh
-from stream_filter.cli import main
+from stream_filter.app.cli import main
 from stream_filter.config import load_config
+from stream_filter.docgen.quality import longest_hold
 from stream_filter.humanoid import humanoid_skeleton
-from stream_filter.metrics import (
+from stream_filter.offline.apply import apply_clip
+from stream_filter.offline.bvh import BvhClip, parse_bvh, write_bvh
+from stream_filter.offline.measures import (
     BodyReport,
     Pair,
     best_lag,
@@ -30,9 +32,7 @@ from stream_filter.metrics import (
     passes,
     stylises,
 )
-from stream_filter.offline import apply_clip
 from stream_filter.pose import FrameBlock, Layout, Skeleton
-from stream_filter.quality import longest_hold
 from stream_filter.rig import rest_positions
 from stream_filter.synthetic import SyntheticPerformer
 

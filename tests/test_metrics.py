@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from helpers import chain_skeleton, frames_from_angles
 
-from stream_filter import metrics as M
+from stream_filter.offline import measures as M
 from stream_filter.pose import Skeleton
 
 

@@ -24,10 +24,10 @@ from brokers import Broker
 from conftest import CLIP_FILES, MOCAP
 from netutil import EPHEMERAL, running_service
 
-from protocols.ws.codec import decode_message, encode_frame_binary, encode_hello
+from protocols.pose.codec import decode_message, encode_frame_binary, encode_hello
+from stream_filter.app.replay import prepare
 from stream_filter.config import load_config
-from stream_filter.offline import apply_frames
-from stream_filter.replay import prepare
+from stream_filter.offline.apply import apply_frames
 
 pytestmark = pytest.mark.timeout(120)
 RUN = str(MOCAP / "cmu_09_01_run.bvh")
@@ -255,7 +255,7 @@ async def test_service_performers_are_published_with_their_skeleton() -> None:
         peer = Peer(broker.port).start()
         try:
             async with running_service("neutral", extra=_mqtt(broker.port, format="json")) as svc:
-                from stream_filter.service import SyntheticSource
+                from stream_filter.app.service import SyntheticSource
 
                 task = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
                 await _wait(lambda: len(peer.on("/synthetic/styled")) >= 30, 10, "styled frames")
@@ -545,7 +545,7 @@ def test_the_client_libraries_overload_warning_is_counted_not_flooded() -> None:
 
 
 def test_membership_is_fresh_heartbeats_bounded_and_ended_only_by_the_right_session() -> None:
-    from stream_filter.bridges.mqtt import Membership
+    from stream_filter.app.bridges.mqtt import Membership
 
     m = Membership(timeout=2.0, max_nodes=3)
     assert m.status("ghost", "online", "", 0.0) == "" and m.online(0.0) == set()  # a status grants nothing

@@ -26,10 +26,10 @@ from brokers import Broker, free_port
 from netutil import running_service
 from test_mqtt import RUN, Peer, _mqtt, _publish_take, eventually
 
-from protocols.ws.codec import encode_hello
+from protocols.pose.codec import encode_hello
+from stream_filter.app.replay import prepare
 from stream_filter.config import load_config
 from stream_filter.errors import ConfigError
-from stream_filter.replay import prepare
 
 pytestmark = pytest.mark.timeout(120)
 PASSWORD = "s3cret-Pa55-for-the-test"

@@ -18,8 +18,8 @@ from brokers import Broker
 from conftest import CLIP_FILES
 from test_mqtt import FACTOR, CliNode, Peer, eventually
 
-from protocols.ws.codec import encode_frame_binary, encode_hello
-from stream_filter.replay import prepare
+from protocols.pose.codec import encode_frame_binary, encode_hello
+from stream_filter.app.replay import prepare
 
 pytestmark = pytest.mark.timeout(150)
 FREEZE_S = 10.0

@@ -16,8 +16,8 @@ from brokers import Broker
 from netutil import running_service
 from test_mqtt import RUN, Peer, _mqtt, _publish_take, eventually
 
-from protocols.ws.codec import encode_hello
-from stream_filter.replay import prepare
+from protocols.pose.codec import encode_hello
+from stream_filter.app.replay import prepare
 
 pytestmark = pytest.mark.timeout(120)
 PIDS = [f"p{i}" for i in range(8)]

@@ -13,8 +13,8 @@ import pytest
 from brokers import Broker
 from test_mqtt import FACTOR, RUN, CliNode, Flooder, Peer, eventually
 
-from protocols.ws.codec import encode_hello
-from stream_filter.replay import prepare
+from protocols.pose.codec import encode_hello
+from stream_filter.app.replay import prepare
 
 pytestmark = pytest.mark.timeout(180)
 PIDS = [f"f{i:02d}" for i in range(24)]

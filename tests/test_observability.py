@@ -15,7 +15,7 @@ from netutil import running_service
 from prometheus_client.parser import text_string_to_metric_families
 from websockets.asyncio.client import connect
 
-from stream_filter.service import SyntheticSource
+from stream_filter.app.service import SyntheticSource
 from stream_filter.synthetic import SyntheticPerformer
 
 pytestmark = pytest.mark.timeout(60)

@@ -16,7 +16,7 @@ from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
 from pythonosc.osc_message_builder import OscMessageBuilder
 from pythonosc.osc_packet import OscPacket
 
-from protocols.vmc import osc
+from protocols.osc import codec as osc
 from protocols.vmc.codec import VmcDecoder
 from stream_filter.errors import DecodeError
 

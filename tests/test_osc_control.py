@@ -1,4 +1,4 @@
-"""OSC control (stream_filter/bridges/osc_control.py): the coercion table of OSC argument types, and a
+"""OSC control (stream_filter/app/bridges/osc_control.py): the coercion table of OSC argument types, and a
 control port that survives whatever a datagram holds. Datagrams are built with python-osc where it can
 express them (an independent encoder) and by hand where the point is bytes no encoder would write."""
 
@@ -11,8 +11,8 @@ from typing import Any
 import pytest
 from pythonosc.osc_message_builder import OscMessageBuilder
 
-from protocols.vmc import osc
-from stream_filter.bridges.osc_control import IGNORE, OscControl, command_from_osc
+from protocols.osc import codec as osc
+from stream_filter.app.bridges.osc_control import IGNORE, OscControl, command_from_osc
 from stream_filter.config import load_config
 from stream_filter.control import Command, CommandError, Controller
 from stream_filter.errors import ConfigError
@@ -172,8 +172,8 @@ def test_a_bundle_of_thousands_of_messages_costs_a_handful() -> None:
     """Issue 9 #24: one bundle of 5,000 messages was 5,000 commands to parse and log."""
     import time as _time
 
-    from protocols.vmc import osc as _osc
-    from stream_filter.bridges.osc_control import MAX_MESSAGES_PER_PACKET, OscControl
+    from protocols.osc import codec as _osc
+    from stream_filter.app.bridges.osc_control import MAX_MESSAGES_PER_PACKET, OscControl
     from stream_filter.config import load_config as _load
     from stream_filter.control import Controller as _Controller
     from stream_filter.hub import Hub as _Hub

@@ -7,7 +7,7 @@ import pytest
 from conftest import clip
 from helpers import angles_of, chain, frames_from_angles, run, run_chunked
 
-from stream_filter.metrics import bone_length_error
+from stream_filter.offline.measures import bone_length_error
 
 FPS = 100.0
 

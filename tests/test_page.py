@@ -18,7 +18,7 @@ from cdp import Page, chromium_path, launch
 from netutil import running_service, start_cli
 from websockets.asyncio.client import connect
 
-from stream_filter.service import SyntheticSource
+from stream_filter.app.service import SyntheticSource
 
 pytestmark = pytest.mark.timeout(120)
 # no skip: `make test` installs chromium when it is missing, and a page nobody tested is not done

@@ -9,8 +9,8 @@ from helpers import chain, run, run_chunked
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from stream_filter.bvh import BvhClip
 from stream_filter.errors import ConfigError, FrameError
+from stream_filter.offline.bvh import BvhClip
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock
 from stream_filter.synthetic import SyntheticPerformer

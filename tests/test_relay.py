@@ -11,11 +11,11 @@ import pytest
 from conftest import MOCAP
 from netutil import StrictReceiver, UdpReceiver, eventually, running_service
 
-from protocols.vmc import osc
-from protocols.vmc.adapter import UdpSender
+from protocols.osc import codec as osc
+from protocols.osc.udp import UdpSender
 from protocols.vmc.codec import BLEND_APPLY, BONE, SET_PERIOD, SET_REQ, TIME, FrameAssembler, VmcDecoder
-from stream_filter.offline import apply_frames
-from stream_filter.replay import prepare, replay
+from stream_filter.app.replay import prepare, replay
+from stream_filter.offline.apply import apply_frames
 
 pytestmark = pytest.mark.timeout(90)
 RUN = str(MOCAP / "cmu_09_01_run.bvh")

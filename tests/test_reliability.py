@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from protocols.vmc import osc
+from protocols.osc import codec as osc
 from protocols.vmc.codec import BLEND_APPLY, BLEND_VAL, BONE, TIME, FrameAssembler, VmcDecoder
 from stream_filter.config import load_config
 from stream_filter.control import Controller
@@ -285,7 +285,7 @@ def test_fifty_thousand_patterns_are_refused_at_once() -> None:
     t0 = time.perf_counter()
     r = Controller(hub).handle("ws", "t", {"op": "set", "params": {"exaggerate": {"joints": table}}})
     assert not r["ok"] and "at most 64" in r["error"] and time.perf_counter() - t0 < 0.5
-    from stream_filter.weights import _glob, resolve
+    from stream_filter.filters.weights import _glob, resolve
 
     for i in range(2000):  # ever-new (valid) patterns: the compiled-pattern cache stays small
         resolve(("Hips", "Spine"), {f"X{i}*": 0.5})

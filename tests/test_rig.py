@@ -1,4 +1,4 @@
-"""Humanoid role mapping (stream_filter.rig) and the body regions (stream_filter.weights) on every naming
+"""Humanoid role mapping (stream_filter.rig) and the body regions (stream_filter.filters.weights) on every naming
 scheme: CMU, Unity HumanBodyBones, 3ds Max Biped and 3ds Max/Biovision, Blender/Rigify."""
 
 from __future__ import annotations
@@ -9,10 +9,10 @@ from conftest import clip
 from helpers import chain_skeleton
 from rigs import RIG_STYLES, rig_clip
 
+from stream_filter.filters.weights import REGIONS, body_part, matches, resolve, split_side
 from stream_filter.humanoid import HUMAN_BONES, humanoid_skeleton
 from stream_filter.pose import Skeleton
 from stream_filter.rig import FEATURES, OPTIONAL_ROLES, Rig, map_rig, rest_positions
-from stream_filter.weights import REGIONS, body_part, matches, resolve, split_side
 
 WALK = "cmu_07_01_walk.bvh"
 

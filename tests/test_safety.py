@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from stream_filter import quat as Q
 from stream_filter.filters.safety import FkPlan, cross, fk_transforms, quat_of, rotmats, two_bone_ik
-from stream_filter.metrics import body_reference, bone_length_error, forward_kinematics
+from stream_filter.offline.measures import body_reference, bone_length_error, forward_kinematics
 from stream_filter.pose import FrameBlock, Layout
 from stream_filter.rig import map_rig
 

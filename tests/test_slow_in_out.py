@@ -7,7 +7,7 @@ import pytest
 from conftest import clip
 from helpers import angles_of, chain, frames_from_angles
 
-from stream_filter.easing import FUNCTIONS, TYPES, ease
+from stream_filter.filters.easing import FUNCTIONS, TYPES, ease
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock
 

@@ -8,7 +8,7 @@ from conftest import clip
 from helpers import angles_of, chain, frames_from_angles, run
 from OneEuroFilter import OneEuroFilter
 
-from stream_filter.metrics import forward_kinematics, jitter
+from stream_filter.offline.measures import forward_kinematics, jitter
 
 FPS = 120.0
 

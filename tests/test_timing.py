@@ -8,7 +8,7 @@ from conftest import clip
 from helpers import angles_of, chain, frames_from_angles, run
 from test_slow_in_out import _moves_and_holds
 
-from stream_filter.offline import apply_frames, retime_offline, source_times
+from stream_filter.offline.apply import apply_frames, retime_offline, source_times
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from pythonosc.osc_packet import OscPacket
 
-from protocols.vmc import osc
+from protocols.osc import codec as osc
 from protocols.vmc.codec import (
     BLEND_APPLY,
     BONE,

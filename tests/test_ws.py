@@ -16,8 +16,8 @@ from conftest import MOCAP
 from netutil import eventually, running_service
 from websockets.asyncio.client import connect
 
-from protocols.ws.codec import decode_message, encode_frame_binary, encode_frame_json, encode_hello
-from stream_filter.replay import prepare, replay
+from protocols.pose.codec import decode_message, encode_frame_binary, encode_frame_json, encode_hello
+from stream_filter.app.replay import prepare, replay
 from stream_filter.synthetic import SyntheticPerformer
 
 pytestmark = pytest.mark.timeout(90)
@@ -32,7 +32,7 @@ def _url(svc, path: str) -> str:  # type: ignore[no-untyped-def]
 
 async def test_subscriber_gets_schema_valid_json_then_binary_frames() -> None:
     async with running_service("cartoony", extra={}) as svc:
-        from stream_filter.service import SyntheticSource
+        from stream_filter.app.service import SyntheticSource
 
         task = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
         try:
@@ -114,7 +114,7 @@ async def test_a_stalled_subscriber_does_not_delay_another_and_memory_stays_boun
     """One client connects and never reads; another reads. The reader's frames keep arriving on time and
     the service's memory does not grow with what the stalled one leaves unread."""
     async with running_service("neutral", sets=("chain=[]",)) as svc:
-        from stream_filter.service import SyntheticSource
+        from stream_filter.app.service import SyntheticSource
 
         task = asyncio.create_task(SyntheticSource(fps=120.0).run(svc.hub, time.monotonic))
         try:
@@ -150,7 +150,7 @@ async def test_a_stalled_subscriber_does_not_delay_another_and_memory_stays_boun
 
 async def test_subscribe_rate_cap() -> None:
     async with running_service("neutral", sets=("chain=[]",)) as svc:
-        from stream_filter.service import SyntheticSource
+        from stream_filter.app.service import SyntheticSource
 
         task = asyncio.create_task(SyntheticSource(fps=120.0).run(svc.hub, time.monotonic))
         try:

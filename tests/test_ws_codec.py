@@ -1,4 +1,4 @@
-"""The pose schema v1 codec (protocols/ws/codec.py), without sockets: the rules both forms share
+"""The pose schema v1 codec (protocols/pose/codec.py), without sockets: the rules both forms share
 (performer id in bytes, seq, a finite time), and that whatever a decoder accepts an encoder can write."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from protocols.mqtt.codec import Topics, valid_level
-from protocols.ws.codec import (
+from protocols.pose.codec import (
     FrameMessage,
     Hello,
     decode_message,

@@ -253,7 +253,7 @@ class MqttLink:
         self._wake = asyncio.Event()
         self._stop = False
         self._connected_evt = asyncio.Event()
-        self._warn = self.warn if self.warn is not None else RateLimitedLog(log, interval=5.0)
+        self._warn = self.warn if self.warn is not None else RateLimitedLog(log, time.monotonic, interval=5.0)
         # aiomqtt's own log, with its per-message overload warning counted and rate-limited
         self._client_log = logging.getLogger(f"stream_filter.mqtt.client.{self.client_id}")
         if not any(isinstance(f, _ClientLog) for f in self._client_log.filters):

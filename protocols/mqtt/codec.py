@@ -10,7 +10,7 @@ Topics under a configurable prefix (default ``stream-filter``)::
     <prefix>/nodes/<node-id>/status      retained: online / offline (the Last Will), owned performers
     <prefix>/nodes/<node-id>/heartbeat   not retained, expiring: the node is alive (membership is these)
 
-Frame payloads are the WebSocket schema's (``protocols.ws.codec``): binary by default, JSON on request.
+Frame payloads are the WebSocket schema's (``protocols.pose.codec``): binary by default, JSON on request.
 Performer ids and node ids must be valid single topic levels — no ``/`` (the level separator), no ``+``
 or ``#`` (wildcards, MQTT 5 §4.7.1), no U+0000 (§1.5.4) — and, like every performer id, 1 to
 :data:`~stream_filter.pose.MAX_PERFORMER_ID_BYTES` (128) bytes of UTF-8, so whatever arrives on a topic

@@ -1,1 +1,2 @@
-"""VMC (Virtual Motion Capture) over OSC/UDP: the OSC codec, VMC frames, and the asyncio adapter."""
+"""VMC (Virtual Motion Capture) over OSC: the pure codec of VMC frames (decoding with a layout cache, frame
+assembly, template encoding). The OSC codec and the UDP adapter it rides on are in ``protocols.osc``."""

@@ -6,7 +6,7 @@ Theory of operation
 — runs of bone poses (names plus one ``(k, 7)`` float array), the root pose, blend values,
 ``Blend/Apply``, ``/VMC/Ext/T``, ``OK``, ``Set/Period``, ``Set/Req``, and pass-through messages (raw bytes,
 for anything the filters do not own: camera, devices, ``/VMC/Thru/*``, MIDI, keys…). The general path
-decodes with :mod:`protocols.vmc.osc`. Senders repeat one byte layout frame after frame (same addresses,
+decodes with :mod:`protocols.osc.codec`. Senders repeat one byte layout frame after frame (same addresses,
 type tags, bone names, sizes; only floats and the bundle timetag change), so :class:`VmcDecoder` keeps a
 :class:`LayoutCache`: a template of the datagram's fixed bytes and the word offsets of its floats. A
 datagram that matches the template (one masked compare) has all its floats read with one numpy
@@ -43,12 +43,11 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
+from protocols.osc import codec as osc
 from stream_filter.epoch import RESTART_BACK_S, Order, Verdict, plausible_time
 from stream_filter.errors import DecodeError
 from stream_filter.humanoid import HUMAN_BONES, humanoid_skeleton
 from stream_filter.pose import Frame, Layout, Skeleton
-
-from . import osc
 
 __all__ = [
     "ROOT", "BONE", "BLEND_VAL", "BLEND_APPLY", "OK", "TIME", "SET_PERIOD", "SET_REQ",

@@ -22,13 +22,14 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
-from .. import quat as Q
-from .. import weights as W
-from ..errors import ConfigError
-from ..params import Param, Ramp, column
-from ..pose import Layout, Skeleton
-from ..rig import heading_chain
-from ..ring import RollingArray
+from stream_filter import quat as Q
+from stream_filter.errors import ConfigError
+from stream_filter.pose import Layout, Skeleton
+from stream_filter.rig import heading_chain
+from stream_filter.ring import RollingArray
+
+from . import weights as W
+from .params import Param, Ramp, column
 
 __all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "frames_for_ms", "saturate",
            "saturated_power"]

@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import quat as Q
-from ..params import Param, column
+from stream_filter import quat as Q
+
 from .base import Filter, FilterContext, Increments, fir, frames_for_ms, increment_taps
+from .params import Param, column
 
 __all__ = ["Cartoon", "cartoon_mask"]
 

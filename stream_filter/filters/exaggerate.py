@@ -46,9 +46,9 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
-from .. import quat as Q
-from ..params import Param, Ramp, column
-from ..rig import heading_chain
+from stream_filter import quat as Q
+from stream_filter.rig import heading_chain
+
 from .base import (
     Filter,
     FilterContext,
@@ -60,6 +60,7 @@ from .base import (
     saturate,
     saturated_power,
 )
+from .params import Param, Ramp, column
 
 __all__ = ["Exaggerate"]
 

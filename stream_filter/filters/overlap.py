@@ -22,9 +22,10 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import quat as Q
-from ..params import Param, column
+from stream_filter import quat as Q
+
 from .base import Filter, FilterContext
+from .params import Param, column
 
 __all__ = ["Overlap"]
 

@@ -53,11 +53,12 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import quat as Q
-from ..logs import get_logger
-from ..params import Param
-from ..rig import SIDES, EndPoint, Rig, rig_of
+from stream_filter import quat as Q
+from stream_filter.logs import get_logger
+from stream_filter.rig import SIDES, EndPoint, Rig, rig_of
+
 from .base import Filter, FilterContext, RowCache, frames_for_ms
+from .params import Param
 
 __all__ = ["Safety", "fk_transforms", "FkPlan", "two_bone_ik", "cross", "rotmats", "quat_of", "rotate"]
 

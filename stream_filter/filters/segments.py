@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import quat as Q
-from ..pose import Layout
+from stream_filter import quat as Q
+from stream_filter.pose import Layout
 
 __all__ = ["KeyPoseDetector", "SegmentTracker", "Segment", "sample_rows", "pose_speed"]
 

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..easing import FUNCTIONS, TYPES, easing_scalar
-from ..params import Param, per_frame
 from .base import Filter, FilterContext, frames_for_ms
+from .easing import FUNCTIONS, TYPES, easing_scalar
+from .params import Param, per_frame
 from .segments import KeyPoseDetector, SegmentTracker, sample_rows
 
 __all__ = ["SlowInOut"]

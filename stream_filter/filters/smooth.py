@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import quat as Q
-from ..params import Param, Ramp, column, per_frame
+from stream_filter import quat as Q
+
 from .base import Filter, FilterContext
+from .params import Param, Ramp, column, per_frame
 
 __all__ = ["Smooth"]
 

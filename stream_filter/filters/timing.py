@@ -17,7 +17,7 @@
     found as in slow-in/out; a segment longer than ``max_segment_ms`` (the look-ahead) plays at nominal
     speed.
 
-``scale`` and ``range`` change a clip's duration and only make sense offline; :mod:`stream_filter.offline`
+``scale`` and ``range`` change a clip's duration and only make sense offline; :mod:`stream_filter.offline.apply`
 applies them after the streaming chain. Live, they are ignored.
 """
 
@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import ConfigError
-from ..params import Param
+from stream_filter.errors import ConfigError
+
 from .base import Filter, FilterContext, frames_for_ms
+from .params import Param
 from .segments import KeyPoseDetector, SegmentTracker, sample_rows
 
 __all__ = ["Timing", "MAX_STEPS"]

@@ -1,6 +1,6 @@
 """The parameter reference in ``docs/FILTERS.md``, generated from the filters' own specs.
 
-``python -m stream_filter.reference --write docs/FILTERS.md`` rewrites it (``make docs``); a test checks
+``python -m stream_filter.docgen.parameters --write docs/FILTERS.md`` rewrites it (``make docs``); a test checks
 the document carries it verbatim, so the reference cannot drift from the code.
 """
 
@@ -9,8 +9,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .docgen import replace_block
-from .filters import DEFAULT_ORDER, FILTERS
+from stream_filter.filters import DEFAULT_ORDER, FILTERS
+
+from .blocks import replace_block
 
 __all__ = ["parameter_tables"]
 
@@ -42,7 +43,7 @@ def parameter_tables() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m stream_filter.reference [--write docs/FILTERS.md]``."""
+    """``python -m stream_filter.docgen.parameters [--write docs/FILTERS.md]``."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] == ["--write"]:
         replace_block(Path(args[1]), "parameters", parameter_tables())

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from protocols.vmc import osc
-from protocols.vmc.adapter import UdpListener, UdpSender
+from protocols.osc import codec as osc
+from protocols.osc.udp import UdpListener, UdpSender
 from protocols.vmc.codec import (
     PASS,
     SET_PERIOD,
@@ -26,13 +26,12 @@ from protocols.vmc.codec import (
     VmcDecoder,
     VmcEncoder,
 )
-
-from ..errors import DecodeError
-from ..faults import Faults
-from ..hub import Hub
-from ..logs import RateLimitedLog
-from ..performer import Performer
-from ..pose import Frame
+from stream_filter.errors import DecodeError
+from stream_filter.faults import Faults
+from stream_filter.hub import Hub
+from stream_filter.logs import RateLimitedLog
+from stream_filter.performer import Performer
+from stream_filter.pose import Frame
 
 __all__ = ["VmcSource", "VmcSink"]
 

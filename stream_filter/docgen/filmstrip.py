@@ -2,7 +2,7 @@
 
 The last row is cartoony as it was before issue 10 (``BEFORE``): the look the markers were made for.
 
-``python -m stream_filter.filmstrip --write docs/filmstrips`` (``make docs``, with the ``docs`` extra:
+``python -m stream_filter.docgen.filmstrip --write docs/filmstrips`` (``make docs``, with the ``docs`` extra:
 matplotlib) renders one image per take — the walk, the run and the wave — with a row per preset and a
 column per moment, each skeleton drawn pelvis-centred in the input's heading frame (so the figure stays
 in place while the performer travels), the input's pose faint behind every preset's. People judge a look
@@ -24,9 +24,10 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from .bvh import read_bvh
-from .config import load_config
-from .metrics import (
+from stream_filter.config import load_config
+from stream_filter.offline.apply import apply_clip
+from stream_filter.offline.bvh import read_bvh
+from stream_filter.offline.measures import (
     FOLD_DEG,
     FOLD_MARGIN_DEG,
     FOOT_CONTACT_M,
@@ -40,7 +41,6 @@ from .metrics import (
     _point_segment_distance,
     body_reference,
 )
-from .offline import apply_clip
 
 __all__ = ["CLIPS", "PRESETS", "render", "frame_flags"]
 
@@ -98,7 +98,7 @@ def _bones(k: Kinematics, f: int, yaw: F64, pel: F64) -> F64:
     sk = k.frames.layout.skeleton
     p = k.pos[f] - pel
     q = np.broadcast_to(yaw, (len(p), 4))
-    from . import quat as Q
+    from stream_filter import quat as Q
 
     p = Q.rotate(Q.conj(q), p)
     segs = [(p[sk.parents[j]], p[j]) for j in range(sk.n_joints) if sk.parents[j] >= 0]
@@ -176,7 +176,7 @@ def render(path: Path, out_png: Path, presets: Sequence[str] = PRESETS, moments:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m stream_filter.filmstrip --write DIR [MOCAP_DIR]``: render the three filmstrips."""
+    """``python -m stream_filter.docgen.filmstrip --write DIR [MOCAP_DIR]``: render the three filmstrips."""
     args = list(sys.argv[1:] if argv is None else argv)
     out_dir = Path("docs/filmstrips")
     if args[:1] == ["--write"]:

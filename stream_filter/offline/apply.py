@@ -19,13 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from . import quat as Q
+from stream_filter import quat as Q
+from stream_filter.config import ChainConfig
+from stream_filter.errors import UsageError
+from stream_filter.filters.segments import sample_rows
+from stream_filter.pipeline import Pipeline
+from stream_filter.pose import FrameBlock
+
 from .bvh import BvhClip
-from .config import ChainConfig
-from .errors import UsageError
-from .filters.segments import sample_rows
-from .pipeline import Pipeline
-from .pose import FrameBlock
 
 __all__ = ["apply_frames", "apply_clip", "retime_offline", "source_times", "looks_like_tpose", "ApplyResult",
            "neutral_frame"]

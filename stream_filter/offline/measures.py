@@ -16,10 +16,10 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
-from . import quat as Q
-from .pose import FrameBlock, Skeleton
-from .rig import FEATURES, SIDES, Rig, map_rig
-from .weights import REGIONS
+from stream_filter import quat as Q
+from stream_filter.filters.weights import REGIONS
+from stream_filter.pose import FrameBlock, Skeleton
+from stream_filter.rig import FEATURES, SIDES, Rig, map_rig
 
 __all__ = [
     "forward_kinematics",
@@ -860,8 +860,8 @@ def body_reference(x_in: FrameBlock, fps: float, *, feet: bool = True, rig: Rig 
 
     ``feet=False`` leaves the foot measures out (a clip without a flat floor). ``rig`` defaults to
     :func:`~stream_filter.rig.map_rig` of the skeleton. ``drop_first`` (default: when frame 0 is a
-    glued-on T-pose, :func:`~stream_filter.offline.looks_like_tpose`) measures without frame 0."""
-    from .offline import looks_like_tpose
+    glued-on T-pose, :func:`~stream_filter.offline.apply.looks_like_tpose`) measures without frame 0."""
+    from .apply import looks_like_tpose
 
     if drop_first is None:
         drop_first = looks_like_tpose(x_in)
@@ -873,7 +873,7 @@ def body_report(x_in: FrameBlock, x_out: FrameBlock, fps: float, lookahead_ms: f
                 aligned: bool = True) -> BodyReport:
     """Every measure of QUALITY-MEASURES.md, output against input.
 
-    ``x_out[i]`` is the output for ``x_in[i]``, as :func:`~stream_filter.offline.apply_frames` returns it
+    ``x_out[i]`` is the output for ``x_in[i]``, as :func:`~stream_filter.offline.apply.apply_frames` returns it
     (the look-ahead already compensated), so any lag measured is undeclared; ``aligned=False`` takes
     ``x_out`` as a raw live recording ``lookahead_ms`` behind its input and aligns it first. Outputs of
     another length (offline retiming) are compared over the common prefix. See :func:`body_reference`

@@ -35,8 +35,8 @@ from collections.abc import Iterable, Mapping
 from typing import Protocol
 from urllib.parse import urlsplit
 
-from .logs import RateLimitedLog
-from .settings import host_name, is_loopback
+from stream_filter.logs import RateLimitedLog
+from stream_filter.service_config import host_name, is_loopback
 
 __all__ = ["Access", "RedactTokens", "Headers", "split_host", "SECURITY_HEADERS"]
 

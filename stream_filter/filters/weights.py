@@ -27,7 +27,7 @@ from typing import Final
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import ConfigError
+from stream_filter.errors import ConfigError
 
 __all__ = ["REGIONS", "resolve", "region_names", "matches", "split_side", "body_part", "is_twist"]
 

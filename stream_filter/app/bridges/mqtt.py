@@ -67,7 +67,7 @@ from protocols.mqtt.codec import (
     status_payload,
     valid_level,
 )
-from protocols.ws.codec import (
+from protocols.pose.codec import (
     FrameMessage,
     Hello,
     decode_message,
@@ -76,14 +76,13 @@ from protocols.ws.codec import (
     encode_hello,
     frame_from_message,
 )
-
-from .. import control
-from ..epoch import RESTART_BACK_FRAMES, Order, Verdict
-from ..errors import ConfigError, DecodeError
-from ..hub import Hub
-from ..logs import RateLimitedLog, get_logger
-from ..performer import Performer
-from ..pose import Frame, Layout
+from stream_filter import control
+from stream_filter.epoch import RESTART_BACK_FRAMES, Order, Verdict
+from stream_filter.errors import ConfigError, DecodeError
+from stream_filter.hub import Hub
+from stream_filter.logs import RateLimitedLog, get_logger
+from stream_filter.performer import Performer
+from stream_filter.pose import Frame, Layout
 
 __all__ = ["MqttBridge", "Membership", "NodeInfo", "default_node_id"]
 

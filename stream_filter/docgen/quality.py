@@ -1,9 +1,9 @@
 """Motion quality of every preset on every CMU clip: the tables in ``docs/QUALITY.md``.
 
-``python -m stream_filter.quality --write docs/QUALITY.md`` rewrites the tables (``make docs``); the test
+``python -m stream_filter.docgen.quality --write docs/QUALITY.md`` rewrites the tables (``make docs``); the test
 suite recomputes them and checks the document still says the same, so the numbers in the docs are always
 the code's. Every measure is the one of ``../shared/docs/QUALITY-MEASURES.md``
-(:func:`stream_filter.metrics.body_report`), and every cell that fails the pass rule is marked.
+(:func:`stream_filter.offline.measures.body_report`), and every cell that fails the pass rule is marked.
 """
 
 from __future__ import annotations
@@ -15,11 +15,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-from .bvh import BvhClip, read_bvh
-from .config import ChainConfig, load_config
-from .docgen import replace_block
-from .metrics import BodyReport, body_reference, criteria_failed, passes, quality_report, stylises
-from .offline import ApplyResult, apply_clip
+from stream_filter.config import ChainConfig, load_config
+from stream_filter.offline.apply import ApplyResult, apply_clip
+from stream_filter.offline.bvh import BvhClip, read_bvh
+from stream_filter.offline.measures import BodyReport, body_reference, criteria_failed, passes, quality_report, stylises
+
+from .blocks import replace_block
 
 __all__ = ["QualityRow", "quality_rows", "markdown_table", "summary_table", "PRESETS", "UNEVEN_TERRAIN",
            "STYLISING", "longest_hold", "apply_report", "AMPLITUDE_CLIPS"]
@@ -203,7 +204,7 @@ def markdown_table(rows: list[QualityRow]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m stream_filter.quality [--write DOC] [MOCAP_DIR]``: print the tables, or rewrite the
+    """``python -m stream_filter.docgen.quality [--write DOC] [MOCAP_DIR]``: print the tables, or rewrite the
     generated block of ``DOC`` (docs/QUALITY.md) with them."""
     args = list(sys.argv[1:] if argv is None else argv)
     write = None

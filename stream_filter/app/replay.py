@@ -10,15 +10,14 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from protocols.vmc.adapter import UdpSender
+from protocols.osc.udp import UdpSender
+from protocols.pose.codec import encode_frame_binary, encode_frame_json, encode_hello
 from protocols.vmc.codec import EncoderOptions, VmcEncoder, vmc_skeleton
-from protocols.ws.codec import encode_frame_binary, encode_frame_json, encode_hello
-
-from .bvh import read_bvh
-from .errors import UsageError
-from .offline import looks_like_tpose
-from .pose import FrameBlock
-from .retarget import load_map, to_humanoid
+from stream_filter.errors import UsageError
+from stream_filter.offline.apply import looks_like_tpose
+from stream_filter.offline.bvh import read_bvh
+from stream_filter.offline.retarget import load_map, to_humanoid
+from stream_filter.pose import FrameBlock
 
 __all__ = ["ReplayTarget", "parse_target", "replay", "prepare"]
 

@@ -22,20 +22,20 @@ from typing import Any
 import orjson
 
 from protocols.ws.adapter import HttpResult, HttpWsServer
+from stream_filter.app.bridges.mqtt import MqttBridge
+from stream_filter.app.bridges.osc_control import OscControl
+from stream_filter.app.bridges.vmc import VmcSink, VmcSource
+from stream_filter.app.bridges.ws import ControlEndpoint, Subscribers, WsIngest
+from stream_filter.config import Config
+from stream_filter.control import Controller
+from stream_filter.errors import UsageError
+from stream_filter.faults import Faults
+from stream_filter.hub import Hub
+from stream_filter.logs import RateLimitedLog, get_logger
+from stream_filter.performer import State
+from stream_filter.synthetic import SyntheticPerformer
 
 from .access import Access, RedactTokens
-from .bridges.mqtt import MqttBridge
-from .bridges.osc_control import OscControl
-from .bridges.vmc import VmcSink, VmcSource
-from .bridges.ws import ControlEndpoint, Subscribers, WsIngest
-from .config import Config
-from .control import Controller
-from .errors import UsageError
-from .faults import Faults
-from .hub import Hub
-from .logs import RateLimitedLog, get_logger
-from .performer import State
-from .synthetic import SyntheticPerformer
 from .telemetry import CONTENT_TYPE, Telemetry
 from .webpage import SECURITY_HEADERS, StaticFiles
 
@@ -83,7 +83,7 @@ class Service:
         self.clock = clock
         self.faults = Faults(clock)
         self.hub = Hub(config, clock, self.faults)
-        self.log = RateLimitedLog(get_logger("input"))
+        self.log = RateLimitedLog(get_logger("input"), clock)
         self.synthetic = synthetic
         vmc = dict(config.section("vmc"))
         self.vmc_sink = VmcSink(vmc, self.log, self.faults)

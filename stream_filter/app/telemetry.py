@@ -22,7 +22,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram,
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
-from .performer import Performer, State
+from stream_filter.performer import Performer, State
 
 __all__ = ["Telemetry", "StatsProvider", "FAMILIES", "LATENCY_BUCKETS", "CONTENT_TYPE"]
 

@@ -23,9 +23,9 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from . import __version__
-from .config import Config, load_config, preset_names
-from .errors import ConfigError, InputError, StreamFilterError, UsageError
+from stream_filter import __version__
+from stream_filter.config import Config, load_config, preset_names
+from stream_filter.errors import ConfigError, InputError, StreamFilterError, UsageError
 
 __all__ = ["main", "build_parser"]
 
@@ -202,8 +202,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_apply(args: argparse.Namespace) -> int:
-    from .bvh import MAX_PRECISION, read_bvh, write_bvh
-    from .offline import apply_clip
+    from stream_filter.offline.apply import apply_clip
+    from stream_filter.offline.bvh import MAX_PRECISION, read_bvh, write_bvh
 
     if not 0 <= args.precision <= MAX_PRECISION:
         raise UsageError(f"--precision {args.precision} is not valid: a whole number of decimals from 0 to "
@@ -244,7 +244,7 @@ def _cmd_apply(args: argparse.Namespace) -> int:
           f"{elapsed:.2f} s ({speed:.0f}x real time)"
           + (f", neutral pose: frame {result.neutral}" if result.neutral is not None else ""))
     if args.report:
-        from .quality import apply_report
+        from stream_filter.docgen.quality import apply_report
 
         print(apply_report(clip, out, result, chain))
     return 0
@@ -334,10 +334,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     if not args.offline:
         return _cmd_demo_live(args)
-    from .bvh import read_bvh
-    from .metrics import quality_report
-    from .offline import apply_frames, looks_like_tpose
-    from .synthetic import SyntheticPerformer
+    from stream_filter.offline.apply import apply_frames, looks_like_tpose
+    from stream_filter.offline.bvh import read_bvh
+    from stream_filter.offline.measures import quality_report
+    from stream_filter.synthetic import SyntheticPerformer
 
     _check_config_args(args.config, args.preset)
     cfg = load_config(args.config, args.preset or "cartoony", args.sets)

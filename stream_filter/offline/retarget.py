@@ -18,12 +18,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from . import quat as Q
+from stream_filter import quat as Q
+from stream_filter.config import preset_dir
+from stream_filter.errors import ConfigError
+from stream_filter.humanoid import HUMAN_BONES
+from stream_filter.pose import FrameBlock, Layout, Skeleton
+
 from .bvh import BvhClip
-from .config import preset_dir
-from .errors import ConfigError
-from .humanoid import HUMAN_BONES
-from .pose import FrameBlock, Layout, Skeleton
 
 __all__ = ["Retarget", "load_map", "to_humanoid", "CMU_MAP"]
 

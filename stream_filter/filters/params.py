@@ -19,7 +19,8 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .errors import ConfigError
+from stream_filter.errors import ConfigError
+
 from .weights import REGIONS
 
 __all__ = ["Param", "Ramp", "Kind", "column", "per_frame", "MAX_WEIGHT_ENTRIES", "MAX_PATTERN"]

@@ -36,9 +36,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from . import quat as Q
-from .errors import BVHError, FrameError
-from .pose import FrameBlock, Layout, Skeleton
+from stream_filter import quat as Q
+from stream_filter.errors import BVHError, FrameError
+from stream_filter.pose import FrameBlock, Layout, Skeleton
 
 __all__ = ["BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose", "MIN_FRAME_TIME",
            "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION"]

@@ -48,14 +48,13 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
-from protocols.vmc import osc
-from protocols.vmc.adapter import UdpListener
-
-from ..control import Command, CommandError, Controller
-from ..errors import ConfigError, DecodeError
-from ..filters import FILTERS
-from ..params import Param
-from ..settings import is_loopback
+from protocols.osc import codec as osc
+from protocols.osc.udp import UdpListener
+from stream_filter.control import Command, CommandError, Controller
+from stream_filter.errors import ConfigError, DecodeError
+from stream_filter.filters import FILTERS
+from stream_filter.filters.params import Param
+from stream_filter.service_config import is_loopback
 
 __all__ = ["command_from_osc", "OscControl", "coerce"]
 
@@ -70,7 +69,7 @@ _SWITCH_WORDS = {"on": True, "true": True, "1": True, "off": False, "false": Fal
 
 def _number(v: Any) -> float | int | None:
     """``v`` if it is a finite plain number (``i h f d``), else None: bools are ``T``/``F``, a
-    :class:`~protocols.vmc.osc.TimeTag` is an ``int`` subclass but a time, and NaN or inf is no value."""
+    :class:`~protocols.osc.codec.TimeTag` is an ``int`` subclass but a time, and NaN or inf is no value."""
     if isinstance(v, (bool, osc.TimeTag)) or not isinstance(v, (int, float)):
         return None
     if isinstance(v, float) and not math.isfinite(v):

@@ -1,4 +1,4 @@
-"""The operator page's static files (``stream_filter/web/``), shipped inside the package: no CDN, no build
+"""The operator page's static files (``stream_filter/app/web/``), shipped inside the package: no CDN, no build
 step. Read once at start-up and served from memory with a strict Content-Security-Policy (the page loads
 nothing but itself and talks to nothing but this service)."""
 
@@ -26,7 +26,7 @@ SECURITY_HEADERS = {
 class StaticFiles:
     """``name -> (content type, bytes)`` for every file of the page."""
 
-    def __init__(self, package: str = "stream_filter", folder: str = "web") -> None:
+    def __init__(self, package: str = "stream_filter.app", folder: str = "web") -> None:
         self.files: dict[str, tuple[str, bytes]] = {}
         root = resources.files(package).joinpath(folder)
         for item in root.iterdir():

@@ -28,7 +28,7 @@ import orjson
 from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
 
-from protocols.ws.codec import (
+from protocols.pose.codec import (
     FrameMessage,
     Hello,
     decode_message,
@@ -37,14 +37,13 @@ from protocols.ws.codec import (
     encode_hello,
     frame_from_message,
 )
-
-from ..control import Controller
-from ..epoch import RESTART_BACK_FRAMES, Order, Verdict
-from ..errors import DecodeError
-from ..hub import Hub
-from ..logs import RateLimitedLog
-from ..performer import Performer
-from ..pose import Frame, Layout
+from stream_filter.control import Controller
+from stream_filter.epoch import RESTART_BACK_FRAMES, Order, Verdict
+from stream_filter.errors import DecodeError
+from stream_filter.hub import Hub
+from stream_filter.logs import RateLimitedLog
+from stream_filter.performer import Performer
+from stream_filter.pose import Frame, Layout
 
 __all__ = ["WsIngest", "Subscribers", "Client", "ControlEndpoint", "SLOT_FRAMES", "MAX_COMMAND_BYTES"]
 
