@@ -166,7 +166,7 @@ async def test_a_subscriber_gets_the_final_lookahead_paced_at_the_stream_rate() 
             seqs = [s for s, _ in got]
             assert seqs == list(range(n))
             (p,) = svc.hub.performers.values()
-            tail = round(0.3 * p.fps)  # cartoony: 300 ms of look-ahead drained after the stream stopped
+            tail = round(p.lookahead_ms * p.fps / 1000)  # the look-ahead drained after the stream stopped
             times = [t for _, t in got[-tail:]]
             assert times[-1] - times[0] >= 0.6 * (tail - 1) / p.fps  # paced, not a burst
     finally:

@@ -45,7 +45,8 @@ def test_set_applies_to_one_performer_or_to_all() -> None:
     ctl = Controller(hub)
     r = ctl.handle("test", "t", {"op": "set", "performer": "a", "params": {"exaggerate": {"amount": 2.0}}})
     assert r["ok"], r
-    assert _amount(hub, "a") == 2.0 and _amount(hub, "b") == 1.6
+    preset_amount = load_config(preset="cartoony").chain.filters["exaggerate"]["amount"]
+    assert _amount(hub, "a") == 2.0 and _amount(hub, "b") == preset_amount
     r = ctl.handle("test", "t", {"op": "set", "performer": "*", "params": {"exaggerate": {"amount": 0.5}}})
     assert r["ok"] and sorted(r["result"]["performers"]) == ["a", "b"]
     assert _amount(hub, "a") == _amount(hub, "b") == 0.5
@@ -172,7 +173,7 @@ def test_list_and_describe_carry_what_the_page_needs() -> None:
     (p,) = listed["performers"]
     assert p["id"] == "a" and p["state"] == "streaming" and p["fps"] == 60.0
     assert p["chain"] == list(load_config(preset="cartoony").chain.order)
-    assert p["params"]["exaggerate"]["amount"] == 1.6
+    assert p["params"]["exaggerate"]["amount"] == load_config(preset="cartoony").chain.filters["exaggerate"]["amount"]
     assert p["lookahead_ms"] == pytest.approx(sum(p["lookahead_by_filter_ms"].values()), abs=0.2)
     assert p["latency_ms"]["p99"] >= p["latency_ms"]["p50"] >= 0
     desc = execute(hub, parse_command({"op": "describe"}))

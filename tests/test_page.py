@@ -19,6 +19,7 @@ from netutil import running_service, start_cli
 from websockets.asyncio.client import connect
 
 from stream_filter.app.service import SyntheticSource
+from stream_filter.config import load_config
 
 pytestmark = pytest.mark.timeout(120)
 # no skip: `make test` installs chromium when it is missing, and a page nobody tested is not done
@@ -81,11 +82,13 @@ async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: 
     async with launch() as page:
         await _open(page, demo)
         row = await page.evaluate("[...document.querySelectorAll('#performers tbody tr td')].map(t => t.textContent)")
-        assert row[0] == "synthetic" and row[1] == "streaming" and row[2] == "120.0" and row[3] == "300 ms"
-        # the controls show the performer's current values from the start (cartoony: amount 1.6)
+        cartoony = load_config(preset="cartoony").chain
+        lookahead, amount = cartoony.total_lookahead_ms(), cartoony.filters["exaggerate"]["amount"]
+        assert row[:4] == ["synthetic", "streaming", "120.0", f"{lookahead:.0f} ms"]
+        # the controls show the performer's current values from the start
         shown = await page.evaluate("(() => { const e = document.querySelector('#p-exaggerate-amount');"
                                     " return [e.value, e.parentElement.querySelector('output').textContent]; })()")
-        assert shown == ["1.6", "1.60"]
+        assert shown == [f"{amount:g}", f"{amount:.2f}"]
         await page.wait_for("window.sfStats.messages.styled > 60 && window.sfStats.draws > 10", 10, "live views")
 
         before, n0 = _deviation_deg(await _collect(base, "synthetic", 1.0))

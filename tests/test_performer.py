@@ -56,12 +56,13 @@ def test_lifecycle_warming_streaming_stale_gone_and_back() -> None:
         hub.ingest("a", "test", frames.frame(i), clock.t)
     p = hub.performers["a"]
     assert p.state is State.STREAMING and p.fps == 60.0  # measured from the first 8 frames
-    assert p.counters.frames_out == 100 - round(0.3 * 60)  # cartoony: 300 ms look-ahead
+    lookahead = round(cfg.chain.total_lookahead_ms() * 60 / 1000)  # cartoony's look-ahead, in frames
+    assert p.counters.frames_out == 100 - lookahead
     clock.t += 0.6
     hub.tick()
     assert p.state is State.STALE and p.counters.frames_out == 100  # the look-ahead was drained
-    assert len(sink.got) == 83  # ... and goes out at the stream's rate: the first of its 18 frames now
-    clock.t += 17 / 60
+    assert len(sink.got) == 100 - lookahead + 1  # ... and goes out at the stream's rate: the first of it now
+    clock.t += (lookahead - 1) / 60
     hub.tick()
     assert len(sink.got) == 100
     for i in range(8):  # input again: a new epoch, the rate is measured again, then a fresh pipeline

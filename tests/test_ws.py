@@ -18,6 +18,7 @@ from websockets.asyncio.client import connect
 
 from protocols.pose.codec import decode_message, encode_frame_binary, encode_frame_json, encode_hello
 from stream_filter.app.replay import prepare, replay
+from stream_filter.config import load_config
 from stream_filter.synthetic import SyntheticPerformer
 
 pytestmark = pytest.mark.timeout(90)
@@ -40,7 +41,8 @@ async def test_subscriber_gets_schema_valid_json_then_binary_frames() -> None:
                 hello = json.loads(await asyncio.wait_for(ws.recv(), 5))
                 jsonschema.validate(hello, SCHEMA)
                 assert hello["type"] == "hello" and len(hello["skeleton"]["joints"]) == 55
-                assert hello["lookahead_ms"] == pytest.approx(300.0, abs=1)
+                declared = load_config(preset="cartoony").chain.total_lookahead_ms()
+                assert hello["lookahead_ms"] == pytest.approx(declared, abs=1)
                 frames = [json.loads(await asyncio.wait_for(ws.recv(), 5)) for _ in range(20)]
                 for f in frames:
                     jsonschema.validate(f, SCHEMA)
