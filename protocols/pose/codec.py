@@ -49,6 +49,8 @@ __all__ = [
     "encode_hello",
     "encode_frame_json",
     "encode_frame_binary",
+    "encode_frame",
+    "FORMATS",
     "decode_message",
     "frame_from_message",
     "skeleton_from_hello",
@@ -157,6 +159,14 @@ def encode_frame_binary(performer: str, seq: int, frame: Frame) -> bytes:
     head = _HEAD.pack(MAGIC, VERSION, 1, flags, seq & 0xFFFFFFFF, frame.time, lay.n_joints, lay.n_curves, len(pid))
     pad = b"\x00" * (-(len(head) + len(pid)) % 4)
     return head + pid + pad + frame.data.astype("<f4").tobytes()
+
+
+FORMATS: Final = ("json", "binary")
+
+
+def encode_frame(fmt: str, performer: str, seq: int, frame: Frame) -> bytes:
+    """A frame in ``fmt``: ``"json"`` (text) or ``"binary"``."""
+    return encode_frame_binary(performer, seq, frame) if fmt == "binary" else encode_frame_json(performer, seq, frame)
 
 
 def _decode_binary(data: bytes) -> FrameMessage:

@@ -6,18 +6,19 @@ from __future__ import annotations
 import asyncio
 import time
 from dataclasses import dataclass
+from typing import Any, Protocol
 from urllib.parse import urlsplit
 
 import numpy as np
 
 from protocols.osc.udp import UdpSender
-from protocols.pose.codec import encode_frame_binary, encode_frame_json, encode_hello
+from protocols.pose.codec import encode_frame, encode_hello
 from protocols.vmc.codec import EncoderOptions, VmcEncoder, vmc_skeleton
 from stream_filter.errors import UsageError
 from stream_filter.offline.apply import looks_like_tpose
 from stream_filter.offline.bvh import read_bvh
 from stream_filter.offline.retarget import load_map, to_humanoid
-from stream_filter.pose import FrameBlock
+from stream_filter.pose import Frame, FrameBlock
 
 __all__ = ["ReplayTarget", "parse_target", "replay", "prepare"]
 
@@ -48,10 +49,48 @@ def prepare(path: str, map_name: str = "cmu-humanoid") -> tuple[FrameBlock, np.n
     return frames, sent, clip.fps
 
 
-async def _pace(start: float, i: int, period: float) -> None:
-    delay = start + i * period - time.monotonic()
-    if delay > 0:
-        await asyncio.sleep(delay)
+class _Sink(Protocol):
+    """Where replayed frames go: ``send(n, frame)`` for frame ``n`` of the replay (its sender time n/fps)."""
+
+    async def send(self, n: int, frame: Frame) -> None: ...
+
+
+class _VmcSink:
+    def __init__(self, sender: UdpSender, to: tuple[str, int], sent: np.ndarray, names: list[str], fps: float,
+                 bundling: str) -> None:
+        self.sender, self.to, self.sent, self.names, self.fps = sender, to, sent, names, fps
+        self.encoder = VmcEncoder(EncoderOptions(bundling=bundling))
+
+    async def send(self, n: int, frame: Frame) -> None:
+        for d in self.encoder.encode(frame, self.sent, self.names, n / self.fps):
+            self.sender.send(d, self.to)
+
+
+class _WsSink:
+    def __init__(self, ws: Any, performer: str, fmt: str, rate: float) -> None:
+        self.ws, self.performer, self.fmt, self.rate = ws, performer, fmt, rate
+
+    async def send(self, n: int, frame: Frame) -> None:
+        frame.meta[0] = n / self.rate
+        await self.ws.send(encode_frame(self.fmt, self.performer, n, frame), text=self.fmt == "json")
+
+
+async def _play(sink: _Sink, frames: FrameBlock, period: float, loop: bool, max_frames: int | None) -> int:
+    """The one pacing loop: frame ``n`` goes out at ``start + n·period`` (an absolute schedule, no drift);
+    returns the number of frames sent."""
+    n = 0
+    start = time.monotonic()
+    while True:
+        for i in range(len(frames)):
+            await sink.send(n, frames.frame(i))
+            n += 1
+            if max_frames is not None and n >= max_frames:
+                return n
+            delay = start + n * period - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+        if not loop:
+            return n
 
 
 async def replay(path: str, to: str, *, loop: bool = False, speed: float = 1.0, performer: str = "replay",
@@ -62,25 +101,13 @@ async def replay(path: str, to: str, *, loop: bool = False, speed: float = 1.0, 
         raise UsageError("--speed must be positive")
     target = parse_target(to)
     frames, sent, fps = prepare(path, map_name)
-    names = list(frames.layout.skeleton.names)
     period = 1.0 / (fps * speed)
-    n = 0
-    start = time.monotonic()
     if target.scheme == "vmc":
-        sender = await UdpSender().start()
-        enc = VmcEncoder(EncoderOptions(bundling=bundling))
+        addr = (target.host, target.port)
+        sender = await UdpSender(destinations={addr: "--to"}).start()  # bound where the target is reached from
         try:
-            while True:
-                for i in range(len(frames)):
-                    f = frames.frame(i)
-                    for d in enc.encode(f, sent, names, n / fps):
-                        sender.send(d, (target.host, target.port))
-                    n += 1
-                    if max_frames is not None and n >= max_frames:
-                        return n
-                    await _pace(start, n, period)
-                if not loop:
-                    return n
+            return await _play(_VmcSink(sender, addr, sent, list(frames.layout.skeleton.names), fps, bundling),
+                               frames, period, loop, max_frames)
         finally:
             sender.close()
     from websockets.asyncio.client import connect
@@ -88,17 +115,4 @@ async def replay(path: str, to: str, *, loop: bool = False, speed: float = 1.0, 
     url = f"ws://{target.host}:{target.port}{target.path}"
     async with connect(url, compression=None, max_size=None) as ws:
         await ws.send(encode_hello(performer, frames.layout.skeleton, fps * speed).decode())
-        while True:
-            for i in range(len(frames)):
-                f = frames.frame(i)
-                f.meta[0] = n / (fps * speed)
-                if fmt == "binary":
-                    await ws.send(encode_frame_binary(performer, n, f))
-                else:
-                    await ws.send(encode_frame_json(performer, n, f), text=True)
-                n += 1
-                if max_frames is not None and n >= max_frames:
-                    return n
-                await _pace(start, n, period)
-            if not loop:
-                return n
+        return await _play(_WsSink(ws, performer, fmt, fps * speed), frames, period, loop, max_frames)

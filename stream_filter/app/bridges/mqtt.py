@@ -71,8 +71,7 @@ from protocols.pose.codec import (
     FrameMessage,
     Hello,
     decode_message,
-    encode_frame_binary,
-    encode_frame_json,
+    encode_frame,
     encode_hello,
     frame_from_message,
 )
@@ -675,10 +674,9 @@ class MqttBridge:
             self.suppressed += len(frames)  # given up (its look-ahead flushing) or lapsed: another node emits it
             return
         topic = self.topics.styled(performer.pid)
-        binary = self.settings["format"] == "binary"
+        fmt = self.settings["format"]
         for f, seq in zip(frames, seqs, strict=True):
-            payload = (encode_frame_binary(performer.pid, seq, f) if binary
-                       else encode_frame_json(performer.pid, seq, f))
+            payload = encode_frame(fmt, performer.pid, seq, f)
             self.link.publish_nowait(topic, payload, qos=self.settings["qos"], properties=self.props)
 
     def gone(self, performer: Performer) -> None:

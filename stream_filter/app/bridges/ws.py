@@ -32,8 +32,7 @@ from protocols.pose.codec import (
     FrameMessage,
     Hello,
     decode_message,
-    encode_frame_binary,
-    encode_frame_json,
+    encode_frame,
     encode_hello,
     frame_from_message,
 )
@@ -173,6 +172,17 @@ class Client:
         self.event.set()
 
 
+def _offer(clients: set[Client], pid: str, seq: int, frame: Frame) -> None:
+    """One frame to every client that wants it, encoded once per format."""
+    encoded: dict[bool, bytes] = {}
+    for c in clients:
+        if c.wants(pid):
+            msg = encoded.get(c.binary)
+            if msg is None:
+                msg = encoded[c.binary] = encode_frame("binary" if c.binary else "json", pid, seq, frame)
+            c.offer(pid, msg)
+
+
 class Subscribers:
     """``/ws/subscribe?performers=a,b&format=json|binary&rate=HZ&stream=styled|raw`` and the sink that
     feeds it. ``stream=raw`` is the input as received (frames numbered like the styled ones, so a raw and a
@@ -216,41 +226,20 @@ class Subscribers:
         if not self.raw_clients:
             return
         pid = performer.pid
-        js: bytes | None = None
-        bn: bytes | None = None
         for c in self.raw_clients:
             if not c.wants(pid):
                 continue
             if c.greeted.get(pid) is not frame.layout:
                 c.offer_hello(pid, encode_hello(pid, frame.layout.skeleton, performer.fps, performer.lookahead_ms))
                 c.greeted[pid] = frame.layout
-            if c.binary:
-                if bn is None:
-                    bn = encode_frame_binary(pid, performer.last_seq, frame)
-                c.offer(pid, bn)
-            else:
-                if js is None:
-                    js = encode_frame_json(pid, performer.last_seq, frame)
-                c.offer(pid, js)
+        _offer(self.raw_clients, pid, performer.last_seq, frame)
 
     def frames(self, performer: Performer, frames: list[Frame], seqs: list[int]) -> None:
         if not self.clients or not frames:
             return
         pid = performer.pid
         for f, seq in zip(frames[-SLOT_FRAMES:], seqs[-SLOT_FRAMES:], strict=True):
-            js: bytes | None = None
-            bn: bytes | None = None
-            for c in self.clients:
-                if not c.wants(pid):
-                    continue
-                if c.binary:
-                    if bn is None:
-                        bn = encode_frame_binary(pid, seq, f)
-                    c.offer(pid, bn)
-                else:
-                    if js is None:
-                        js = encode_frame_json(pid, seq, f)
-                    c.offer(pid, js)
+            _offer(self.clients, pid, seq, f)
 
     def reset(self, performer: Performer) -> None:
         for c in (*self.clients, *self.raw_clients):
