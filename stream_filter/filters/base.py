@@ -16,7 +16,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
@@ -35,6 +35,7 @@ __all__ = ["Filter", "FilterContext", "fir", "increment_taps", "Increments", "fr
            "saturated_power"]
 
 F64 = NDArray[np.float64]
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,7 @@ class Filter(ABC):
         self._root_joints = heading_chain(ctx.skeleton) or (0,)
         self.weights = Ramp(W.resolve(ctx.names, self.params.get("joints", {}), self._root_joints), ctx.ramp_frames)
         self._uniform = bool(np.all(self.weights.value == 1.0))
+        self._steady: Any = None  # see steady()
         #: capture times of frames [a, b) — set by the pipeline (filters never read a clock)
         self.times: Callable[[int, int], F64] = lambda a, b: np.arange(a, b) / ctx.fps
         #: the pipeline's own input (ingested, before any filter) of frames [a, b), for a filter that sets
@@ -212,6 +214,18 @@ class Filter(ABC):
                 w = W.resolve(self.ctx.names, value, self._root_joints)
                 self.weights.set(w)
                 self._uniform = bool(np.all(w == 1.0))
+        self._steady = None  # what was constant may not be any more
+
+    def steady(self, n: int, make: Callable[[int], T]) -> T:
+        """``make(n)``, the values of the next ``n`` frames (``make`` advances the ramps), kept while nothing
+        ramps: what is constant between live changes — gains, tables — is computed once, not per frame,
+        until the next :meth:`update`."""
+        if self._steady is not None and not self.ramping():
+            return self._steady
+        ramping = self.ramping()
+        value = make(n)
+        self._steady = None if ramping else value
+        return value
 
     def take_weights(self, n: int) -> tuple[Any, Any]:
         """Weights for the next ``n`` frames: joints and curves. ``(1.0, 1.0)`` when every weight is 1,

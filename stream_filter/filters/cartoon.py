@@ -79,32 +79,26 @@ class Cartoon(Filter):
         self.mask = cartoon_mask(self.sigma, self.history, self.lookahead)
         self.inc_taps = increment_taps(self.mask, self.history)
         self._inc: Increments | None = None
-        self._gain_cache: F64 | None = None
         lay = ctx.layout
         self._lin = np.concatenate([np.arange(0, 3), np.arange(lay.curves.start, lay.curves.stop)])
 
     def _gains(self, n: int) -> F64:
         """Gain on each FIR output column (``−A`` times the joint, root or curve weight): ``(W,)`` while
-        nothing ramps (cached), ``(n, W)`` during a ramp."""
-        if self._gain_cache is not None and not self.ramping():
-            return self._gain_cache
+        nothing ramps (kept, :meth:`Filter.steady`), ``(n, W)`` during a ramp."""
+        return self.steady(n, self._make_gains)
+
+    def _make_gains(self, n: int) -> F64:
         lay = self.ctx.layout
         j = lay.n_joints
+        ramping = self.ramping()
         big_a = column(self.ramps["strength"].take(n)) * -(self.sigma**2)  # float or (n, 1)
         root_w = column(self.ramps["root"].take(n))
         wj, wc = self.take_weights(n)
-        ramping = not isinstance(big_a, float) or not isinstance(root_w, float) or (
-            not isinstance(wj, float) and wj.ndim == 2)
         g = np.empty((n, 3 * j + 3 + lay.n_curves) if ramping else (3 * j + 3 + lay.n_curves,))
         g[..., : 3 * j] = np.repeat(np.broadcast_to(big_a * wj, (n, j) if ramping else (j,)), 3, axis=-1)
         g[..., 3 * j : 3 * j + 3] = big_a * root_w
         g[..., 3 * j + 3 :] = big_a * wc
-        self._gain_cache = None if ramping else g
         return g
-
-    def update(self, changes: Mapping[str, Any]) -> None:
-        super().update(changes)
-        self._gain_cache = None
 
     def process(self, data: F64, start: int, n: int) -> F64:
         lay = self.ctx.layout

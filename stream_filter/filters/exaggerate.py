@@ -113,7 +113,6 @@ class Exaggerate(Filter):
         self.lin_cols = np.concatenate(cols)
         self.n_curves = lay.n_curves
         self._first: F64 | None = None
-        self._steady: _Gains | None = None
         self._lin_base: F64 | None = None
         self._chan_prev: F64 | None = None
         #: the neutral pose (a data row) once latched; during a recalibration it slerps in over ramp_ms
@@ -179,9 +178,10 @@ class Exaggerate(Filter):
 
     def _gains(self, n: int) -> _Gains:
         """The per-frame gains for the next ``n`` frames (advancing the ramps). While nothing ramps they
-        are constants, computed once and kept until the next :meth:`update`."""
-        if self._steady is not None and not self.ramping():
-            return self._steady
+        are constants, computed once and kept until the next :meth:`update` (:meth:`Filter.steady`)."""
+        return self.steady(n, self._make_gains)
+
+    def _make_gains(self, n: int) -> _Gains:
         ramping = self.ramping()
         amount = self.ramps["amount"].take(n)
         root_gain = self.ramps["root"].take(n)
@@ -197,13 +197,7 @@ class Exaggerate(Filter):
         a_tilt = 1.0 + wh * (column(amount) - 1.0)
         a_yaw = 1.0 + wh * column(yaw_w) * (column(amount) - 1.0)
         split = bool(len(h)) and not (np.all(a_tilt == 1.0) and np.all(a_yaw == 1.0))
-        g = _Gains(identity, root_gain, aj, cap_half, 1.0 + wc * (column(amount) - 1.0), a_tilt, a_yaw, split)
-        self._steady = None if ramping else g
-        return g
-
-    def update(self, changes: Mapping[str, Any]) -> None:
-        super().update(changes)
-        self._steady = None
+        return _Gains(identity, root_gain, aj, cap_half, 1.0 + wc * (column(amount) - 1.0), a_tilt, a_yaw, split)
 
     def _extreme_bases(self, data: F64, start: int, n: int) -> F64:
         """Smoothed min/max/center of every channel for frames ``[start, start+n)``: ``(n, width)``."""
