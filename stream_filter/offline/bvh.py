@@ -125,34 +125,40 @@ def _floats(parts: Sequence[str], n: int, line: int, what: str) -> tuple[float, 
     return vals
 
 
-def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
-    """Parse BVH text. ``unit_m`` is metres per file unit (guessed: CMU units for CMU-like skeletons)."""
-    newline = "\r\n" if text.count("\r\n") * 2 > text.count("\n") else "\n"
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-    i = 0
+class _Lines:
+    """The non-empty lines of a file, one at a time, with their line numbers (for the errors)."""
 
-    def next_line() -> tuple[int, list[str]]:
-        nonlocal i
-        while i < len(lines):
-            parts = lines[i].split()
-            i += 1
+    def __init__(self, text: str) -> None:
+        self.lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+        self.at = 0
+
+    def next(self) -> tuple[int, list[str]]:
+        while self.at < len(self.lines):
+            parts = self.lines[self.at].split()
+            self.at += 1
             if parts:
-                return i, parts
-        raise BVHError("unexpected end of file", i)
+                return self.at, parts
+        raise BVHError("unexpected end of file", self.at)
 
-    ln, parts = next_line()
+    def rest(self) -> str:
+        return "\n".join(self.lines[self.at :])
+
+
+def _parse_hierarchy(lines: _Lines) -> tuple[list[_Joint], list[tuple[int, tuple[float, float, float]]]]:
+    """HIERARCHY to its closing brace: the joints (name, parent, offset, channels) and the End Sites."""
+    ln, parts = lines.next()
     if parts[0].upper() != "HIERARCHY":
         raise BVHError(f"expected HIERARCHY, got {parts[0]!r}", ln)
     joints: list[_Joint] = []
     end_sites: list[tuple[int, tuple[float, float, float]]] = []
     stack: list[int] = []  # joint indices; -2 marks an End Site block
-    ln, parts = next_line()
+    ln, parts = lines.next()
     if parts[0].upper() != "ROOT" or len(parts) < 2:
         raise BVHError("expected ROOT <name>", ln)
     pending: tuple[str, int] | None = (" ".join(parts[1:]), -1)
     in_end_site = False  # after "End Site", until its "{"
     while True:
-        ln, parts = next_line()
+        ln, parts = lines.next()
         key = parts[0]
         if (pending is not None or in_end_site) and key != "{":
             what = "End Site" if pending is None else f"joint {pending[0]!r}"
@@ -214,10 +220,15 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
         else:
             raise BVHError(f"unexpected {key!r} in HIERARCHY", ln)
 
-    ln, parts = next_line()
+    return joints, end_sites
+
+
+def _parse_motion(lines: _Lines, joints: list[_Joint]) -> tuple[float, str, F64]:
+    """MOTION: the frame time (and its text, written back as it was) and the ``(frames, channels)`` values."""
+    ln, parts = lines.next()
     if parts[0].upper() != "MOTION":
         raise BVHError(f"expected MOTION, got {parts[0]!r}", ln)
-    ln, parts = next_line()
+    ln, parts = lines.next()
     if parts[0] != "Frames:" or len(parts) != 2:
         raise BVHError("expected 'Frames: N'", ln)
     try:
@@ -226,7 +237,7 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
         raise BVHError(f"bad frame count {parts[1][:40]!r}", ln) from None
     if n_frames < 1:
         raise BVHError(f"Frames: {n_frames}: a take needs at least one frame", ln)
-    ln, parts = next_line()
+    ln, parts = lines.next()
     if parts[:2] != ["Frame", "Time:"] or len(parts) != 3:
         raise BVHError("expected 'Frame Time: seconds'", ln)
     try:
@@ -241,18 +252,27 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
     n_channels = sum(len(j.channels) for j in joints)
     if n_channels == 0:
         raise BVHError("the hierarchy has no channels, so the file has no motion", ln)
-    body = "\n".join(lines[i:])
+    body = lines.rest()
     try:
         values = np.array(body.split(), dtype=np.float64)
     except ValueError:
-        raise BVHError("MOTION holds a value that is not a number", i + 1) from None
+        raise BVHError("MOTION holds a value that is not a number", lines.at + 1) from None
     if len(values) != n_frames * n_channels:
         raise BVHError(
             f"MOTION should hold {n_frames} frames x {n_channels} channels = {n_frames * n_channels} values, "
-            f"found {len(values)}", i + 1)
+            f"found {len(values)}", lines.at + 1)
     if not np.isfinite(values).all():
-        raise BVHError("MOTION holds a non-finite value", i + 1)
+        raise BVHError("MOTION holds a non-finite value", lines.at + 1)
     motion = values.reshape(n_frames, n_channels)
+    return frame_time, parts[2], motion
+
+
+def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
+    """Parse BVH text. ``unit_m`` is metres per file unit (guessed: CMU units for CMU-like skeletons)."""
+    newline = "\r\n" if text.count("\r\n") * 2 > text.count("\n") else "\n"
+    lines = _Lines(text)
+    joints, end_sites = _parse_hierarchy(lines)
+    frame_time, frame_time_text, motion = _parse_motion(lines, joints)
 
     names = tuple(j.name for j in joints)
     parents = tuple(j.parent for j in joints)
@@ -265,7 +285,7 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
     except FrameError as e:  # duplicate joint names
         raise BVHError(str(e)) from None
     channels = tuple(j.channels for j in joints)
-    clip = BvhClip(skeleton, channels, tuple(end_sites), frame_time, parts[2], motion,
+    clip = BvhClip(skeleton, channels, tuple(end_sites), frame_time, frame_time_text, motion,
                    FrameBlock.empty(Layout(skeleton), 0), newline)
     return replace(clip, frames=_frames_from_motion(clip))
 
