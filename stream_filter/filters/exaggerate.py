@@ -250,57 +250,69 @@ class Exaggerate(Filter):
         ext = self._extreme_bases(data, start, n) if self.base in ("min", "max", "center") else None
         neutral = self._neutral_rows(n) if self.base == "neutral" else None
 
-        # --- rotations: q' = q_b · exp(saturate(log(q_b⁻¹ q)))
         if not (isinstance(aj, float) and aj == 1.0):
-            k = aj - 1.0
-            q_b: F64 | None
-            if self.base == "mean":
-                v = fir(self._inc.window(start - self.half, start + n + self.half - 1), self._ctaps)
-                v = v.reshape(n, j, 3)  # q_b = q · exp(v): the deviation from the base is exp(−v)
-                q_b = Q.mul(rot, Q.exp(v))
-                q = Q.mul(q_b, Q.exp(saturate(-v, k, g.cap_half)))
-            else:
-                if ext is not None:
-                    q_b = Q.exp(0.5 * ext[:, : 3 * j].reshape(n, j, 3))
-                elif self.base == "neutral":
-                    assert neutral is not None
-                    q_b = lay.rot_view(neutral)
-                elif self.base == "first":
-                    assert self._first is not None
-                    q_b = lay.rot_view(self._first[None])
-                else:
-                    q_b = None  # rest, none: identity rotations
-                if q_b is None:
-                    q = saturated_power(rot, k, g.cap_half)
-                else:
-                    q = Q.mul(q_b, saturated_power(Q.mul_conj(q_b, rot), k, g.cap_half))
-            if not isinstance(aj, float):
-                q = np.where((aj == 1.0)[..., None], rot, q)  # weight 0: the input, bit for bit
-            if g.split:
-                q[:, self.heading] = self._heading(rot, q_b, g)
-            out[:, lay.rot] = q.reshape(n, 4 * j)
+            out[:, lay.rot] = self._rotations(start, n, rot, g, ext, neutral).reshape(n, 4 * j)
         if self.base == "mean":
             self._inc.trim(start + n - self.half)
-
-        # --- linear channels: root, curves, optional positions (each a slice of the row)
-        lay_c = lay.curves
         if root_gain == 1.0 and not self.n_curves and not self.touch_pos:
             return out  # root gain 1 about any base is the identity on the root
-        b = self._linear_base(data, start, n, ext, neutral)
-        if root_gain != 1.0:
+        self._linear(out, x, self._linear_base(data, start, n, ext, neutral), g)
+        return out
+
+    def _rotations(self, start: int, n: int, rot: F64, g: _Gains, ext: F64 | None, neutral: F64 | None) -> F64:
+        """``q' = q_b · exp(saturate(log(q_b⁻¹ q)))`` about the base: ``(n, J, 4)``. Joints at weight 0 keep
+        their input bit for bit; the heading joints split yaw from tilt."""
+        k = g.aj - 1.0
+        q_b: F64 | None
+        if self.base == "mean":
+            j = self.ctx.layout.n_joints
+            v = fir(self._inc.window(start - self.half, start + n + self.half - 1), self._ctaps)
+            v = v.reshape(n, j, 3)  # q_b = q · exp(v): the deviation from the base is exp(−v)
+            q_b = Q.mul(rot, Q.exp(v))
+            q = Q.mul(q_b, Q.exp(saturate(-v, k, g.cap_half)))
+        else:
+            q_b = self._fixed_base(n, ext, neutral)
+            if q_b is None:
+                q = saturated_power(rot, k, g.cap_half)
+            else:
+                q = Q.mul(q_b, saturated_power(Q.mul_conj(q_b, rot), k, g.cap_half))
+        if not isinstance(g.aj, float):
+            q = np.where((g.aj == 1.0)[..., None], rot, q)  # weight 0: the input, bit for bit
+        if g.split:
+            q[:, self.heading] = self._heading(rot, q_b, g)
+        return q
+
+    def _fixed_base(self, n: int, ext: F64 | None, neutral: F64 | None) -> F64 | None:
+        """The base rotations of a base that is a pose, not a trend: ``(n, J, 4)`` or ``(1, J, 4)``, or
+        ``None`` for identity rotations (``rest``, ``none``)."""
+        lay = self.ctx.layout
+        if ext is not None:  # min, max, center
+            return Q.exp(0.5 * ext[:, : 3 * lay.n_joints].reshape(n, lay.n_joints, 3))
+        if self.base == "neutral":
+            assert neutral is not None
+            return lay.rot_view(neutral)
+        if self.base == "first":
+            assert self._first is not None
+            return lay.rot_view(self._first[None])
+        return None
+
+    def _linear(self, out: F64, x: F64, b: F64, g: _Gains) -> None:
+        """Root translation, curves (clamped to [0, 1]) and optional positions about their base ``b``."""
+        lay = self.ctx.layout
+        n, j = len(x), lay.n_joints
+        if g.root != 1.0:
             br = b[..., :3]
-            out[:, 0:3] = br + column(root_gain) * (x[:, 0:3] - br)
+            out[:, 0:3] = br + column(g.root) * (x[:, 0:3] - br)
         if self.n_curves:
             bc = b[..., 3 : 3 + self.n_curves]
-            cur = bc + g.gc * (x[:, lay_c] - bc)
+            cur = bc + g.gc * (x[:, lay.curves] - bc)
             np.maximum(cur, 0.0, out=cur)
-            np.minimum(cur, 1.0, out=out[:, lay_c])
+            np.minimum(cur, 1.0, out=out[:, lay.curves])
         if self.touch_pos:
             assert lay.pos is not None
             bp = b[..., 3 + self.n_curves :]
-            gp = np.repeat(np.broadcast_to(aj, (n, j))[:, 1:], 3, axis=1)
+            gp = np.repeat(np.broadcast_to(g.aj, (n, j))[:, 1:], 3, axis=1)
             out[:, lay.pos.start + 3 : lay.pos.stop] = bp + gp * (x[:, lay.pos.start + 3 : lay.pos.stop] - bp)
-        return out
 
     def _heading(self, rot: F64, q_b: F64 | None, g: _Gains) -> F64:
         """``(n, H, 4)`` rotations of the heading joints: yaw and tilt exaggerated apart, recomposed as the
