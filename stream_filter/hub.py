@@ -278,10 +278,3 @@ class Hub:
             targets = [self.performers[p] for p in pids if p in self.performers]
         for p in targets:
             p.set_bypass(on)
-
-    def totals(self) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for p in self.performers.values():
-            for k, v in p.counters.as_dict().items():
-                out[k] = out.get(k, 0) + v
-        return out

@@ -108,11 +108,6 @@ class LiveParams:
             out[f].update(p)
         return out
 
-    def onto(self, chain: ChainConfig) -> tuple[LiveParams, list[ConfigError]]:
-        """These changes re-validated filter by filter onto another chain (a performer joining with its own
-        chain takes what of "every performer" fits it); what does not fit is left out and returned."""
-        return LiveParams(chain).merged(self)
-
     def merged(self, other: LiveParams) -> tuple[LiveParams, list[ConfigError]]:
         """``other``'s changes applied on top of these, filter by filter: a filter this chain lacks is
         skipped, one whose changes this chain refuses is left out and its error returned."""

@@ -51,8 +51,6 @@ def _bounded(text: str, limit: int) -> str:
 class RateLimitedLog:
     """``warn(source, kind, detail)`` logs at most once per ``interval`` per (host of the source, kind)."""
 
-    OVERFLOW = "<other sources>"
-
     def __init__(self, logger: logging.Logger, clock: Callable[[], float], interval: float = 5.0,
                  max_keys: int = 4096, max_chars: int = 300) -> None:
         self.logger = logger

@@ -304,10 +304,6 @@ class FrameBlock:
     def copy(self) -> FrameBlock:
         return FrameBlock(self.layout, self.meta.copy(), self.data.copy())
 
-    def check_finite(self) -> None:
-        if not (np.isfinite(self.data).all() and np.isfinite(self.meta).all()):
-            raise FrameError("frame holds NaN or infinite values")
-
 
 class Frame:
     """One pose: views into a packed row. ``rot`` is ``(J, 4)``, ``root`` ``(3,)``, ``curves`` ``(C,)``."""

@@ -182,12 +182,6 @@ def power(q: F64, t: ArrayLike, max_half: float | F64 | None = None, out: F64 | 
     return out
 
 
-def _sin_ratio(x: F64) -> F64:
-    """``sin(x)/x``, equal to 1 at ``x = 0`` (the tiny offset vanishes for any ``x`` that matters)."""
-    xs = x + 1e-300
-    return np.sin(xs) / xs
-
-
 def slerp(a: F64, b: F64, t: ArrayLike) -> F64:
     """Spherical interpolation ``a → b`` at ``t`` (any real ``t``; ``t > 1`` extrapolates).
 

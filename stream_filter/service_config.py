@@ -204,13 +204,6 @@ def _endpoints(default_host: str) -> Callable[[Any, str], Any]:
     return check
 
 
-def _endpoint(default_host: str) -> Callable[[Any, str], Any]:
-    def check(v: Any, key: str) -> Any:
-        return parse_endpoint(str(v), default_host, key)
-
-    return check
-
-
 def _table(value_check: Callable[[Any, str], Any]) -> Callable[[Any, str], Any]:
     def check(v: Any, key: str) -> Any:
         if not isinstance(v, Mapping):

@@ -252,7 +252,6 @@ class MqttLink:
         self._urgent: deque[_Out] = deque(maxlen=URGENT_MAX)
         self._wake = asyncio.Event()
         self._stop = False
-        self._connected_evt = asyncio.Event()
         self._warn = self.warn if self.warn is not None else RateLimitedLog(log, time.monotonic, interval=5.0)
         # aiomqtt's own log, with its per-message overload warning counted and rate-limited
         self._client_log = logging.getLogger(f"stream_filter.mqtt.client.{self.client_id}")
@@ -354,9 +353,6 @@ class MqttLink:
             self.stats.published += 1
 
     # -- the connection loop ---------------------------------------------------------------------------------
-    async def wait_connected(self, timeout: float) -> None:
-        await asyncio.wait_for(self._connected_evt.wait(), timeout)
-
     def _new_client(self) -> aiomqtt.Client:
         will = None
         if self.will is not None:
@@ -410,7 +406,6 @@ class MqttLink:
                         await client.publish(topic, payload, qos=1 if retain else 0, retain=retain, timeout=OP_TIMEOUT)
                         _raise_swallowed_cancel()
                 writer = asyncio.create_task(self._writer(client), name="mqtt-writer")
-                self._connected_evt.set()
                 log.info("%s: connected%s", self.where, f" ({self.label})" if self.label else "")
                 async for message in client.messages:
                     self.stats.received += 1
@@ -425,7 +420,6 @@ class MqttLink:
             finally:
                 self.connected = False
                 self._client = None
-                self._connected_evt.clear()
                 await self._close(client, writer)
             if self._stop:
                 break

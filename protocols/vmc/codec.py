@@ -713,7 +713,6 @@ class _Template:
     buf: bytearray
     words: NDArray[np.intp]  # float32 word index in buf for each value
     time_word: int
-    ok_slots: list[int] = field(default_factory=list)
 
 
 class VmcEncoder:

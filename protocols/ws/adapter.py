@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import http
 from collections.abc import Awaitable, Callable, Mapping
-from typing import Any
 from urllib.parse import parse_qs
 
 from websockets.asyncio.server import Server, ServerConnection, serve
@@ -143,7 +142,3 @@ class HttpWsServer:
     async def wait_closed(self) -> None:
         if self._server is not None:
             await self._server.wait_closed()
-
-    @property
-    def server(self) -> Any:
-        return self._server

@@ -356,10 +356,3 @@ def saturated_power(r: F64, k: Any, cap_half: Any) -> F64:
     np.cos(new, out=out[..., 3])
     return out
 
-
-def align_to(q: F64, ref: F64) -> F64:
-    """Flip quaternions ``q`` into the hemisphere of ``ref`` (keeps a stream continuous)."""
-    neg = np.vecdot(q, ref) < 0.0
-    if np.count_nonzero(neg):
-        q = np.where(neg[..., None], -q, q)
-    return q

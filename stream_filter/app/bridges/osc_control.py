@@ -7,7 +7,7 @@ Address map (prefix ``/stream_filter`` by default; ``<performer>`` is an id or `
 ``<prefix>/<performer>/<filter>/<param>/norm  x``      the same with ``x`` in [0, 1] spread over the parameter's range
 ``<prefix>/<performer>/bypass  on``                    A/B: 1/true = raw, 0/false = stylised
 ``<prefix>/<performer>/preset  name``                  switch preset (or ``.../preset/<name>`` with no argument)
-``<prefix>/<performer>/recalibrate``                   take the current pose as exaggeration's rest
+``<prefix>/<performer>/recalibrate``                   take the current pose as exaggeration's neutral pose
 =====================================================  ==========================================================
 
 Consoles send what their widgets produce, so values are coerced the way a console means them — and only
