@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 from helpers import chain_skeleton
-from netutil import running_service
+from netutil import eventually, running_service
 from pythonosc.udp_client import SimpleUDPClient
 from websockets.asyncio.client import connect
 
@@ -94,9 +94,10 @@ async def test_osc_client_changes_a_parameter_live_with_a_bounded_ramp(caplog: p
                         console.send_message("/stream_filter/held/warp/amount", 1.0)
                     await ingest.send(msg.decode())
                     await asyncio.sleep(max(0.0, t0 + (i + 1) / fps - time.monotonic()))
-                await asyncio.sleep(0.2)
+                await eventually(lambda: len(out) == len(frames), what="every frame out")
+                await eventually(lambda: svc.controller.stats.counts.get(("osc", "rejected"), 0) >= 3,
+                                 what="the three bad messages handled")
         angles = np.array([a for _, a in sorted(out)])
-    assert len(angles) == len(frames)
     ramp = round(200 * fps / 1000)  # ramp_ms worth of frames: 12
     # before: the pose as it came (amount 1; JSON's 6 decimals move it by ~1e-4 deg); after: twice the
     # angle (amount 2: exaggeration scales the angle from rest), reached by a ramp
