@@ -153,7 +153,7 @@ class StrictReceiver:
 TIMEOUT_FACTOR = float(os.environ.get("STREAM_FILTER_TIMEOUT_FACTOR", "1"))
 
 
-async def eventually(condition: Any, timeout: float = 5.0, interval: float = 0.02, what: str = "") -> None:
+async def eventually(condition: Any, timeout: float = 5.0, what: str = "", interval: float = 0.02) -> None:
     """Poll ``condition()`` until it is true, or fail after ``timeout`` seconds (times
     ``$STREAM_FILTER_TIMEOUT_FACTOR`` on slow machines). Instead of sleeping and then asserting exact
     counts, which a loaded machine turns into flakes."""

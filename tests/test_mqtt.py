@@ -22,7 +22,7 @@ import paho.mqtt.client as paho
 import pytest
 from brokers import Broker
 from conftest import CLIP_FILES, MOCAP
-from netutil import EPHEMERAL, running_service
+from netutil import EPHEMERAL, TIMEOUT_FACTOR, eventually, running_service
 
 from protocols.pose.codec import decode_message, encode_frame_binary, encode_hello
 from stream_filter.app.replay import prepare
@@ -33,7 +33,7 @@ pytestmark = pytest.mark.timeout(120)
 RUN = str(MOCAP / "cmu_09_01_run.bvh")
 EXE = str(Path(sys.executable).parent / "stream-filter")
 #: every wait in these tests scales by this (a loaded CI machine: STREAM_FILTER_TIMEOUT_FACTOR=3)
-FACTOR = float(os.environ.get("STREAM_FILTER_TIMEOUT_FACTOR", "1") or 1)
+FACTOR = TIMEOUT_FACTOR
 
 
 class Peer:
@@ -73,16 +73,7 @@ def _mqtt(port: int, node: str = "n1", **kw: Any) -> dict[str, Any]:
     return {"mqtt": {"broker": f"127.0.0.1:{port}", "node_id": node, "settle_s": 0.1, **kw}}
 
 
-async def eventually(cond: Any, timeout: float, what: str) -> None:
-    """Poll ``cond`` until it is true, or fail after ``timeout`` (times FACTOR) seconds."""
-    deadline = time.monotonic() + timeout * FACTOR
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout * FACTOR:g} s waiting for {what}")
-        await asyncio.sleep(0.05)
 
-
-_wait = eventually
 
 
 class CliNode:
@@ -224,12 +215,12 @@ async def test_raw_frames_come_back_styled_equal_to_offline_with_retained_topics
         peer = Peer(broker.port).start()
         try:
             async with running_service("cartoony", extra=_mqtt(broker.port)) as svc:
-                await _wait(lambda: peer.on("/nodes/n1/status"), 5, "the node status")
+                await eventually(lambda: peer.on("/nodes/n1/status"), 5, "the node status")
                 peer.publish("stream-filter/alice/skeleton", encode_hello("alice", frames.layout.skeleton, fps),
                              retain=True, qos=1)
-                await _wait(lambda: "alice" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
+                await eventually(lambda: "alice" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
                 await _publish_take(peer, "alice", frames, fps)
-                await _wait(lambda: len(peer.on("/alice/styled")) >= len(frames), 10, "every styled frame")
+                await eventually(lambda: len(peer.on("/alice/styled")) >= len(frames), 10, "every styled frame")
             styled = [decode_message(p) for _, p, _, props in peer.on("/alice/styled")]
             assert [m.seq for m in styled] == list(range(len(frames)))  # type: ignore[union-attr]
             assert all(props.get("node") == "n1" for *_, props in peer.on("/alice/styled"))
@@ -258,7 +249,7 @@ async def test_service_performers_are_published_with_their_skeleton() -> None:
                 from stream_filter.app.service import SyntheticSource
 
                 task = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
-                await _wait(lambda: len(peer.on("/synthetic/styled")) >= 30, 10, "styled frames")
+                await eventually(lambda: len(peer.on("/synthetic/styled")) >= 30, 10, "styled frames")
                 task.cancel()
             hello = json.loads(peer.on("/synthetic/skeleton")[0][1])
             assert hello["type"] == "hello" and len(hello["skeleton"]["joints"]) == 55
@@ -276,11 +267,11 @@ async def test_retained_config_changes_a_parameter_live_and_rejects_invalid_ones
             async with running_service("cartoony", extra=_mqtt(broker.port)) as svc:
                 peer.publish("stream-filter/alice/skeleton", encode_hello("alice", frames.layout.skeleton, fps),
                              retain=True, qos=1)
-                await _wait(lambda: "alice" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
+                await eventually(lambda: "alice" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
                 await _publish_take(peer, "alice", frames, fps, count=60)
                 peer.publish("stream-filter/alice/config", json.dumps({"exaggerate": {"amount": 2.0}}).encode(),
                              retain=True, qos=1)
-                await _wait(lambda: peer.on("/alice/config/status"), 5, "the config answer")
+                await eventually(lambda: peer.on("/alice/config/status"), 5, "the config answer")
                 ok = json.loads(peer.on("/alice/config/status")[-1][1])
                 assert ok["ok"] and ok["applied"] == {"exaggerate": {"amount": 2.0}}
                 p = svc.hub.performers["alice"]
@@ -288,12 +279,12 @@ async def test_retained_config_changes_a_parameter_live_and_rejects_invalid_ones
                 n = len(peer.on("/alice/config/status"))
                 peer.publish("stream-filter/alice/config", json.dumps({"exaggerate": {"amount": 99}}).encode(),
                              retain=True, qos=1)
-                await _wait(lambda: len(peer.on("/alice/config/status")) > n, 5, "the rejection")
+                await eventually(lambda: len(peer.on("/alice/config/status")) > n, 5, "the rejection")
                 bad = json.loads(peer.on("/alice/config/status")[-1][1])
                 assert not bad["ok"] and "exaggerate.amount = 99" in bad["reason"] and "[0, 5]" in bad["reason"]
                 assert p.pipeline.filter("exaggerate").params["amount"] == 2.0  # unchanged
                 peer.publish("stream-filter/alice/config", b"{oops", retain=True, qos=1)
-                await _wait(lambda: len(peer.on("/alice/config/status")) > n + 1, 5, "the JSON rejection")
+                await eventually(lambda: len(peer.on("/alice/config/status")) > n + 1, 5, "the JSON rejection")
                 assert "not JSON" in json.loads(peer.on("/alice/config/status")[-1][1])["reason"]
         finally:
             peer.stop()
@@ -307,28 +298,31 @@ async def test_broker_restart_reconnects_and_resumes() -> None:
             peer = Peer(broker.port).start()
             peer.publish("stream-filter/bob/skeleton", encode_hello("bob", frames.layout.skeleton, fps),
                          retain=True, qos=1)
-            await _wait(lambda: "bob" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
+            await eventually(lambda: "bob" in svc.mqtt.owned, 5, "ownership")  # type: ignore[union-attr]
             await _publish_take(peer, "bob", frames, fps, count=120)
             out_before = svc.hub.performers["bob"].counters.frames_out
             peer.stop()
             broker.stop()  # killed mid-stream
-            await _wait(lambda: not svc.mqtt.link.connected, 5, "the outage to be noticed")  # type: ignore[union-attr]
+            await eventually(lambda: not svc.mqtt.link.connected, 5, "the outage to be noticed")  # type: ignore[union-attr]
             assert svc.health()["mqtt"] == "offline"
             await asyncio.sleep(1.0)  # the service carries on without it (frames for MQTT are dropped)
             broker.start()
             t_up = time.monotonic()
-            await _wait(lambda: svc.mqtt.link.connected, 8, "reconnection")  # type: ignore[union-attr]
+            await eventually(lambda: svc.mqtt.link.connected, 8, "reconnection")  # type: ignore[union-attr]
             assert time.monotonic() - t_up < 5.0
             assert svc.health()["mqtt"] == "online"
             peer = Peer(broker.port).start()
-            await _wait(lambda: peer.on("/nodes/n1/status"), 5, "the status again")
+            await eventually(lambda: peer.on("/nodes/n1/status"), 5, "the status again")
             assert json.loads(peer.on("/nodes/n1/status")[-1][1])["state"] == "online"
             # the retained skeleton died with the broker (no persistence): announce again, stream again
             peer.publish("stream-filter/bob/skeleton", encode_hello("bob", frames.layout.skeleton, fps),
                          retain=True, qos=1)
             await asyncio.sleep(0.5)
             await _publish_take(peer, "bob", frames, fps, first=120, count=120)
-            await _wait(lambda: svc.hub.performers["bob"].counters.frames_out > out_before + 100, 5, "resumed output")
+            def resumed() -> bool:
+                return svc.hub.performers["bob"].counters.frames_out > out_before + 100
+
+            await eventually(resumed, 5, "resumed output")
             assert svc.mqtt.link.stats.disconnects >= 1  # type: ignore[union-attr]
             peer.stop()
 
@@ -390,7 +384,7 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
         peer = Peer(broker.port).start()
         nodes = {n: _start_node(broker.port, n) for n in ("a", "b", "c")}
         try:
-            await _wait(lambda: {json.loads(p)["node"] for t, p, *_ in peer.on("/status")
+            await eventually(lambda: {json.loads(p)["node"] for t, p, *_ in peer.on("/status")
                                  if json.loads(p)["state"] == "online"} >= set(nodes), 20, "three nodes online")
             for pid, (frames, _, fps) in takes.items():
                 peer.publish(f"stream-filter/{pid}/skeleton", encode_hello(pid, frames.layout.skeleton, fps),
@@ -399,7 +393,7 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
                 latest = {json.loads(p)["node"]: json.loads(p) for t, p, *_ in peer.on("/status")}
                 return {pid for st in latest.values() if st["state"] == "online" for pid in st["performers"]}
 
-            await _wait(lambda: owned_now() == set(takes), 10, "every performer owned")
+            await eventually(lambda: owned_now() == set(takes), 10, "every performer owned")
             start = time.monotonic()
             phase1 = 360  # 3 s at 120 Hz
 
@@ -412,8 +406,11 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
             await asyncio.gather(*(_publish_take(peer, pid, f, fps, count=phase1, start=start)
                                    for pid, (f, _, fps) in takes.items()))
             # the look-ahead of the last frames drains once inputs pause (stale)
-            await _wait(lambda: all(len(styled_seqs()[pid]) >= min(phase1, len(f)) for pid, (f, _, _) in takes.items()),
-                        10, "every styled frame of the first phase")
+            def drained() -> bool:
+                seqs = styled_seqs()
+                return all(len(seqs[pid]) >= min(phase1, len(f)) for pid, (f, _, _) in takes.items())
+
+            await eventually(drained, 10, "every styled frame of the first phase")
             owners: dict[str, set[str]] = defaultdict(set)
             seqs: dict[str, list[int]] = defaultdict(list)
             for topic, payload, _, props in peer.on("/styled"):
@@ -440,7 +437,7 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
                 after = {m[0].split("/")[1] for m in peer.messages[mark:] if m[0].endswith("/styled")}
                 return set(moved) <= after
 
-            await _wait(resumed, 5, "every moved performer resumed")
+            await eventually(resumed, 5, "every moved performer resumed")
             await asyncio.sleep(0.5)  # and its drain
             after = [m for m in peer.messages[mark:] if m[0].endswith("/styled")]
             lost = {}
