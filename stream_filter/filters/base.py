@@ -269,6 +269,12 @@ class RowCache:
         assert self._rows is not None
         self._rows.append(values)
 
+    def extend(self, n: int) -> F64:
+        """Room for ``n`` new rows at the end, returned (uninitialised) to be filled in place; windows taken
+        before this call are no longer valid, those taken after it see the rows as they are filled."""
+        assert self._rows is not None
+        return self._rows.extend(n)
+
     def start_at(self, a: int) -> None:
         if self._rows is None:
             self._rows = RollingArray((self._width,), self._keep, origin=a)

@@ -51,6 +51,7 @@ from collections.abc import Mapping
 from typing import Any, Final
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
 from .. import quat as Q
@@ -307,6 +308,113 @@ def _seg_dist(p: F64, a: F64, b: F64) -> F64:
     return np.sqrt(np.vecdot(d, d))
 
 
+# -- the per-frame path's constant tables --------------------------------------------------------------------
+# a rotation matrix's nine entries as two signed products of quaternion components (indices into the outer
+# product q qᵀ, xyzw) plus the identity: R00 = 1 − 2yy − 2zz, R01 = 2xy − 2wz, ...
+_RM_IDX: Final = np.array([5, 1, 2, 1, 0, 6, 2, 6, 0, 10, 14, 13, 14, 10, 12, 13, 12, 5], dtype=np.intp)
+_RM_SGN: Final = np.array([-2.0, 2, 2, 2, -2, 2, 2, 2, -2, -2, -2, 2, 2, -2, -2, -2, 2, -2])
+_EYE3: Final = np.eye(3)
+# skew(k) flattened (row-major) as k @ _SKEW9
+_SKEW9: Final = np.zeros((3, 9))
+for (_r, _c), _s in (((2, 1), -1.0), ((1, 2), 1.0), ((2, 3), 1.0), ((0, 5), -1.0), ((1, 6), -1.0), ((0, 7), 1.0)):
+    _SKEW9[_r, _c] = _s
+_TINY_W: Final = np.array([0.0, 1e-150])  # keeps a twist defined (the identity) where the up and w parts vanish
+#: the arm's points as weights of (elbow, wrist, hand end), per slot: the seven of the measure against the torso,
+#: the hand's three (the last repeated) against the opposite thigh
+_SLOT_POINTS: Final = np.stack([_ARM_POINTS, np.array([[0.0, 1 - f, f] for f in _HAND] + [[0.0, 0.0, 1.0]] * 4)])
+
+
+def _rotmats_fast(q: F64, out: F64) -> None:
+    """Rotation matrices of unit quaternions ``q`` ``(..., 4)`` into ``out`` ``(..., 3, 3)`` (a view is fine):
+    five elementwise calls whatever the count, each entry two signed products and the identity."""
+    lead = q.shape[:-1]
+    o = (q[..., :, None] * q[..., None, :]).reshape(*lead, 16)
+    g = np.take(o, _RM_IDX, axis=-1)
+    g *= _RM_SGN
+    s = g[..., :9] + g[..., 9:]
+    np.add(s.reshape(*lead, 3, 3), _EYE3, out=out)
+
+
+def _skew(v: F64) -> F64:
+    """``[v]×`` for ``(..., 3)`` vectors: ``[v]× w = v × w``."""
+    return (v[..., None, :] @ _SKEW9).reshape(*v.shape[:-1], 3, 3)
+
+
+class _SubFk:
+    """Forward kinematics of the joints the pass reads (legs, arms, spine: not the fingers or the face).
+
+    ``world`` joints (closed under parents) get world transforms by pointer doubling, ``⌈log₂ depth⌉`` steps
+    of one gather and one batched 4×4 matmul each; ``local`` joints (the links from a hand to its end
+    point) only their local transforms, as if parentless, so they add no depth. Index ``k`` (past the
+    joints) is the identity every chain ends in."""
+
+    def __init__(self, parents: tuple[int, ...], offsets_m: F64, scale: float, world: list[int],
+                 local: list[int]) -> None:
+        self.joints = np.array(world + local, dtype=np.intp)
+        k = len(self.joints)
+        self.k = k
+        self.scale = scale
+        at = {j: i for i, j in enumerate(world)}
+        self.at = {j: i for i, j in enumerate(world + local)}
+        ptr = np.array([at[parents[j]] if parents[j] >= 0 else k for j in world] + [k] * len(local) + [k],
+                       dtype=np.intp)
+        depth = np.zeros(k + 1, dtype=np.intp)
+        for _ in range(k):
+            depth[:k] = np.where(ptr[:k] < k, depth[ptr[:k]] + 1, 0)
+        self.steps: list[I64] = []
+        for _ in range(math.ceil(math.log2(int(depth.max()) + 1)) if k > 1 else 0):
+            self.steps.append(ptr[:k].copy())
+            ptr = ptr[ptr]
+        roots = [at[j] for j in world if parents[j] < 0]
+        self.root: int | I64 = roots[0] if len(roots) == 1 else np.array(roots, dtype=np.intp)
+        t = np.zeros((1, k + 1, 4, 4))
+        t[:, :, 3, 3] = 1.0
+        t[0, k] = np.eye(4)
+        t[0, :k, :3, 3] = np.asarray(offsets_m)[self.joints]
+        self.template = t
+
+    def local(self, rot: F64, root: F64, pos: F64 | None) -> F64:
+        """Local transforms ``(r, k + 1, 4, 4)`` from the joints' local rotations ``(r, k, 4)``, the root
+        translation ``(r, 3)`` and local positions ``(r, k, 3)`` where the skeleton carries them."""
+        r = len(rot)
+        a = np.repeat(self.template, r, axis=0) if r != 1 else self.template.copy()
+        _rotmats_fast(rot, a[:, : self.k, :3, :3])
+        if pos is not None:
+            a[:, : self.k, :3, 3] = pos * self.scale
+        if isinstance(self.root, int):
+            np.multiply(root, self.scale, out=a[:, self.root, :3, 3])
+        else:
+            a[..., :3, 3][:, self.root] = root[:, None] * self.scale
+        return a
+
+    def world(self, a: F64) -> F64:
+        """World transforms from :meth:`local`'s (which it overwrites): after step ``s`` every joint holds
+        the product of its ``2^s`` nearest links."""
+        k = self.k
+        b = np.empty_like(a)
+        b[:, k] = a[:, k]
+        for ptr in self.steps:
+            np.matmul(np.take(a, ptr, axis=1), a[:, :k], out=b[:, :k])
+            a, b = b, a
+        return a
+
+
+def _seg_min_d2(pts: F64, a: F64, ab: F64, inv_len2: F64 | None) -> F64:
+    """Smallest squared distance from points ``pts`` ``(..., P, 3)`` to segments ``a → a + ab``
+    ``(..., S, 3)``, over points and segments (leading axes broadcast)."""
+    ap = pts[..., :, None, :] - a[..., None, :, :]
+    abx = ab[..., None, :, :]
+    t = np.vecdot(ap, abx)
+    if inv_len2 is not None:
+        t *= inv_len2[..., None, :]
+    else:
+        t /= np.maximum(np.vecdot(ab, ab), 1e-18)[..., None, :]
+    np.maximum(t, 0.0, out=t)
+    np.minimum(t, 1.0, out=t)
+    d = ap - t[..., None] * abx
+    return np.vecdot(d, d).min(axis=(-1, -2))
+
+
 class Safety(Filter):
     name = "safety"
     WANTS_SOURCE = True
@@ -383,6 +491,7 @@ class Safety(Filter):
             self.hinge_local = all(sk.parents[m] == u and sk.parents[lo] == m for u, m, lo in h)
             self.u_rest = off[h[:, 1]]  # the upper bone in its own frame (rest offsets: rotations are local)
             self.l_rest = off[h[:, 2]]
+            self._ux = _skew(self.u_rest)  # u × v = _ux @ v
             self._axis_sum = np.tile(rig.left, (4, 1)) * 1e-6  # running Σ upper × lower, a faint prior
             self._flex_lo: F64 | None = None
             self._flex_hi: F64 | None = None
@@ -424,7 +533,7 @@ class Safety(Filter):
                 self.wrists = np.array([rig[f"{s}_hand"] for s in SIDES], dtype=np.intp)
                 ends: list[EndPoint] = [rig.point(f"{s}_hand_end") for s in SIDES]
                 self.end_joint = np.array([e.joint for e in ends], dtype=np.intp)
-                self.end_off = np.array([e.offset * sk.unit_m for e in ends])[..., None]  # (2, 3, 1)
+                self.end_off = np.array([e.offset * sk.unit_m for e in ends])  # (2, 3), in the end joint's frame
                 self.thigh_opp = np.array([[rig[f"{s}_thigh"], rig[f"{s}_shin"]] for s in reversed(SIDES)],
                                           dtype=np.intp)
         if "heading" not in self.off or "feet" not in self.off:
@@ -434,16 +543,160 @@ class Safety(Filter):
             self.heading_chain = [int(k) for k in reversed(chain)]
         for part, why in self.off.items():  # said once, when the stage is built
             log.info("safety: %s off on this skeleton (%d joints): %s", part, sk.n_joints, why)
-        # the input, once per arriving frame: transforms (16 J) | flexion, running min, max (12) | hinge axis
-        # (12) | foot-point heights (6) | their running floor (6)
-        j = sk.n_joints
-        self._nj = j
-        self._c_flex = 16 * j
-        self._c_axis = self._c_flex + 12
-        self._c_feet = self._c_axis + 12
-        self._c_arms = self._c_feet + 12  # the input arms' torso and opposite-thigh distances (2 + 2)
-        self._width = self._c_arms + 4
-        self._cache = RowCache(None, self._width, self.history + self.spread + self.lookahead + 512)
+        self._has = {part: part not in self.off for part in ("heading", "hinges", "feet", "self_contact")}
+        self._setup_kinematics()
+        self._setup_columns()
+
+    def _setup_kinematics(self) -> None:
+        """The joints the pass reads, their forward kinematics, and every index in its numbering."""
+        sk = self.ctx.skeleton
+        parents = sk.parents
+        world: set[int] = set()
+
+        def need(*joints: Any) -> None:
+            for j0 in joints:
+                j = int(j0)
+                while j >= 0 and j not in world:
+                    world.add(j)
+                    j = parents[j]
+
+        has = self._has
+        if has["heading"] or has["feet"]:
+            need(*self.heading_chain)
+        if has["hinges"]:
+            need(*self.hinge.ravel(), *self.hinge_parent)
+        if has["feet"]:
+            need(*self.legs.ravel(), *self.leg_parents.ravel(), *self.toes, *self.foot_joint.ravel())
+        paths: list[list[int]] | None = None
+        if has["self_contact"]:
+            need(*self.spine, *self.arm_chain.ravel(), *self.arm_top_parent, *self.thigh_opp.ravel())
+            paths = []
+            for w, e in zip(self.wrists, self.end_joint, strict=True):
+                path, j = [], int(e)
+                while j >= 0 and j != w:
+                    path.append(j)
+                    j = parents[j]
+                if j != w:  # not below the hand: its world transform then
+                    paths = None
+                    need(*self.end_joint)
+                    break
+                paths.append(list(reversed(path)))  # hand's child ... end joint
+        local = sorted({j for p in paths for j in p} - world) if paths else []
+        fk = _SubFk(parents, self._plan.offsets, self._plan.scale, sorted(world), local)
+        self._fk = fk
+        at = fk.at
+        k = fk.k
+
+        def ix(a: Any) -> I64:
+            return np.vectorize(lambda j: at[int(j)], otypes=[np.intp])(np.asarray(a))
+
+        self._pel = self.heading_chain[-1] if (has["heading"] or has["feet"]) else 0
+        self._sl = slice(self.up_axis, 4, 3 - self.up_axis)  # (up, w) of a quaternion, as a view
+        if has["hinges"]:
+            self.s_hinge = ix(self.hinge)
+            self.s_mid = self.s_hinge[:, 1]
+            self.s_hpar = ix(self.hinge_parent)
+            self._l_rest_col = self.l_rest[..., None]
+        if has["feet"]:
+            self.s_legx = ix(np.concatenate([self.leg_parents[:, :1], self.legs], axis=1))  # parent, thigh, shin, foot
+            self.s_thsh = self.s_legx[:, 1:3]
+            self.s_ft = self.s_legx[:, 3]
+            self.s_kn = self.s_legx[:, 2]
+            self.s_fp = ix(self.foot_joint)
+            self.foot_off1 = np.concatenate([self.foot_off, np.ones((2, 3, 1))], axis=-1)  # homogeneous
+            self.u_knee = self.u_rest[:2]
+            self._ux_knee = self._ux[:2]
+            self._thigh_col = self.u_knee[..., None]
+            self._shin_col = self.l_rest[:2, :, None]
+            self._ab2 = self.bone_a ** 2 + self.bone_b ** 2
+            self._reach = 0.999 * (self.bone_a + self.bone_b)
+            self._dmin = np.abs(self.bone_a - self.bone_b) + 1e-9
+            self._dmax = self.bone_a + self.bone_b - 1e-9
+            # the thighs' parents' world rotations as products of local rotations, where both legs hang
+            # from chains of one length (else from the kinematics)
+            pc = []
+            for p in self.leg_parents[:, 0]:
+                c, j = [], int(p)
+                while j >= 0:
+                    c.append(j)
+                    j = parents[j]
+                pc.append(list(reversed(c)))
+            self._par_chain = np.array(pc, dtype=np.intp).T if len({len(c) for c in pc}) == 1 else None
+            up = self.up
+            left = self.rig.left
+            e_x_l = np.cross(up, left)
+            # left turned by the yaw (s, c) = (b_up, b_w): (c² − s²) left + 2cs (up × left) + 2s² (up·left) up
+            self._cl = np.stack([-left + 2.0 * np.dot(up, left) * up, e_x_l, e_x_l, left])  # rows: ss, sc, cs, cc
+        if has["heading"] or has["feet"]:
+            e = np.zeros(4)
+            e[self.up_axis] = 1.0
+            big_e = (e @ Q._LEFT).reshape(4, 4)  # left multiplication by the unit quaternion along up
+            eye = np.eye(4)
+            # L(corr)·|a| = a_up (b_up I − b_w E) + a_w (b_w I + b_up E), with (b_up, b_w) the input's twist
+            self._kb = np.stack([np.concatenate([eye, big_e]).ravel(), np.concatenate([-big_e, eye]).ravel()])
+        if has["self_contact"]:
+            self.s_wrist = ix(self.wrists)
+            self.s_ew = ix(np.stack([self.elbows, self.wrists], axis=1))
+            if paths is not None:
+                depth = max(len(p) for p in paths)
+                lv = np.full((2, depth), k, dtype=np.intp)
+                for i, p in enumerate(paths):
+                    lv[i, depth - len(p):] = [at[j] for j in p]
+                off = self._plan.offsets
+                if depth and not sk.has_positions and not np.any(self.end_off):
+                    # the deepest link acts on the origin: its offset, a constant
+                    tail = np.array([np.append(off[p[-1]] if p else np.zeros(3), 1.0) for p in paths])
+                    lv = lv[:, :-1]
+                else:
+                    tail = np.concatenate([self.end_off, np.ones((2, 1))], axis=1)
+                self._end_levels = lv  # (2, L): links from the hand's child down, as local transforms
+                self._end_tail = tail[..., None]  # (2, 4, 1)
+                self._end_direct: I64 | None = None
+            else:
+                self._end_direct = ix(self.end_joint)
+                self._end_tail = np.concatenate([self.end_off, np.ones((2, 1))], axis=1)[..., None]
+            n_s = len(self.spine) - 1
+            seg = np.empty((2, 2, 2, n_s), dtype=np.intp)
+            seg[:, 0, 0] = ix(self.spine[:-1])
+            seg[:, 0, 1] = ix(self.spine[1:])
+            for arm in range(2):
+                seg[arm, 1, 0] = at[int(self.thigh_opp[arm, 0])]
+                seg[arm, 1, 1] = at[int(self.thigh_opp[arm, 1])]
+            self.s_seg = seg
+            rigid = not sk.has_positions and all(
+                parents[int(b)] == int(a) for a, b in zip(self.spine[:-1], self.spine[1:], strict=True)) and all(
+                parents[int(b)] == int(a) for a, b in self.thigh_opp)
+            if rigid:
+                off = self._plan.offsets
+                ln = np.empty((2, 2, n_s))
+                ln[:, 0] = np.vecdot(off[self.spine[1:]], off[self.spine[1:]])
+                ln[:, 1] = np.vecdot(off[self.thigh_opp[:, 1]], off[self.thigh_opp[:, 1]])[:, None]
+                self._inv_len2: F64 | None = 1.0 / np.maximum(ln, 1e-18)
+            else:
+                self._inv_len2 = None
+            self.s_arm_chain = ix(self.arm_chain)
+            self.s_arm_top_parent = ix(self.arm_top_parent)
+        self._taper_for: tuple[int, F64] | None = None
+
+    def _setup_columns(self) -> None:
+        """The cache row of each input frame, computed once as it arrives."""
+        widths = {}
+        has = self._has
+        if has["heading"] or has["feet"]:
+            widths["kb"] = 32  # the heading turn's matrix factors (from the input's twist)
+        if has["hinges"]:
+            widths |= {"axis": 12, "flex": 4, "lo": 4, "hi": 4}  # hinge axis, flexion, its running range
+        if has["feet"]:
+            widths |= {"left": 3, "goal": 1, "ain": 6, "wq": 8, "n9": 54, "ku2": 2, "h": 6, "floor": 6}
+        if has["self_contact"]:
+            widths["darm"] = 4  # the input arms' squared torso and opposite-thigh distances
+        at = 0
+        self._col: dict[str, slice] = {}
+        for key, w in widths.items():
+            self._col[key] = slice(at, at + w)
+            at += w
+        self._width = at
+        self._cache = RowCache(None, max(at, 1), self.history + self.spread + self.lookahead + 512)
         self._floor: F64 | None = None
 
     def describe(self) -> dict[str, Any]:
@@ -453,392 +706,463 @@ class Safety(Filter):
                 "on": [p for p in parts if self.enabled and self.params[p] and p not in self.off],
                 "off": dict(self.off)}
 
-    # -- the input, per arriving frame --------------------------------------------------------------------
-    def _input_rows(self, rows: F64, m: F64, arms: tuple[F64, F64] | None) -> F64:
-        """Cache rows for newly arrived input rows and their transforms ``m``: the transforms, the hinge
-        flexions with their running range and axis, the foot-point heights with their running floor.
-        Called in stream order (it carries the running state)."""
-        n = len(rows)
-        out = np.empty((n, self._width))
-        out[:, : self._c_flex] = m.reshape(n, -1)
-        if "hinges" not in self.off:
-            u, low = self._hinge_vectors(self.ctx.layout.rot_view(rows), m)
-            c = cross(u, low)
-            # (n, 4, 3): running Σ upper × lower, summed one frame after another from the carried state (so
-            # a block adds in the same order as frame-at-a-time processing)
-            acc = np.cumsum(np.concatenate([self._axis_sum[None], c]), axis=0)[1:]
-            self._axis_sum = acc[-1].copy()
-            axis = _unit(acc)
-            flex = np.arctan2(np.vecdot(c, axis), np.vecdot(u, low))
-            if self._flex_lo is not None and self._flex_hi is not None:
-                lo = np.minimum(np.minimum.accumulate(flex, axis=0) if n > 1 else flex, self._flex_lo)
-                hi = np.maximum(np.maximum.accumulate(flex, axis=0) if n > 1 else flex, self._flex_hi)
-            else:
-                lo = np.minimum.accumulate(flex, axis=0)
-                hi = np.maximum.accumulate(flex, axis=0)
-            self._flex_lo, self._flex_hi = lo[-1].copy(), hi[-1].copy()
-            at = self._c_flex
-            out[:, at : at + 4] = flex
-            out[:, at + 4 : at + 8] = lo
-            out[:, at + 8 : at + 12] = hi
-            out[:, self._c_axis : self._c_axis + 12] = axis.reshape(n, 12)
-        if "feet" not in self.off:
-            mj = m[:, self.foot_joint]  # (n, 2, 3, 4, 4)
-            h = (mj[..., :3, 3] + (mj[..., :3, :3] @ self.foot_off[..., None])[..., 0]) @ self.up
-            h = h.reshape(n, 6)
-            fl = np.minimum.accumulate(h, axis=0) if n > 1 or self._floor is None else h
-            if self._floor is not None:
-                fl = np.minimum(fl, self._floor)
-            self._floor = fl[-1].copy()
-            out[:, self._c_feet : self._c_feet + 6] = h
-            out[:, self._c_feet + 6 : self._c_feet + 12] = fl
-        if arms is not None:
-            out[:, self._c_arms : self._c_arms + 2] = arms[0]
-            out[:, self._c_arms + 2 : self._c_arms + 4] = arms[1]
-        return out
-
-    def _hinge_vectors(self, rot: F64, m: F64 | None) -> tuple[F64, F64]:
-        """Upper and lower bone of each hinge in the upper bone's frame, ``(n, 4, 3)`` each: from the middle
-        joint's local rotation where the hinge is a plain chain (else from the transforms ``m``)."""
-        if self.hinge_local:
-            return np.broadcast_to(self.u_rest, (len(rot), 4, 3)), rotate(rot[:, self.hinge[:, 1]], self.l_rest)
-        assert m is not None
-        p = m[..., :3, 3]
-        up, mid, low = p[:, self.hinge[:, 0]], p[:, self.hinge[:, 1]], p[:, self.hinge[:, 2]]
-        rt = np.swapaxes(m[:, self.hinge[:, 0], :3, :3], -1, -2)
-        return (rt @ (mid - up)[..., None])[..., 0], (rt @ (low - mid)[..., None])[..., 0]
-
     # -- the pass ------------------------------------------------------------------------------------------
     def process(self, data: F64, start: int, n: int) -> F64:
         x = self.center(data, n)
-        p = self.params
-        if not self.enabled or not any(p[part] and part not in self.off
-                                       for part in ("heading", "hinges", "feet", "self_contact")):
+        if not self.enabled:
             return x
-        cache_rc = self._cache
-        assert cache_rc is not None
+        p = self.params
+        has = self._has
+        do_head = p["heading"] and has["heading"]
+        do_hinge = p["hinges"] and has["hinges"]
+        do_feet = p["feet"] and has["feet"]
+        do_guard = p["self_contact"] and has["self_contact"]
+        if not (do_head or do_hinge or do_feet or do_guard):
+            return x
+        rc = self._cache
+        assert rc is not None
         lay = self.ctx.layout
+        col = self._col
         ahead = self.source_ahead if self.source is not None else self.lookahead
         lo_f = start - self.history
         src = self.source(lo_f, start + n + ahead) if self.source is not None else data
         out = x.copy()
         rot = lay.rot_view(out)
         root = out[:, 0:3]
-        raw_rot = lay.rot_view(src[self.history : self.history + n])
-        p = self.params
-        cache_rc.start_at(lo_f)  # the first call: the cache starts with the copies before frame 0
-        new_from = cache_rc.end - lo_f  # the source rows not cached yet
-        fresh = src[new_from:]
-        cached_here = cache_rc.end >= start + n  # this call's own frames arrived earlier (look-ahead)
+        rc.start_at(lo_f)  # the first call: the cache starts with the copies before frame 0
+        fresh = src[rc.end - lo_f :]  # the input rows not cached yet
+        m = len(fresh)
+        new = rc.extend(m)  # their cache rows, filled below (before any of them is read)
+        win = rc.window(lo_f, start + n + ahead)
+        here = win[self.history : self.history + n]
+        rot_f = lay.rot_view(fresh)
 
-        yaw_in = None
-        if (p["heading"] and "heading" not in self.off) or (p["feet"] and "feet" not in self.off):
-            yaw_in = self._heading_of(raw_rot)
-        if p["heading"] and "heading" not in self.off:
-            assert yaw_in is not None
-            self._keep_heading(rot, yaw_in)
-        if p["hinges"] and "hinges" not in self.off and self.hinge_local and cached_here:
-            here = cache_rc.window(start, start + n)
-            self._limit_hinges(rot, here, None)
-        # one pass of kinematics for the new input frames and the styled frames together
-        both = np.concatenate([fresh, out]) if len(fresh) else out
-        m_all = fk_transforms(lay.rot_view(both), both[:, 0:3], self._plan, lay.pos_view(both))
-        guard = p["self_contact"] and "self_contact" not in self.off
-        # the arms' distances of the new input frames and of the styled ones, in one go
-        dist = self._distances(m_all) if guard else None
-        nf = len(fresh)
-        if nf:
-            cache_rc.append(self._input_rows(fresh, m_all[:nf], None if dist is None else
-                                             (dist[0][:nf], dist[1][:nf])))
-        m = m_all[nf:]
-        cache = cache_rc.window(lo_f, start + n + ahead)
-        cache_rc.trim(start + n - self.history)
-        here = cache[self.history : self.history + n]
-        m_in = here[:, : self._c_flex].reshape(n, self._nj, 4, 4)
-        stale_arms, legs_moved = _NONE, False
+        # 1. heading, before the kinematics
+        if m and (has["heading"] or has["feet"]):
+            self._input_heading(rot_f, new)
+        if do_head:
+            self._keep_heading(rot, here[:, col["kb"]])
+        # local transforms of the new input frames and the styled ones, in one go
+        fk = self._fk
+        both = np.concatenate([fresh, out]) if m else out
+        pos_b = lay.pos_view(both)
+        a0 = fk.local(np.take(lay.rot_view(both), fk.joints, axis=1), both[:, 0:3],
+                      None if pos_b is None else pos_b[:, fk.joints])
+        local_hinges = has["hinges"] and self.hinge_local
+        if local_hinges:
+            # 2. hinges from local rotations: the lower bone in the upper's frame
+            low = np.matmul(a0[:, self.s_mid, :3, :3], self._l_rest_col)[..., 0]  # (r, 4, 3)
+            if m:
+                self._input_hinges(np.broadcast_to(self.u_rest, low[:m].shape), low[:m], new)
+            if do_hinge:
+                self._limit_hinges_local(rot, here, low[m:], a0[m:])
+        lts = a0[m:, self.s_thsh, :3, :3] if do_feet else None  # (n, 2, 2, 3, 3) thigh and shin, local
+        w = fk.world(a0)
         pos = lay.pos_view(out)
-
-        def refresh(f: I64) -> None:  # kinematics again for the frames a correction changed
-            m[f] = fk_transforms(rot[f], root[f], self._plan, None if pos is None else pos[f])
-
-        if p["hinges"] and "hinges" not in self.off and not (self.hinge_local and cached_here):
-            changed = self._limit_hinges(rot, here, m)
-            if len(changed):
-                refresh(changed)
-                stale_arms = changed
-        if p["feet"] and "feet" not in self.off:
-            assert yaw_in is not None
-            pin = self._pin_weights(cache, n)
-            for full in (False, True):  # the estimated share, then the input's legs where that fell short
-                changed = self._uncross(m, m_in, rot, raw_rot, pin, yaw_in, full)
-                if not len(changed):
-                    break
-                refresh(changed)
-                legs_moved = True
-            if self._pin_feet(m, m_in, pin, here, rot, root, raw_rot):  # keeps m's positions current
-                legs_moved = True
-        if guard:
-            assert dist is not None
-            self._guard_arms(m, m_in, rot, raw_rot, here, (dist[0][nf:], dist[1][nf:]), stale_arms, legs_moved)
+        if has["hinges"] and not local_hinges:
+            if m:
+                u, low = self._hinge_vectors_world(w[:m])
+                self._input_hinges(u, low, new)
+            if do_hinge:
+                changed = self._limit_hinges_world(rot, here, w[m:])
+                if len(changed):
+                    self._refresh(rot, root, pos, changed, w[m:], lts)
+        if m and has["feet"]:
+            self._input_feet(w[:m], new)
+        ws = w[m:]
+        if do_feet:
+            assert lts is not None
+            pin = self._pin_weights(win, n, ahead)
+            self._feet(rot, root, pos, ws, lts, here, pin, lay.rot_view(src[self.history : self.history + n]),
+                       do_guard)
+        if has["self_contact"]:
+            d2 = self._arm_d2(w)
+            if m:
+                new[:, col["darm"]] = d2[:m].reshape(m, 4)
+            if do_guard:
+                self._guard_arms(ws, rot, lay.rot_view(src[self.history : self.history + n]), here, d2[m:])
+        rc.trim(start + n - self.history)
         return out
 
     # 1. heading ---------------------------------------------------------------------------------------------
-    def _heading_of(self, rot: F64) -> F64:
-        """The pelvis's twist about up from local rotations (the root-to-pelvis chain)."""
+    def _pelvis_world(self, rot: F64) -> F64:
+        """The pelvis's world rotation from local rotations (the root-to-pelvis chain)."""
         chain = self.heading_chain
         w = rot[:, chain[0]]
         for k in chain[1:]:  # one joint on CMU and Unity rigs, two on Blender and Biped ones
             w = Q.mul(w, rot[:, k])
-        return _twist(w, self.up_axis)
+        return w
 
-    def _keep_heading(self, rot: F64, yaw_in: F64) -> None:
-        """Turn the pelvis about up so that its world yaw is the input's."""
-        corr = Q.mul(yaw_in, Q.conj(self._heading_of(rot)))  # about up: commutes with yaw-only parents
-        pel = self.heading_chain[-1]
-        rot[:, pel] = Q.mul(corr, rot[:, pel])
+    def _input_heading(self, rot: F64, new: F64) -> None:
+        """Cache the input's twist about up, as the factors of the heading turn's matrix (and, for the feet,
+        the left direction of the heading frame)."""
+        m = len(rot)
+        b = self._pelvis_world(rot)[:, self._sl] + _TINY_W  # (up, w): the twist, unnormalised
+        b /= np.sqrt(np.vecdot(b, b))[:, None]
+        np.matmul(b[:, None, :], self._kb, out=new[:, self._col["kb"]].reshape(m, 1, 32))
+        if self._has["feet"]:
+            np.matmul((b[:, :, None] * b[:, None, :]).reshape(m, 1, 4), self._cl,
+                      out=new[:, self._col["left"]].reshape(m, 1, 3))
+
+    def _keep_heading(self, rot: F64, kb: F64) -> None:
+        """Turn the pelvis about up so that its world yaw is the input's: ``yaw_in ⊗ yaw_styled⁻¹ ⊗ q``, the
+        turn's left-multiplication matrix one matmul from the styled twist ``a`` and the cached factors."""
+        n = len(rot)
+        pel = self._pel
+        a = self._pelvis_world(rot)[:, self._sl] + _TINY_W
+        left = np.matmul(a[:, None, :], kb.reshape(n, 2, 16)).reshape(n, 4, 4)
+        q = np.matmul(left, rot[:, pel, :, None])[..., 0]
+        q /= np.sqrt(np.vecdot(a, a))[:, None]
+        rot[:, pel] = q
 
     # 2. hinges ----------------------------------------------------------------------------------------------
-    def _limit_hinges(self, rot: F64, here: F64, m: F64 | None) -> I64:
-        """Turn flexions outside their bounds back to them; the frames changed."""
-        at = self._c_flex
-        flex_in, run_lo, run_hi = here[:, at : at + 4], here[:, at + 4 : at + 8], here[:, at + 8 : at + 12]
-        axis = here[:, self._c_axis : self._c_axis + 12].reshape(len(here), 4, 3)  # the input's, so far
-        u, low = self._hinge_vectors(rot, m)
-        c = cross(u, low)
-        flex = np.arctan2(np.vecdot(c, axis), np.vecdot(u, low))
+    def _input_hinges(self, u: F64, low: F64, new: F64) -> None:
+        """Cache the input's hinge axes (running mean of upper × lower), flexions and running range, and for
+        the knees the rows the foot IK dots the shin with. Called in stream order (running state)."""
+        col = self._col
+        m = len(low)
+        c = np.matmul(self._ux, low[..., None])[..., 0] if self.hinge_local else cross(u, low)
+        # the running Σ upper × lower, added one frame after another from the carried state (a block adds in
+        # the same order as frame-at-a-time processing)
+        acc = self._axis_sum + c if m == 1 else np.cumsum(np.concatenate([self._axis_sum[None], c]), axis=0)[1:]
+        self._axis_sum = acc[-1]
+        axis = new[:, col["axis"]].reshape(m, 4, 3)
+        np.divide(acc, np.maximum(np.sqrt(np.vecdot(acc, acc)), 1e-12)[..., None], out=axis)
+        flex = new[:, col["flex"]]
+        np.arctan2(np.vecdot(c, axis), np.vecdot(u, low), out=flex)
+        lo, hi = new[:, col["lo"]], new[:, col["hi"]]
+        if m == 1 and self._flex_lo is not None and self._flex_hi is not None:
+            np.minimum(flex, self._flex_lo, out=lo)
+            np.maximum(flex, self._flex_hi, out=hi)
+        else:
+            np.minimum.accumulate(flex, axis=0, out=lo)
+            np.maximum.accumulate(flex, axis=0, out=hi)
+            if self._flex_lo is not None and self._flex_hi is not None:
+                np.minimum(lo, self._flex_lo, out=lo)
+                np.maximum(hi, self._flex_hi, out=hi)
+        self._flex_lo, self._flex_hi = lo[-1].copy(), hi[-1].copy()
+        if self._has["feet"]:
+            # per knee, what the IK dots the shin l (thigh frame) with: k, u − (k·u) k, u × k, [k]×, k kᵀ − I
+            k = axis[:, :2]
+            ku = np.vecdot(k, self.u_knee)
+            np.multiply(ku, 2.0, out=new[:, col["ku2"]])
+            n9 = new[:, col["n9"]].reshape(m, 2, 9, 3)
+            n9[:, :, 0] = k
+            np.subtract(self.u_knee, ku[..., None] * k, out=n9[:, :, 1])
+            np.matmul(self._ux_knee, k[..., None], out=n9[:, :, 2, :, None])
+            np.matmul(k[:, :, None, :], _SKEW9, out=n9[:, :, 3:6].reshape(m, 2, 1, 9))
+            np.subtract(k[..., :, None] * k[..., None, :], _EYE3, out=n9[:, :, 6:9])
+
+    def _flex_delta(self, flex: F64, here: F64) -> F64:
+        """How far each flexion must turn to be inside its bounds (0 inside)."""
+        col = self._col
+        flex_in, run_lo, run_hi = here[:, col["flex"]], here[:, col["lo"]], here[:, col["hi"]]
         margin = math.radians(self.params["hinge_margin_deg"])
         inner = math.radians(INSIDE_DEG)
         lo = np.minimum(flex_in, np.maximum(run_lo - margin, math.radians(HYPER_DEG) + inner))
-        hi_cap = np.maximum(run_hi, math.radians(FOLD_DEG)) + math.radians(FOLD_MARGIN_DEG) - inner
+        hi_cap = np.maximum(run_hi, math.radians(FOLD_DEG)) + (math.radians(FOLD_MARGIN_DEG) - inner)
         hi = np.maximum(flex_in, np.minimum(run_hi + margin, hi_cap))
-        delta = _clip(flex, lo, hi) - flex
+        return np.minimum(np.maximum(flex, lo), hi) - flex
+
+    def _limit_hinges_local(self, rot: F64, here: F64, low: F64, a0: F64) -> None:
+        """Turn flexions outside their bounds back to them (a correction of the middle joints' local
+        rotations, about the hinge axis in the upper bone's frame), and their local transforms with them."""
+        n = len(low)
+        axis = here[:, self._col["axis"]].reshape(n, 4, 3)
+        c = np.matmul(self._ux, low[..., None])[..., 0]
+        delta = self._flex_delta(np.arctan2(np.vecdot(c, axis), np.vecdot(self.u_rest, low)), here)
+        if not np.count_nonzero(delta):
+            return
+        mids = self.hinge[:, 1]
+        q = Q.mul(_axis_angle_quat(axis, delta), rot[:, mids])
+        rot[:, mids] = q
+        r = np.empty((n, 4, 3, 3))
+        _rotmats_fast(q, r)
+        a0[:, self.s_mid, :3, :3] = r
+
+    def _hinge_vectors_world(self, w: F64) -> tuple[F64, F64]:
+        """Upper and lower bone of each hinge in the upper bone's frame, from world transforms."""
+        p = w[..., :3, 3]
+        sh = self.s_hinge
+        up, mid, low = p[:, sh[:, 0]], p[:, sh[:, 1]], p[:, sh[:, 2]]
+        rt = np.swapaxes(w[:, sh[:, 0], :3, :3], -1, -2)
+        return (rt @ (mid - up)[..., None])[..., 0], (rt @ (low - mid)[..., None])[..., 0]
+
+    def _limit_hinges_world(self, rot: F64, here: F64, ws: F64) -> I64:
+        """:meth:`_limit_hinges_local` where a hinge is not a plain chain: from the kinematics; the frames
+        changed (their kinematics is then stale)."""
+        n = len(ws)
+        axis = here[:, self._col["axis"]].reshape(n, 4, 3)
+        u, low = self._hinge_vectors_world(ws)
+        delta = self._flex_delta(np.arctan2(np.vecdot(cross(u, low), axis), np.vecdot(u, low)), here)
         if not np.count_nonzero(delta):
             return _NONE
-        # turn the lower bone about the hinge axis (upper bone's frame) by delta: a correction of the middle
-        # joint's local rotation, the axis carried into the middle joint's parent frame
-        if self.hinge_local:  # a plain chain: the parent frame is the upper bone's
-            a_par = axis
-        else:
-            assert m is not None
-            r_up = m[:, self.hinge[:, 0], :3, :3]
-            r_par = m[:, self.hinge_parent, :3, :3]
-            a_par = (np.swapaxes(r_par, -1, -2) @ (r_up @ axis[..., None]))[..., 0]
+        r_up = ws[:, self.s_hinge[:, 0], :3, :3]
+        r_par = ws[:, self.s_hpar, :3, :3]
+        a_par = (np.swapaxes(r_par, -1, -2) @ (r_up @ axis[..., None]))[..., 0]
         mids = self.hinge[:, 1]
         rot[:, mids] = Q.mul(_axis_angle_quat(a_par, delta), rot[:, mids])
         return np.flatnonzero(np.any(delta != 0.0, axis=1))
 
+    def _refresh(self, rot: F64, root: F64, pos: F64 | None, f: I64, ws: F64, lts: F64 | None) -> None:
+        """Kinematics again for the styled frames ``f`` a correction changed."""
+        fk = self._fk
+        a0 = fk.local(np.take(rot[f], fk.joints, axis=1), root[f], None if pos is None else pos[f][:, fk.joints])
+        if lts is not None:
+            lts[f] = a0[:, self.s_thsh, :3, :3]
+        ws[f] = fk.world(a0)
+
     # 3. feet ------------------------------------------------------------------------------------------------
-    def _pin_weights(self, cache: F64, n: int) -> F64:
+    def _input_feet(self, w: F64, new: F64) -> None:
+        """Cache the input's ankles and feet (positions, world rotations), foot-point heights with their
+        running floor, and the uncrossing goal."""
+        col = self._col
+        m = len(w)
+        ain = new[:, col["ain"]].reshape(m, 2, 3)
+        ain[:] = w[..., :3, 3][:, self.s_ft]
+        new[:, col["wq"]] = quat_of(w[:, self.s_ft, :3, :3]).reshape(m, 8)
+        h = new[:, col["h"]]
+        np.vecdot(w[:, self.s_fp, self.up_axis, :], self.foot_off1, out=h.reshape(m, 2, 3))
+        fl = new[:, col["floor"]]
+        if m == 1 and self._floor is not None:
+            np.minimum(h, self._floor, out=fl)
+        else:
+            np.minimum.accumulate(h, axis=0, out=fl)
+            if self._floor is not None:
+                np.minimum(fl, self._floor, out=fl)
+        self._floor = fl[-1].copy()
+        sep = np.vecdot(ain[:, 0] - ain[:, 1], new[:, col["left"]])
+        new[:, col["goal"].start] = np.where(sep >= 0.0, np.minimum(UNCROSS_M * self.s, sep), -np.inf)
+
+    def _taper(self, ahead: int) -> F64:
+        if self._taper_for is None or self._taper_for[0] != ahead:
+            k = np.arange(-self.spread, min(self.spread, ahead) + 1)
+            self._taper_for = (ahead, (1.0 - np.abs(k) / (self.spread + 1.0))[:, None])
+        return self._taper_for[1]
+
+    def _pin_weights(self, win: F64, n: int, ahead: int) -> F64:
         """Pin weight ``(n, 2)`` of each foot: 1 in contact, fading to 0 at ``release_m``, spread over the
         frames around a contact that the history and the look-ahead show. Each output frame judges heights
         against the floor as known when it is output (the input ``ahead`` frames later), so any chunking
         gives the same weights."""
-        at = self._c_feet
-        h = cache[:, at : at + 6]
-        ahead = len(cache) - self.history - n
+        col = self._col
+        taper = self._taper(ahead)
+        kn = len(taper)
+        h = win[:, col["h"]]
+        floor = win[self.history + ahead : self.history + ahead + n, col["floor"]]  # (n, 6)
+        hw = h[None, :kn] if n == 1 else np.moveaxis(sliding_window_view(h[: n + kn - 1], kn, axis=0), -1, 1)
         s = self.s
         c0 = self.params["contact_m"] * s
         c1 = max(self.params["release_m"], self.params["contact_m"] + 1e-3) * s
-        rows = self.history + np.arange(n)
-        floor = cache[rows + ahead, at + 6 : at + 12]  # (n, 6)
-        k = np.arange(-self.spread, min(self.spread, ahead) + 1)
-        u = _clip((h[rows[:, None] + k] - floor[:, None] - c0) * (1.0 / (c1 - c0)), 0.0, 1.0)  # (n, K, 6)
-        w = 1.0 - u * u * (3.0 - 2.0 * u)  # smoothstep fade
-        w = w.reshape(n, len(k), 2, 3).max(axis=3)  # a foot is pinned as much as its lowest point
-        w *= (1.0 - np.abs(k) / (self.spread + 1.0))[None, :, None]  # tapered with distance in time
+        # a foot is pinned as much as its lowest point: the fade falls with height, so take the lowest first
+        u = (hw - floor[:, None]).reshape(n, kn, 2, 3).min(axis=3)
+        u -= c0
+        u *= 1.0 / (c1 - c0)
+        np.maximum(u, 0.0, out=u)
+        np.minimum(u, 1.0, out=u)
+        w = u * u * (3.0 - 2.0 * u)  # smoothstep fade: 1 − w is the weight
+        np.subtract(1.0, w, out=w)
+        w *= taper  # tapered with distance in time
         return w.max(axis=1)
 
-    def _uncross(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, pin: F64, yaw_in: F64, full: bool) -> I64:
-        """Where the styled ankles would cross (left right of right in the heading frame), judged where the
-        pin will put them, and the input's do not, slerp both legs towards the input's by the share that
-        uncrosses them (the separation taken as linear in the share, with a fifth more; ``full``: all the
-        way)."""
-        ft = self.legs[:, 2]
-        left = rotate(yaw_in, self.rig.left)
-        a_s, a_i = m[..., :3, 3][:, ft], m_in[..., :3, 3][:, ft]  # (n, 2, 3)
-        a_s = a_s + pin[..., None] * (a_i - a_s)
-        sep_s = np.vecdot(a_s[:, 0] - a_s[:, 1], left)
-        sep_i = np.vecdot(a_i[:, 0] - a_i[:, 1], left)
-        goal = np.minimum(UNCROSS_M * self.s, sep_i)
-        need = (sep_s < goal) & (sep_i >= 0.0)
-        if not np.count_nonzero(need):
-            return _NONE
-        f = np.flatnonzero(need)
-        share = np.ones(len(f)) if full else \
-            _clip(1.2 * (goal[f] - sep_s[f]) / np.maximum(sep_i[f] - sep_s[f], 1e-9), 0.0, 1.0)
-        joints = self.legs.reshape(-1)
-        rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share[:, None])
-        return f
+    def _feet(self, rot: F64, root: F64, pos: F64 | None, ws: F64, lts: F64, here: F64, pin: F64,
+              raw_rot: F64, guard: bool) -> None:
+        """Uncross the ankles where needed, then pin the feet (see the module docstring)."""
+        col = self._col
+        n = len(here)
+        ain = here[:, col["ain"]].reshape(n, 2, 3)
+        left = here[:, col["left"]]
+        goal = here[:, col["goal"]][:, 0]
+        pin3 = pin[..., None]
+        ank = ws[..., :3, 3][:, self.s_ft]
+        tgt = ank + pin3 * (ain - ank)
+        for full in (False, True):  # the estimated share, then the input's legs where that fell short
+            sep = np.vecdot(tgt[:, 0] - tgt[:, 1], left)
+            need = sep < goal
+            if not np.count_nonzero(need):
+                break
+            f = np.flatnonzero(need)
+            sep_i = np.vecdot(ain[f, 0] - ain[f, 1], left[f])
+            share = np.ones(len(f)) if full else \
+                _clip(1.2 * (goal[f] - sep[f]) / np.maximum(sep_i - sep[f], 1e-9), 0.0, 1.0)
+            joints = self.legs.reshape(-1)
+            rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share[:, None])
+            self._refresh(rot, root, pos, f, ws, lts)
+            ank = ws[..., :3, 3][:, self.s_ft]
+            tgt = ank + pin3 * (ain - ank)
+        n_pin = int(np.count_nonzero(pin))
+        if n_pin:
+            self._pin_feet(rot, root, ws, lts, here, pin, n_pin, tgt, raw_rot, guard)
 
-    def _pin_feet(self, m: F64, m_in: F64, c: F64, here: F64, rot: F64, root: F64, raw_rot: F64) -> bool:
-        """Two-bone IK of both legs towards the pinned ankle targets (see the module docstring); whether any
-        leg moved."""
-        pin = c > 0.0
-        if not np.count_nonzero(pin):
-            return False
-        legs = self.legs
-        pos = m[..., :3, 3]
-        pl = pos[:, legs]  # (n, 2, 3 joints, 3)
-        hip, knee, ankle = pl[:, :, 0], pl[:, :, 1], pl[:, :, 2]
-        target = ankle + c[..., None] * (m_in[..., :3, 3][:, legs[:, 2]] - ankle)
-        # a hip out of reach moves the root by the shortfall, weighted by the pin
-        to = target - hip
+    def _pin_feet(self, rot: F64, root: F64, ws: F64, lts: F64, here: F64, pin: F64, n_pin: int, tgt: F64,
+                  raw_rot: F64, guard: bool) -> None:
+        """Analytic IK of both legs towards the pinned ankle targets ``tgt`` ``(n, 2, 3)``: the knee turns
+        about its hinge axis (the input's, in the thigh frame) to the angle that puts the ankle at the
+        target's distance from the hip (law of cosines, solved in closed form for a shin not quite normal
+        to the axis), then the thigh swings the ankle onto the target by the shortest turn. The foot's
+        world rotation is the input's (blended by a partial pin), the toes' local rotations too."""
+        col = self._col
+        n = len(pin)
+        g = ws[:, self.s_legx]  # (n, 2, 4, 4, 4): the thigh's parent, thigh, shin, foot
+        r_par = g[:, :, 0, :3, :3]
+        hip = g[:, :, 1, :3, 3]
+        to = tgt - hip
         dist = np.sqrt(np.vecdot(to, to))
-        short = np.maximum(dist - 0.999 * (self.bone_a + self.bone_b), 0.0) * c
-        if np.count_nonzero(short):
+        if np.count_nonzero(dist > self._reach):  # a hip out of reach moves the root by the pinned shortfall
+            short = np.maximum(dist - self._reach, 0.0) * pin
             shift = (to * (short / np.maximum(dist, 1e-12))[..., None]).sum(axis=1)  # (n, 3)
             root += shift / self._plan.scale
-            pos += shift[:, None]
+            ws[:, : self._fk.k, :3, 3] += shift[:, None]
             hip = hip + shift[:, None]
-            knee = knee + shift[:, None]
-            ankle = ankle + shift[:, None]
-        r = m[..., :3, :3]
-        r_legs = r[:, legs]  # (n, 2, 3, 3, 3)
-        axis = here[:, self._c_axis : self._c_axis + 6].reshape(-1, 2, 3, 1)  # knees' hinge axes, thigh frame
-        bend = (r_legs[:, :, 0] @ axis)[..., 0]
-        new_knee, new_ankle = two_bone_ik(hip, self.bone_a, self.bone_b, target, _unit(bend))
-        # thigh: (knee − hip) onto (new_knee − hip); shin: the carried shin onto (new_ankle − new_knee). A turn
-        # from unit u to v is normalize(u × v, 1 + u·v); written in a frame, its axis is turned into it.
-        ba, bb = self.bone_a[:, None], self.bone_b[:, None]
-        u1, v1 = (knee - hip) / ba, (new_knee - hip) / ba
-        d1 = _turn_world(u1, v1)
-        t_loc = _in_frame(d1, r[:, self.leg_parents[:, 0]])  # in the thigh's parent frame
-        r1 = rotmats(d1)
-        u2 = (r1 @ ((ankle - knee) / bb)[..., None])[..., 0]
-        v2 = (new_ankle - new_knee) / bb
-        d2 = _turn_world(u2, v2)
-        # the shin's parent is the thigh, turned by d1: the shin's local turn is d2 written in r1 · r_thigh
-        s_loc = _in_frame(d2, r1 @ r_legs[:, :, 0])
-        th, sh, ft = legs[:, 0], legs[:, 1], legs[:, 2]
-        every = bool(pin.all())
-        p4 = pin[..., None]
-        # the foot's world rotation towards the input's: L' = (d2 d1 W_shin)⁻¹ W_foot (W_foot⁻¹ W_in)^c, and
-        # (d2 d1 W_shin)⁻¹ W_foot = L_foot turned back by (d2 d1)⁻¹ written in the shin's frame
-        rel = quat_of(np.swapaxes(r_legs[:, :, 2], -1, -2) @ m_in[:, ft, :3, :3])  # W_foot⁻¹ W_in
-        full = c >= 1.0
-        partial = not bool(full.all())
-        if partial:
-            rel = np.where(full[..., None], rel, Q.power(rel, c))
-        back = _in_frame(Q.conj(Q.mul(d2, d1)), r_legs[:, :, 1])
-        new_th = Q.mul(t_loc, rot[:, th])
-        new_sh = Q.mul(s_loc, rot[:, sh])
-        new_ft = Q.mul(Q.mul(back, rot[:, ft]), rel)
-        if every:
-            rot[:, th], rot[:, sh], rot[:, ft] = new_th, new_sh, new_ft
+            to = tgt - hip
+            dist = np.sqrt(np.vecdot(to, to))
+        d = np.minimum(np.maximum(dist, self._dmin), self._dmax)
+        tau = np.matmul(to[:, :, None, :], r_par)[:, :, 0]  # the target in the thigh's parent frame
+        n9 = here[:, col["n9"]].reshape(n, 2, 9, 3)
+        shin = np.matmul(lts[:, :, 1], self._shin_col)  # (n, 2, 3, 1): the shin in the thigh frame
+        y = np.matmul(n9, shin)[..., 0]  # k·l, (u − (k·u)k)·l, (u × k)·l, k × l, k × (k × l)
+        pp, qq = y[..., 1], y[..., 2]
+        # |u + R_k(φ) l|² = d²  ⟺  P cos φ + Q sin φ = (d² − a² − b²)/2 − (k·l)(k·u)
+        num = d * d - self._ab2 - y[..., 0] * here[:, col["ku2"]]
+        r = num / np.maximum(2.0 * np.hypot(pp, qq), 1e-12)
+        np.maximum(r, -1.0, out=r)
+        np.minimum(r, 1.0, out=r)
+        psi = np.arctan2(qq, pp)
+        # φ = ψ is the straightest leg: of the two solutions ψ ± acos(r), the one that bends the knee forward
+        # (positive flexion about the axis, as the hinge measure reads it), never into hyperextension
+        phi = psi + np.arccos(r)
+        coef = np.empty((n, 2, 1, 2))
+        np.sin(phi, out=coef[..., 0, 0])
+        np.cos(phi, out=coef[..., 0, 1])
+        np.subtract(1.0, coef[..., 0, 1], out=coef[..., 0, 1])
+        e = shin[..., 0] + self.u_knee + np.matmul(coef, y[..., 3:9].reshape(n, 2, 2, 3))[..., 0, :]
+        l_th = lts[:, :, 0]
+        e_par = np.matmul(l_th, e[..., None])[..., 0]  # hip → ankle after the knee turn, parent frame
+        lq = np.empty((n, 2, 2, 4))  # the thigh's swing (parent frame) and the knee's turn (thigh frame)
+        lq[:, :, 0, :3] = cross(e_par, tau)
+        lq[:, :, 0, 3] = np.sqrt(np.vecdot(e_par, e_par)) * dist + np.vecdot(e_par, tau)
+        sw = lq[:, :, 0]
+        sw /= np.sqrt(np.vecdot(sw, sw))[..., None]
+        half = phi * 0.5
+        np.multiply(n9[:, :, 0], np.sin(half)[..., None], out=lq[:, :, 1, :3])
+        np.cos(half, out=lq[:, :, 1, 3])
+        legs = self.legs
+        old = rot[:, legs]  # (n, 2, 3, 4)
+        new = np.empty((n, 2, 3, 4))
+        Q.mul(lq, old[:, :, :2], out=new[:, :, :2])
+        # the foot's world rotation: the input's, W_shin'⁻¹ W_in as its local rotation
+        wq_in = here[:, col["wq"]].reshape(n, 2, 4)
+        wpar = self._par_world(rot, r_par)
+        w_sh = Q.mul(Q.mul(wpar, new[:, :, 0]), new[:, :, 1])
+        n_full = np.count_nonzero(pin >= 1.0)
+        partial = n_pin > n_full
+        if partial:  # towards the input's by the pin weight from the styled foot's own
+            w_ft = Q.mul(Q.mul(Q.mul(wpar, old[:, :, 0]), old[:, :, 1]), old[:, :, 2])
+            target = np.where((pin >= 1.0)[..., None], wq_in, Q.slerp(w_ft, wq_in, pin))
         else:
-            rot[:, th] = np.where(p4, new_th, rot[:, th])
-            rot[:, sh] = np.where(p4, new_sh, rot[:, sh])
-            rot[:, ft] = np.where(p4, new_ft, rot[:, ft])
+            target = wq_in
+        Q.mul_conj(w_sh, target, out=new[:, :, 2])
+        every = n_pin == pin.size
+        pinned = None if every else (pin > 0.0)[..., None]
+        rot[:, legs] = new if pinned is None else np.where(pinned[..., None], new, old)
         if len(self.toes):
-            ct = c[:, self.toe_of]
-            q_toe = rot[:, self.toes]
+            ct = pin[:, self.toe_of]
             raw_toe = raw_rot[:, self.toes]
             if partial:
+                q_toe = rot[:, self.toes]
                 rot[:, self.toes] = np.where((ct >= 1.0)[..., None], raw_toe,
                                              np.where((ct > 0.0)[..., None], Q.slerp(q_toe, raw_toe, ct), q_toe))
-            else:
+            elif every:
                 rot[:, self.toes] = raw_toe
-        # the knees where the IK put them (the self-contact guard reads the thighs)
-        pos[:, legs[:, 1]] = new_knee if every else np.where(p4, new_knee, knee)
-        return True
+            else:
+                rot[:, self.toes] = np.where((ct > 0.0)[..., None], raw_toe, rot[:, self.toes])
+        if guard:  # the knees where the IK put them (the self-contact guard reads the thighs)
+            r_sw = np.empty((n, 2, 3, 3))
+            _rotmats_fast(sw, r_sw)
+            knee = hip + np.matmul(r_par, np.matmul(r_sw, np.matmul(l_th, self._thigh_col)))[..., 0]
+            kn = self.s_kn
+            pw = ws[..., :3, 3]
+            pw[:, kn] = knee if pinned is None else np.where(pinned, knee, pw[:, kn])
+
+    def _par_world(self, rot: F64, r_par: F64) -> F64:
+        """World rotations ``(n, 2, 4)`` of the thighs' parents (styled)."""
+        pc = self._par_chain
+        if pc is None:
+            return quat_of(r_par)
+        w = rot[:, pc[0]]
+        for k in pc[1:]:
+            w = Q.mul(w, rot[:, k])
+        return w
 
     # 4. self-contact ----------------------------------------------------------------------------------------
-    def _distances(self, m: F64) -> tuple[F64, F64]:
-        """Per frame and arm: the arm's distance to the torso polyline and the hand's to the opposite
-        thigh, ``(n, 2)`` each."""
-        pos = m[..., :3, 3]
-        e, w = pos[:, self.elbows], pos[:, self.wrists]
-        mj = m[:, self.end_joint]
-        end = mj[..., :3, 3] + (mj[..., :3, :3] @ self.end_off)[..., 0]
-        return self._point_distances(pos, e, w, end)
+    def _hand_end(self, w: F64) -> F64:
+        """Each hand's end point in the hand's frame, homogeneous ``(r, 2, 4, 1)`` (or ``(2, 4, 1)``)."""
+        if self._end_direct is not None:
+            wr = w[:, self.s_wrist]
+            we = w[:, self._end_direct]
+            return np.linalg.inv(wr) @ (we @ self._end_tail)
+        v = self._end_tail
+        for level in self._end_levels.T[::-1]:
+            v = np.matmul(w[:, level], v)
+        return v
 
-    def _thigh_distances(self, m: F64) -> F64:
-        """Per frame and arm, the hand's distance to the opposite thigh ``(n, 2)``."""
-        pos = m[..., :3, 3]
-        w = pos[:, self.wrists]
-        mj = m[:, self.end_joint]
-        end = mj[..., :3, 3] + (mj[..., :3, :3] @ self.end_off)[..., 0]
-        hand = w[..., None, :] + _HAND[:, None] * (end - w)[..., None, :]
-        th_a = pos[:, self.thigh_opp[:, 0]][:, :, None]
-        th_b = pos[:, self.thigh_opp[:, 1]][:, :, None]
-        return _seg_dist(hand, th_a, th_b).min(axis=(-1, -2))
+    def _arm_d2(self, w: F64) -> F64:
+        """Squared distances ``(r, 2, 2)`` per frame and arm: the arm's seven points to the torso polyline,
+        and the hand's to the opposite thigh (both arms, both slots, in one pass)."""
+        end = np.matmul(w[:, self.s_wrist], self._hand_end(w))[:, :, None, :3, 0]  # (r, 2, 1, 3)
+        pe = np.concatenate([w[..., :3, 3][:, self.s_ew], end], axis=2)  # (r, 2, 3, 3): elbow, wrist, end
+        pts = np.matmul(_SLOT_POINTS, pe[:, :, None])  # (r, 2, 2, 7, 3)
+        sg = w[..., :3, 3][:, self.s_seg]  # (r, 2, 2, 2, S, 3)
+        a = sg[:, :, :, 0]
+        return _seg_min_d2(pts, a, sg[:, :, :, 1] - a, self._inv_len2)
 
-    def _point_distances(self, pos: F64, e: F64, w: F64, end: F64) -> tuple[F64, F64]:
-        """Torso and opposite-thigh distances for elbows ``e``, wrists ``w`` and hand ends ``end``
-        ``(..., 2, 3)``; ``pos`` the frames' joint positions (leading axis the same). The seven arm points of
-        each arm against the torso's segments and its opposite thigh in one pass."""
-        pts = _ARM_POINTS @ np.stack([e, w, end], axis=-2)  # (..., 2, 7, 3)
-        poly = pos[:, self.spine]
-        lead = pts.shape[:-3]
-        n_s = len(self.spine) - 1
-        extra = (1,) * (len(lead) - 1)
-        shape = (*lead, 2, n_s, 3)
-        seg_a = np.concatenate([np.broadcast_to(poly[:, :-1].reshape(len(poly), *extra, 1, n_s, 3), shape),
-                                pos[:, self.thigh_opp[:, 0]].reshape(len(poly), *extra, 2, 1, 3)
-                                * np.ones((*lead, 1, 1, 1))], axis=-2)
-        seg_b = np.concatenate([np.broadcast_to(poly[:, 1:].reshape(len(poly), *extra, 1, n_s, 3), shape),
-                                pos[:, self.thigh_opp[:, 1]].reshape(len(poly), *extra, 2, 1, 3)
-                                * np.ones((*lead, 1, 1, 1))], axis=-2)
-        d2 = _seg_dist2(pts, seg_a, seg_b)  # (..., 2, 7, S + 1)
-        d_t = np.sqrt(d2[..., :n_s].min(axis=(-1, -2)))
-        d_h = np.sqrt(d2[..., 4:, n_s].min(axis=-1))  # the hand's points (1/3, 2/3, end) to the thigh
-        return d_t, d_h
-
-    def _guard_arms(self, m: F64, m_in: F64, rot: F64, raw_rot: F64, here: F64, dist: tuple[F64, F64],
-                    stale_arms: I64, legs_moved: bool) -> None:
+    def _guard_arms(self, ws: F64, rot: F64, raw_rot: F64, here: F64, d2: F64) -> None:
         s = self.s
         cl = self.params["clearance_m"] * s
         r_t, r_h = TORSO_M * s, THIGH_M * s
-        d_t, d_h = dist
-        if len(stale_arms):  # a hinge correction after the kinematics moved these frames' arms
-            d_t, d_h = d_t.copy(), d_h.copy()
-            d_t[stale_arms], d_h[stale_arms] = self._distances(m[stale_arms])
-        if legs_moved:  # the legs moved (pinned, uncrossed): the hands' distances to the thighs again
-            d_h = self._thigh_distances(m)
-        close_t, close_h = d_t < r_t + cl, d_h < r_h + cl
+        close_t, close_h = d2[:, :, 0] < (r_t + cl) ** 2, d2[:, :, 1] < (r_h + cl) ** 2
         if not (np.count_nonzero(close_t) or np.count_nonzero(close_h)):
             return
-        di_t, di_h = here[:, self._c_arms : self._c_arms + 2], here[:, self._c_arms + 2 : self._c_arms + 4]
+        n = len(here)
+        di2 = here[:, self._col["darm"]].reshape(n, 2, 2)
         # act where the input's arm stayed clear of what the styled one enters (else the input did it too)
-        need = (close_t & (di_t >= r_t)) | (close_h & (di_h >= r_h))
+        need = (close_t & (di2[:, :, 0] >= r_t * r_t)) | (close_h & (di2[:, :, 1] >= r_h * r_h))
         if not np.count_nonzero(need):
             return
         f, arm = np.nonzero(need)
-        goal_t = np.minimum(r_t + cl, di_t[f, arm])
-        goal_h = np.minimum(r_h + cl, di_h[f, arm])
+        goal_t = np.minimum(r_t + cl, np.sqrt(di2[f, arm, 0]))
+        goal_h = np.minimum(r_h + cl, np.sqrt(di2[f, arm, 1]))
         chain = self.arm_chain[arm]  # (P, D)
         q_s = rot[f[:, None], chain]  # (P, D, 4)
         t = np.arange(1, CANDIDATES + 1) / CANDIDATES
         q_t = Q.slerp(q_s[:, None], raw_rot[f[:, None], chain][:, None], t[None, :, None])  # (P, K, D, 4)
         # the arm under each candidate, down its chain from the (styled) parent of its top joint
-        par = m[f, self.arm_top_parent[arm]]  # (P, 4, 4)
+        par = ws[f, self.s_arm_top_parent[arm]]  # (P, 4, 4)
         k_n = len(t)
         r_w = np.broadcast_to(par[:, None, :3, :3], (len(f), k_n, 3, 3))
         p_w = np.broadcast_to(par[:, None, :3, 3], (len(f), k_n, 3))
         offs = self._plan.offsets[chain]  # (P, D, 3)
         mats = rotmats(q_t)  # (P, K, D, 3, 3)
         pos_d = []
-        for d in range(chain.shape[1]):  # a few links, all offending arms and candidates at once
-            p_w = p_w + (r_w @ offs[:, None, d, :, None])[..., 0]
-            r_w = r_w @ mats[:, :, d]
+        for dd in range(chain.shape[1]):  # a few links, all offending arms and candidates at once
+            p_w = p_w + (r_w @ offs[:, None, dd, :, None])[..., 0]
+            r_w = r_w @ mats[:, :, dd]
             pos_d.append(p_w)
         pos_all = np.stack(pos_d, axis=2)  # (P, K, D, 3)
         rows = np.arange(len(f))
         elbow = pos_all[rows, :, self.elbow_at[arm]]  # (P, K, 3)
         wrist = p_w
         # the hand's end rides rigidly on the hand (the fingers keep their styled pose)
-        m_hand = m[f, self.wrists[arm]]
-        mj = m[f, self.end_joint[arm]]
-        end_s = mj[:, :3, 3] + (mj[:, :3, :3] @ self.end_off[arm])[..., 0]
-        rel = (np.swapaxes(m_hand[:, :3, :3], -1, -2) @ (end_s - m_hand[:, :3, 3])[..., None])  # (P, 3, 1)
+        rel = self._hand_end(ws[f])
+        rel = (rel if rel.ndim == 4 else np.broadcast_to(rel, (len(f), 2, 4, 1)))[rows, arm, :3]  # (P, 3, 1)
         end = wrist + (r_w @ rel[:, None])[..., 0]
-        pos_f = m[f, :, :3, 3]  # (P, J, 3)
-        # both arms' slots, this arm's in its own (the other's points far away are never nearest)
-        far = np.full((len(f), k_n, 2, 3), 1e6)
-        e2, w2, n2 = far.copy(), far.copy(), far
-        e2[rows, :, arm], w2[rows, :, arm], n2[rows, :, arm] = elbow, wrist, end
-        dt, dh = self._point_distances(pos_f, e2, w2, n2)
-        dt, dh = dt[rows, :, arm], dh[rows, :, arm]  # (P, K)
-        ok = (dt >= goal_t[:, None] - 1e-9) & (dh >= goal_h[:, None] - 1e-9)
+        pe = np.stack([elbow, wrist, end], axis=-2)  # (P, K, 3, 3)
+        pts = np.matmul(_SLOT_POINTS, pe[:, :, None])  # (P, K, 2, 7, 3)
+        pos_f = ws[f, :, :3, 3]  # (P, k + 1, 3)
+        sg = pos_f[rows[:, None, None, None, None], self.s_seg[arm][:, None]]  # (P, 1, 2, 2, S, 3)
+        a = sg[:, :, :, 0]
+        inv = None if self._inv_len2 is None else self._inv_len2[arm][:, None]
+        dd2 = _seg_min_d2(pts, a, sg[:, :, :, 1] - a, inv)  # (P, K, 2)
+        ok = (dd2[..., 0] >= (goal_t[:, None] - 1e-9) ** 2) & (dd2[..., 1] >= (goal_h[:, None] - 1e-9) ** 2)
         ok[:, -1] = True  # the input's own arm: as far as this pass goes
         rot[f[:, None], chain] = q_t[rows, np.argmax(ok, axis=1)]
