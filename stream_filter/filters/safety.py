@@ -403,16 +403,14 @@ def _seg_min_d2(pts: F64, a: F64, ab: F64, inv_len2: F64 | None) -> F64:
     """Smallest squared distance from points ``pts`` ``(..., P, 3)`` to segments ``a → a + ab``
     ``(..., S, 3)``, over points and segments (leading axes broadcast)."""
     ap = pts[..., :, None, :] - a[..., None, :, :]
-    abx = ab[..., None, :, :]
-    t = np.vecdot(ap, abx)
-    if inv_len2 is not None:
-        t *= inv_len2[..., None, :]
-    else:
-        t /= np.maximum(np.vecdot(ab, ab), 1e-18)[..., None, :]
+    s = np.vecdot(ap, ab[..., None, :, :])  # ap·ab
+    inv = inv_len2 if inv_len2 is not None else 1.0 / np.maximum(np.vecdot(ab, ab), 1e-18)
+    t = s * inv[..., None, :]
     np.maximum(t, 0.0, out=t)
     np.minimum(t, 1.0, out=t)
-    d = ap - t[..., None] * abx
-    return np.vecdot(d, d).min(axis=(-1, -2))
+    # |ap − t ab|² = |ap|² − t (2 ap·ab − t |ab|²), in scalars (no second pass over the 3-vectors)
+    d2 = np.vecdot(ap, ap) - t * (2.0 * s - t / inv[..., None, :])
+    return d2.min(axis=(-1, -2))
 
 
 class Safety(Filter):
