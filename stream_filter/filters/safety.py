@@ -21,7 +21,8 @@ answers one of them, with its thresholds and a small clearance.
    that point's height) is in contact; the pin weight fades to 0 at ``release_m`` and spreads, tapered,
    over the frames around a contact that the history and the look-ahead show (it rises before
    touch-down, not at it). Pinned, a foot is where the input put it: the ankle by analytic two-bone IK of
-   the leg (law of cosines, the knee in the plane normal to the hinge axis), the foot's world rotation
+   the leg (the knee turned about its hinge axis, forward, to the angle whose law of cosines gives the
+   hip-to-target distance, then the thigh swung onto the target by the shortest turn), the foot's world rotation
    and the toe's local rotation the input's; partly pinned, target and rotations blend. A hip out of reach
    moves the root by the shortfall, so a pinned foot is reached, not left floating. Before that, ankles
    that would cross (left right of right in the heading frame) where the input's do not are uncrossed
@@ -32,12 +33,18 @@ answers one of them, with its thresholds and a small clearance.
    not, the arm (clavicle to hand) is slerped towards the input's local rotations by the smallest of
    ``1/8, 2/8, … 1`` that clears it — for all offending frames and arms at once (``self_contact``).
 
-Cost: the per-frame path is a fixed few dozen numpy calls over all joints, whatever the skeleton.
-Forward kinematics is a pointer-doubling product of 4×4 transforms (``⌈log₂ depth⌉`` batched matmuls),
-done once per frame for the newly arrived input frames and the styled frames together; the input's
-running statistics are cached by absolute frame index, computed once as each frame arrives, so any
-chunking of the stream gives the same bits. The corrective branches (a hinge out of range, crossed
-ankles, an arm in the body) cost more, on the frames that need them.
+Cost: forward kinematics covers only the joints the pass reads (legs, spine, arms; a hand's end point
+rides on the hand through its few local links), a pointer-doubling product of 4×4 transforms
+(``⌈log₂ depth⌉`` batched matmuls, three on CMU and Unity rigs), done once per call for the newly arrived
+input frames and the styled frames together. Everything the input alone decides is computed once as each
+input frame arrives and cached by absolute frame index in one row (the heading turn's factors, the hinge
+axes, flexions and running range, the rows the knee IK dots the shin with, the ankles and feet, the
+foot-point heights and floor, the arms' distances), so any chunking of the stream gives the same bits.
+The knee IK is closed-form about the hinge axis (no kinematics again), the arm distances are squared
+and in one pass after the IK. Live, at one performer a call, the pass is still a few hundred small numpy
+operations a frame (about 400 µs on the development VM: see README, Performance); in blocks the fixed
+cost is shared (about 60 µs a frame at 32). The rarer corrective branches (crossed ankles, an arm in the
+body, a hip out of reach) cost more, on the frames that need them.
 
 Rigs: the roles come from :func:`~stream_filter.rig.map_rig`. A part whose roles the rig lacks is turned
 off, logged once when the stage is built and listed by :meth:`Safety.describe` (``off``), never guessed.
