@@ -86,7 +86,9 @@ async def test_a_frozen_node_hands_over_and_yields_without_lasting_duplicates() 
     takes = {f"p{i}": prepare(str(path)) for i, path in enumerate(CLIP_FILES[:8])}
     with Broker() as broker:
         peer = Peer(broker.port).start()
-        nodes = {n: CliNode(broker.port, n, "--set", "mqtt.settle_s=0.2") for n in ("a", "b", "c")}
+        # the neutral chain: what is tested is ownership, and three nodes running a stylising chain for eight
+        # performers on two cores starve each other (dropped frames would read as a failed hand-over)
+        nodes = {n: CliNode(broker.port, n, "--set", "mqtt.settle_s=0.2", preset="neutral") for n in ("a", "b", "c")}
         stop = asyncio.Event()
         streaming: asyncio.Task[None] | None = None
         try:
@@ -127,13 +129,18 @@ async def test_a_frozen_node_hands_over_and_yields_without_lasting_duplicates() 
                 took[pid] = others[0][0] - t_stop if others else float("inf")
                 takers[pid] = {n for _, n in others}
 
-            await asyncio.sleep(8.0)  # the resumed node yields what it held, then takes its share again
+            def settled() -> bool:  # the resumed node yields what it held, then takes its share again
+                owners = _owners(peer, 1.0)
+                return (set(owners) == set(takes) and all(len(o) == 1 for o in owners.values())
+                        and {pid for pid, o in owners.items() if victim in o} == set(moved))
+
+            await eventually(settled, 15, "every performer on one node again, the resumed node's share back")
+            await asyncio.sleep(1.0)
             stop.set()
             await asyncio.wait_for(streaming, 5)
             await asyncio.sleep(1.0)
             after = _styled(peer, t_cont)
             overlap = _overlap(after)
-            back = _owners(peer, 2.5)
             print(f"\nfrozen node {victim} ({len(moved)} performers: {moved}); taken over after "
                   + ", ".join(f"{p} {t:.2f} s" for p, t in sorted(took.items()))
                   + "; after it resumed, two nodes at once for " + ", ".join(f"{p} {t:.2f} s"
@@ -143,9 +150,6 @@ async def test_a_frozen_node_hands_over_and_yields_without_lasting_duplicates() 
             assert max(overlap.values()) <= OVERLAP_LIMIT_S, overlap
             out = nodes[victim].output
             assert "stalled" in out or "membership lapsed" in out, out[-3000:]
-            # and the resumed node has taken its share back (rendezvous), one node per performer again
-            assert all(len(o) == 1 for o in back.values()), back
-            assert {pid for pid, o in back.items() if victim in o} == set(moved), (back, moved)
         finally:
             stop.set()
             if streaming is not None:
