@@ -38,7 +38,7 @@ from .live import validate_changes
 from .pose import Frame, FrameBlock, Layout, Skeleton
 from .ring import RollingArray
 
-__all__ = ["Pipeline", "StageRunner", "check_block"]
+__all__ = ["Pipeline", "StageRunner", "batch_key", "check_block"]
 
 F64 = NDArray[np.float64]
 
@@ -62,10 +62,19 @@ class StageRunner:
 
     def push(self, data: F64) -> F64 | None:
         """Take input rows; return the output rows that became ready (or ``None``)."""
+        got = self.take(data)
+        if got is None:
+            return None
+        return self.filter.process(*got)
+
+    def take(self, data: F64) -> tuple[F64, int, int] | None:
+        """The buffering half of :meth:`push`: take input rows and return the filter's arguments
+        ``(window, start, n)`` for the outputs that became ready, or ``None``. The batch runner
+        (:mod:`stream_filter.batch`) calls this per row and then the filter once for many rows."""
         start = self.next_out
         if self._direct:
             self.next_out = start + len(data)
-            return self.filter.process(data, start, len(data))
+            return data, start, len(data)
         if not self.started:
             if self._hist:
                 self.buf.append(np.repeat(data[:1], self._hist, axis=0))
@@ -78,7 +87,7 @@ class StageRunner:
         self.next_out = end
         hist = self._hist
         # the rows before end - hist are not needed again once this window is taken
-        return self.filter.process(buf.window_then_trim(start - hist, buf.end, end - hist), start, end - start)
+        return buf.window_then_trim(start - hist, buf.end, end - hist), start, end - start
 
 
 def check_block(block: FrameBlock, layout: Layout) -> None:
@@ -96,6 +105,24 @@ def check_block(block: FrameBlock, layout: Layout) -> None:
     norms = np.vecdot(rot, rot)
     if norms.min() < 0.9025 or norms.max() > 1.1025:  # |q| outside [0.95, 1.05]
         raise FrameError("rotation is not a unit quaternion")
+
+
+def _live_names(cls: type[Filter]) -> frozenset[str]:
+    return frozenset(p.name for p in cls.PARAMS if p.live)
+
+
+def batch_key(pipe: Pipeline) -> tuple[Any, ...]:
+    """What must be equal for two pipelines to share a batch: the skeleton and layout (joint names,
+    parents, offsets, curves, aux columns), the rate and ramp length, and each stage's filter, look-ahead,
+    history, use of the source and structural parameters. Live parameters may differ: they are per row."""
+    sk = pipe.layout.skeleton
+    stages = tuple(
+        (f.name, type(f), f.history, f.lookahead, f.wants_source,
+         tuple(sorted((k, repr(v)) for k, v in f.params.items() if k not in _live_names(type(f)))))
+        for f in pipe.filters
+    )
+    return (sk.names, sk.parents, sk.offsets.tobytes(), sk.curve_names, sk.has_positions, sk.unit_m, sk.up_axis,
+            sk.convention, pipe.layout.aux_size, pipe.fps, pipe.ctx.ramp_frames, stages)
 
 
 class Pipeline:
@@ -133,6 +160,9 @@ class Pipeline:
                 src_keep = max(src_keep, f.history + ahead + 1)
         self._src = RollingArray((self.layout.width,), src_keep) if src_keep else None
         self._src_users = [(r, r.filter.history) for r in self.runners if r.filter.wants_source]
+        #: pipelines with equal keys can run as rows of one batch (:mod:`stream_filter.batch`): same
+        #: layout, rate and chain structure (every structural parameter, so every look-ahead and history)
+        self.batch_key = batch_key(self)
         self.bypass = False
         self.n_in = 0
         self.n_out = 0
@@ -206,22 +236,34 @@ class Pipeline:
         return data
 
     def _run(self, block: FrameBlock) -> FrameBlock:
-        data: F64 | None = self._ingest(block)
-        if self._src is not None:
+        data: F64 | None = self.begin(block)
+        for runner in self.runners:
             assert data is not None
+            data = runner.push(data)
+            if data is None:
+                break
+        return self.end(data)
+
+    def begin(self, block: FrameBlock) -> F64:
+        """First half of a push: validate and ingest ``block`` (the data rows the first stage takes are
+        returned) and hold its meta and raw rows until they are output. The batch runner calls
+        :meth:`begin`, then the stages, then :meth:`end`: exactly what :meth:`push_block` does alone."""
+        data = self._ingest(block)
+        if self._src is not None:
             self._src.append(data)
         m = self.layout.meta_width
         held = self._held.extend(len(block))  # meta and raw data of each frame until it is output
         held[:, :m] = block.meta
         held[:, m:] = block.data
-        for runner in self.runners:
-            assert data is not None
-            data = runner.push(data)
-            if data is None:
-                return FrameBlock.empty(self.layout, 0)
+        return data
+
+    def end(self, data: F64 | None) -> FrameBlock:
+        """Last half of a push: the last stage's output rows (``None``: none yet) become frames."""
+        if data is None:
+            return FrameBlock.empty(self.layout, 0)
+        m = self.layout.meta_width
         if self._src is not None:  # what the source users will not read again
             self._src.trim(min(r.next_out - h for r, h in self._src_users))
-        assert data is not None
         k = len(data)
         a = self.n_out
         rows = self._held.window(a, a + k)
@@ -239,6 +281,11 @@ class Pipeline:
         self.n_out = a + k
         return FrameBlock(self.layout, meta, out)
 
+    def pushed(self, block: FrameBlock) -> None:
+        """Book a block whose push went through (:meth:`push_block`'s own bookkeeping)."""
+        self.n_in += len(block)
+        self._last = block
+
     def push_block(self, block: FrameBlock) -> FrameBlock:
         """Feed ``n`` frames; returns the frames that became ready (possibly none)."""
         if self.closed:
@@ -246,8 +293,7 @@ class Pipeline:
         if len(block) == 0:
             return FrameBlock.empty(self.layout, 0)
         out = self._run(block)
-        self.n_in += len(block)
-        self._last = block
+        self.pushed(block)
         return out
 
     def push(self, frame: Frame) -> list[Frame]:

@@ -1,0 +1,212 @@
+"""Batched chains (issue 12): a performer's output must not depend on who else is in its batch.
+
+The reference is always the performer's solo run (a plain :class:`Pipeline` fed frame by frame, with the
+same live changes and bypass at the same frames); the batched run must equal it bit for bit
+(``np.array_equal``), for batches of 1, 7 and 64 rows of different parameters, ramps in flight and bypass
+states, and for a performer that joins and leaves a batch mid-stream.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from stream_filter.batch import run_batch
+from stream_filter.config import load_config
+from stream_filter.errors import FrameError
+from stream_filter.pipeline import Pipeline
+from stream_filter.pose import FrameBlock
+from stream_filter.synthetic import SyntheticPerformer
+
+FPS = 60.0
+
+#: live changes that differ per performer (cycled), so rows of a batch never share parameters
+VARIANTS: list[dict[str, dict[str, Any]]] = [
+    {},
+    {"exaggerate": {"amount": 2.2}, "cartoon": {"strength": 1.0}},
+    {"exaggerate": {"amount": 1.0}, "slow_in_out": {"amount": 0.0}},
+    {"exaggerate": {"joints": {"@arms": 0.2}}, "cartoon": {"strength": 0.0}},
+    {"smooth": {"enabled": True, "min_cutoff": 2.0, "beta": 0.4}},
+    {"exaggerate": {"amount": 0.7, "max_angle_deg": 60.0}, "cartoon": {"root": 0.3}},
+    {"overlap": {"delay_ms": 12.0}, "cartoon": {"joints": {"@legs": 1.0, "Left*": 0.5}}},
+    {"exaggerate": {"root": 1.8, "root_yaw": 0.5}, "timing": {"mode": "steps", "steps": 3}},
+]
+
+
+def _events(k: int) -> dict[int, Callable[[Pipeline], None]]:
+    """Mid-stream events of performer ``k``, by the frame index they come before: live changes that ramp
+    (in flight while the batch runs) and bypass switches."""
+    ev: dict[int, Callable[[Pipeline], None]] = {}
+    at = 20 + 3 * (k % 7)
+    ev[at] = lambda p: p.update({"exaggerate": {"amount": 1.2 + 0.1 * (k % 5)}, "cartoon": {"strength": 2.0}})
+    if k % 3 == 1:
+        ev[at + 9] = lambda p: setattr(p, "bypass", True)
+        ev[at + 17] = lambda p: setattr(p, "bypass", False)
+    if k % 4 == 2:
+        ev[at + 5] = lambda p: p.update({"exaggerate": {"joints": {"@legs": 0.9}}, "slow_in_out": {"amount": 0.9}})
+    return ev
+
+
+def _performer(k: int, n: int) -> tuple[Callable[[], Pipeline], FrameBlock, dict[int, Callable[[Pipeline], None]]]:
+    frames = SyntheticPerformer(fps=FPS, seed=100 + k).frames(7 * k, n)
+    cfg = load_config(preset="cartoony")
+
+    def make() -> Pipeline:
+        pipe = Pipeline(frames.layout.skeleton, cfg.chain, FPS, performer=f"p{k}")
+        pipe.update(VARIANTS[k % len(VARIANTS)])
+        pipe.bypass = k % 5 == 3
+        return pipe
+
+    return make, frames, _events(k)
+
+
+def _solo(make: Callable[[], Pipeline], frames: FrameBlock, events: dict[int, Callable[[Pipeline], None]]
+          ) -> list[FrameBlock]:
+    pipe = make()
+    outs = []
+    for i in range(len(frames)):
+        if i in events:
+            events[i](pipe)
+        outs.append(pipe.push_block(frames[i : i + 1]))
+    outs.append(pipe.flush())
+    return outs
+
+
+def _same(a: list[FrameBlock], b: list[FrameBlock]) -> bool:
+    return len(a) == len(b) and all(
+        len(x) == len(y) and np.array_equal(x.data, y.data) and np.array_equal(x.meta, y.meta)
+        for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize("size,n", [(1, 90), (7, 90), (64, 44)])
+def test_each_row_equals_its_solo_run_bit_for_bit(size: int, n: int) -> None:
+    perfs = [_performer(k, n) for k in range(size)]
+    solo = [_solo(*p) for p in perfs]
+    pipes = [make() for make, _, _ in perfs]
+    outs: list[list[FrameBlock]] = [[] for _ in range(size)]
+    for i in range(n):
+        for k, (_, _, events) in enumerate(perfs):
+            if i in events:
+                events[i](pipes[k])
+        res = run_batch([(pipes[k], perfs[k][1][i : i + 1]) for k in range(size)])
+        for k, r in enumerate(res):
+            assert isinstance(r, FrameBlock), r
+            outs[k].append(r)
+    for k in range(size):
+        outs[k].append(pipes[k].flush())
+    assert sum(len(b) for b in outs[0]) == n  # every frame came out
+    for k in range(size):
+        assert _same(outs[k], solo[k]), f"performer {k} of a batch of {size} differs from its solo run"
+
+
+def test_joining_and_leaving_mid_stream_loses_nothing_and_matches_solo() -> None:
+    """Performer 0 runs alone, joins a batch of 6 others, leaves it (a frame alone, then frames in a batch
+    with other companions), and drops out for turns where it has no frame: its output is its solo run's."""
+    n = 100
+    perfs = [_performer(k, n) for k in range(7)]
+    solo0 = _solo(*perfs[0])
+    pipes = [make() for make, _, _ in perfs]
+    out0: list[FrameBlock] = []
+    # which companions share performer 0's turn at each frame: none, all, a few, then all again
+    for i in range(n):
+        companions = [] if i < 30 else list(range(1, 7)) if i < 55 else [2, 5] if i < 70 else [] if i < 75 \
+            else list(range(1, 7))
+        for k in (0, *companions):
+            if i in perfs[k][2]:
+                perfs[k][2][i](pipes[k])
+        # a companion's frames are only those of its turns; what it misses it never gets (its own stream
+        # skips), which does not matter to performer 0
+        items = [(pipes[0], perfs[0][1][i : i + 1])] + [(pipes[k], perfs[k][1][i : i + 1]) for k in companions]
+        r = run_batch(items)[0]
+        assert isinstance(r, FrameBlock)
+        out0.append(r)
+    out0.append(pipes[0].flush())
+    assert sum(len(b) for b in out0) == n
+    assert _same(out0, solo0)
+    got = FrameBlock.concat(out0[0].layout, out0)
+    assert np.all(np.diff(got.meta[:, 0]) > 0)  # every frame once, in order
+
+
+def test_a_bad_frame_fails_alone() -> None:
+    n = 50
+    perfs = [_performer(k, n) for k in range(4)]
+    solo = [_solo(*p) for p in perfs]
+    pipes = [make() for make, _, _ in perfs]
+    outs: list[list[FrameBlock]] = [[] for _ in range(4)]
+    for i in range(n):
+        for k in range(4):
+            if i in perfs[k][2]:
+                perfs[k][2][i](pipes[k])
+        blocks = [perfs[k][1][i : i + 1] for k in range(4)]
+        if i == 30:
+            bad = FrameBlock(blocks[2].layout, blocks[2].meta.copy(), blocks[2].data.copy())
+            bad.data[0, 5] = np.nan
+            blocks[2] = bad
+        res = run_batch([(pipes[k], blocks[k]) for k in range(4)])
+        for k, r in enumerate(res):
+            if i == 30 and k == 2:
+                assert isinstance(r, FrameError)
+                continue
+            assert isinstance(r, FrameBlock)
+            outs[k].append(r)
+    for k in (0, 1, 3):
+        outs[k].append(pipes[k].flush())
+        assert _same(outs[k], solo[k])
+
+
+def test_a_stage_that_raises_in_the_batch_is_isolated_per_row(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The batched call raising makes the runner redo that stage row by row: only the row whose own
+    filter raises fails, the others still equal their solo runs."""
+    n = 45
+    perfs = [_performer(k, n) for k in range(3)]
+    solo = [_solo(*p) for p in perfs]
+    pipes = [make() for make, _, _ in perfs]
+    cartoon = type(pipes[0].filter("cartoon"))
+
+    def broken(cls: Any, *a: Any) -> Any:
+        raise RuntimeError("batched form broken")
+
+    monkeypatch.setattr(cartoon, "process_rows", classmethod(broken))
+    bad = pipes[1].filter("cartoon")
+    original = bad.process
+
+    def raising(data: Any, start: int, nn: int) -> Any:
+        if start == 10:
+            raise RuntimeError("this performer's filter fails")
+        return original(data, start, nn)
+
+    bad.process = raising  # type: ignore[method-assign]
+    outs: list[list[FrameBlock]] = [[] for _ in range(3)]
+    failed = 0
+    for i in range(n):
+        for k in range(3):
+            if i in perfs[k][2]:
+                perfs[k][2][i](pipes[k])
+        for k, r in enumerate(run_batch([(pipes[k], perfs[k][1][i : i + 1]) for k in range(3)])):
+            if isinstance(r, Exception):
+                assert k == 1
+                failed += 1
+            else:
+                outs[k].append(r)
+    assert failed == 1
+    for k in (0, 2):
+        outs[k].append(pipes[k].flush())
+        assert _same(outs[k], solo[k])
+
+
+def test_rows_of_different_chains_or_layouts_are_batched_apart() -> None:
+    a = _performer(0, 60)
+    neutral = load_config(preset="neutral")
+    frames_b = SyntheticPerformer(fps=FPS, seed=3, with_curves=False).frames(0, 60)
+    pa = a[0]()
+    pb = Pipeline(frames_b.layout.skeleton, neutral.chain, FPS)
+    pc = Pipeline(frames_b.layout.skeleton, load_config(preset="cartoony").chain, FPS)
+    assert len({pa.batch_key, pb.batch_key, pc.batch_key}) == 3
+    ref_b = Pipeline(frames_b.layout.skeleton, neutral.chain, FPS)
+    for i in range(60):
+        ra, rb, _ = run_batch([(pa, a[1][i : i + 1]), (pb, frames_b[i : i + 1]), (pc, frames_b[i : i + 1])])
+        want = ref_b.push_block(frames_b[i : i + 1])
+        assert isinstance(rb, FrameBlock) and np.array_equal(rb.data, want.data)
