@@ -48,44 +48,45 @@ F64 = NDArray[np.float64]
 BatchResult = FrameBlock | Exception
 
 
-def run_batch(items: Sequence[tuple[Pipeline, FrameBlock]]) -> list[BatchResult]:
+def run_batch(items: Sequence[tuple[Pipeline, FrameBlock]], checked: bool = False) -> list[BatchResult]:
     """Push each ``block`` into its ``pipeline``, as :meth:`Pipeline.push_block` would, batching rows of
     equal :attr:`~Pipeline.batch_key`; results in item order (a row that raised gets its exception).
 
     A pipeline appears at most once (the caller runs a performer's second frame of a turn in a second
-    call, so its frames stay in order)."""
+    call, so its frames stay in order). ``checked``: every block already passed
+    :func:`~stream_filter.pipeline.check_block` for its pipeline (the hub validates as frames arrive)."""
     results: list[BatchResult | None] = [None] * len(items)
     groups: dict[Any, list[int]] = {}
     for i, (pipe, block) in enumerate(items):
         if len(block) == 1 and not pipe.closed:
             groups.setdefault(pipe.batch_key, []).append(i)
         else:
-            results[i] = _solo(pipe, block)
+            results[i] = _solo(pipe, block, checked)
     for idx in groups.values():
         if len(idx) == 1:
             i = idx[0]
-            results[i] = _solo(*items[i])
+            results[i] = _solo(*items[i], checked)
         else:
-            _run_group(items, idx, results)
+            _run_group(items, idx, results, checked)
     assert all(r is not None for r in results)
     return results  # type: ignore[return-value]
 
 
-def _solo(pipe: Pipeline, block: FrameBlock) -> BatchResult:
+def _solo(pipe: Pipeline, block: FrameBlock, checked: bool) -> BatchResult:
     try:
-        return pipe.push_block(block)
+        return pipe.push_block(block, checked)
     except Exception as e:
         return e
 
 
-def _run_group(items: Sequence[tuple[Pipeline, FrameBlock]], idx: list[int], results: list[BatchResult | None]
-               ) -> None:
+def _run_group(items: Sequence[tuple[Pipeline, FrameBlock]], idx: list[int], results: list[BatchResult | None],
+               checked: bool) -> None:
     """One frame for each of several pipelines of one key: every stage once for all steady rows."""
     rows: list[tuple[int, Pipeline, F64]] = []
     for i in idx:
         pipe, block = items[i]
         try:
-            rows.append((i, pipe, pipe.begin(block)))
+            rows.append((i, pipe, pipe.begin(block, checked)))
         except Exception as e:  # a frame the pipeline refuses (FrameError) fails alone
             results[i] = e
     n_stages = len(rows[0][1].runners) if rows else 0

@@ -219,9 +219,11 @@ class Pipeline:
                 done += 1
         return done
 
-    def _ingest(self, block: FrameBlock) -> F64:
-        """Validated (:func:`check_block`), hemisphere-continuous copy of the block's data rows."""
-        check_block(block, self.layout)
+    def _ingest(self, block: FrameBlock, checked: bool = False) -> F64:
+        """Validated (:func:`check_block`, unless the caller already did), hemisphere-continuous copy of the
+        block's data rows."""
+        if not checked:
+            check_block(block, self.layout)
         lay = block.layout
         data = block.data.copy()
         rot = lay.rot_view(data)
@@ -235,8 +237,8 @@ class Pipeline:
         self._prev_rot = rot[-1].copy()
         return data
 
-    def _run(self, block: FrameBlock) -> FrameBlock:
-        data: F64 | None = self.begin(block)
+    def _run(self, block: FrameBlock, checked: bool = False) -> FrameBlock:
+        data: F64 | None = self.begin(block, checked)
         for runner in self.runners:
             assert data is not None
             data = runner.push(data)
@@ -244,11 +246,11 @@ class Pipeline:
                 break
         return self.end(data)
 
-    def begin(self, block: FrameBlock) -> F64:
+    def begin(self, block: FrameBlock, checked: bool = False) -> F64:
         """First half of a push: validate and ingest ``block`` (the data rows the first stage takes are
         returned) and hold its meta and raw rows until they are output. The batch runner calls
         :meth:`begin`, then the stages, then :meth:`end`: exactly what :meth:`push_block` does alone."""
-        data = self._ingest(block)
+        data = self._ingest(block, checked)
         if self._src is not None:
             self._src.append(data)
         m = self.layout.meta_width
@@ -286,13 +288,14 @@ class Pipeline:
         self.n_in += len(block)
         self._last = block
 
-    def push_block(self, block: FrameBlock) -> FrameBlock:
-        """Feed ``n`` frames; returns the frames that became ready (possibly none)."""
+    def push_block(self, block: FrameBlock, checked: bool = False) -> FrameBlock:
+        """Feed ``n`` frames; returns the frames that became ready (possibly none). ``checked``: the caller
+        has validated the block against this pipeline's layout (:func:`check_block`) already."""
         if self.closed:
             raise FrameError("pipeline already flushed")
         if len(block) == 0:
             return FrameBlock.empty(self.layout, 0)
-        out = self._run(block)
+        out = self._run(block, checked)
         self.pushed(block)
         return out
 

@@ -294,6 +294,8 @@ class Service:
         except BaseException:
             await self._close()
             raise
+        # frames completed in one loop turn go through their chains batched, at the end of that turn
+        self.hub.batch_with(asyncio.get_running_loop().call_soon)
         try:
             async with asyncio.TaskGroup() as tg:
                 for lst in self.vmc_source.listeners:
@@ -318,6 +320,10 @@ class Service:
             await self._close()
 
     async def _close(self) -> None:
+        try:
+            self.hub.batch_with(None)  # what is queued goes out while the sinks are still open
+        except Exception as e:
+            self.faults.record("hub", e, "close")
         self.vmc_source.close()
         self.vmc_sink.close()
         if self.osc_control is not None:
