@@ -24,7 +24,7 @@ are left alone.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -123,3 +123,59 @@ class Cartoon(Filter):
             np.maximum(cur, 0.0, out=cur)
             np.minimum(cur, 1.0, out=out[:, curves])
         return out
+
+    @classmethod
+    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
+        """One frame of many performers (see :meth:`Filter.process_rows`): the FIR, the gains, the
+        rotation update and the linear channels as one computation over ``[P, 1, …]``.
+
+        Per row it is :meth:`process` exactly: each row's increments come from its own cache (updated per
+        row), the FIR of each row is the same vector-matrix product over the same ``(K, W)`` shape, and
+        everything after it is elementwise. Idle rows (strength 0, nothing ramping) take the idle path."""
+        rows: list[F64 | None] = [None] * len(filters)
+        busy: list[int] = []
+        for p, f in enumerate(filters):
+            assert isinstance(f, Cartoon)
+            if not f.ramping() and f.ramps["strength"].current == 0.0:
+                rows[p] = f.process(windows[p], starts[p], 1)  # idle: a view of the input, and forgets the cache
+            else:
+                busy.append(p)
+        if len(busy) < 2:
+            for p in busy:
+                rows[p] = filters[p].process(windows[p], starts[p], 1)
+            return rows  # type: ignore[return-value]
+        f0 = filters[busy[0]]
+        assert isinstance(f0, Cartoon)
+        lay = f0.ctx.layout
+        j = lay.n_joints
+        h = f0.history
+        b = len(busy)
+        width = 3 * j + 3 + lay.n_curves
+        incs = np.empty((b, h + f0.lookahead, width))
+        gains = np.empty((b, 1, width))
+        x = np.empty((b, 1, windows[busy[0]].shape[1]))
+        for r, p in enumerate(busy):
+            f = filters[p]
+            assert isinstance(f, Cartoon)
+            start = starts[p]
+            if f._inc is None:
+                f._inc = Increments(j, f.history + f.lookahead + 256, lay, f._lin)
+            f._inc.update(windows[p], start - h)
+            incs[r] = f._inc.window(start - h, start + f.lookahead)
+            gains[r] = f._gains(1)
+            f._inc.trim(start + 1 - h)
+            x[r] = windows[p][h]
+        out = x.copy()
+        d = (f0.inc_taps @ incs)[:, None, :]  # per row the (K,) @ (K, W) product process() does
+        d *= gains
+        Q.mul(x[..., lay.rot].reshape(b, 1, j, 4), Q.exp(d[..., : 3 * j].reshape(b, 1, j, 3)),
+              out=out[..., lay.rot].reshape(b, 1, j, 4))
+        out[..., 0:3] += d[..., 3 * j : 3 * j + 3]
+        if lay.n_curves:
+            curves = lay.curves
+            cur = x[..., curves] + d[..., 3 * j + 3 :]
+            np.maximum(cur, 0.0, out=cur)
+            np.minimum(cur, 1.0, out=out[..., curves])
+        for r, p in enumerate(busy):
+            rows[p] = out[r]
+        return rows  # type: ignore[return-value]
