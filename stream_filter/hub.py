@@ -119,13 +119,13 @@ class Hub:
         self.gone_s = float(svc["gone_ms"]) / 1000.0
         self._paced: dict[str, deque[tuple[float, Frame, int]]] = {}
         #: batching (see the module docstring): how to run a callback at the end of this loop turn
-        self._schedule: Callable[[Callable[[], None]], Any] | None = None
+        self._schedule: Callable[[Callable[[], Any]], Any] | None = None
         self._due: dict[str, Performer] = {}  # performers with frames queued, in order of their first
         self._flush_scheduled = False
         self.batches_run = 0  # flushes that ran
         self.batch_rows = 0  # performer-frames they pushed
 
-    def batch_with(self, schedule: Callable[[Callable[[], None]], Any] | None) -> None:
+    def batch_with(self, schedule: Callable[[Callable[[], Any]], Any] | None) -> None:
         """Batch frames completed in one loop turn: ``schedule(fn)`` must call ``fn`` once at the end of
         the current turn (``loop.call_soon``). ``None`` turns batching off (after settling what waits)."""
         if schedule is None:

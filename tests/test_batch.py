@@ -207,6 +207,75 @@ def test_rows_of_different_chains_or_layouts_are_batched_apart() -> None:
     assert len({pa.batch_key, pb.batch_key, pc.batch_key}) == 3
     ref_b = Pipeline(frames_b.layout.skeleton, neutral.chain, FPS)
     for i in range(60):
-        ra, rb, _ = run_batch([(pa, a[1][i : i + 1]), (pb, frames_b[i : i + 1]), (pc, frames_b[i : i + 1])])
+        ra, rb, rc = run_batch([(pa, a[1][i : i + 1]), (pb, frames_b[i : i + 1]), (pc, frames_b[i : i + 1])])
         want = ref_b.push_block(frames_b[i : i + 1])
+        assert isinstance(ra, FrameBlock) and isinstance(rc, FrameBlock)
         assert isinstance(rb, FrameBlock) and np.array_equal(rb.data, want.data)
+
+
+class _Collect:
+    name = "collect"
+
+    def __init__(self) -> None:
+        self.got: dict[str, list[tuple[int, np.ndarray]]] = {}
+
+    def hello(self, performer: Any) -> None:
+        pass
+
+    def frames(self, performer: Any, frames: list[Any], seqs: list[int]) -> None:
+        self.got.setdefault(performer.pid, []).extend((s, f.data.copy()) for f, s in zip(frames, seqs, strict=True))
+
+    def gone(self, performer: Any) -> None:
+        pass
+
+    def reset(self, performer: Any) -> None:
+        pass
+
+
+def _hub_run(batched: bool) -> tuple[dict[str, list[tuple[int, np.ndarray]]], Any]:
+    """Eight performers through a hub, frames of one "turn" then a flush; live changes, bypass, a
+    performer with two frames in one turn and a NaN frame on the way."""
+    from stream_filter.hub import Hub
+
+    t = [0.0]
+    hub = Hub(load_config(preset="cartoony"), lambda: t[0])
+    sink = _Collect()
+    hub.sinks.append(sink)
+    turns: list[Callable[[], None]] = []
+    if batched:
+        hub.batch_with(turns.append)
+    streams = [SyntheticPerformer(fps=FPS, seed=40 + k).frames(0, 80) for k in range(8)]
+    for i in range(80):
+        t[0] = i / FPS
+        for k, fr in enumerate(streams):
+            if k == 5 and i % 9 == 4:
+                continue  # its frame comes with the next one, two in one turn
+            for ii in ([i - 1, i] if k == 5 and i % 9 == 5 else [i]):
+                frame = fr.frame(ii)
+                if k == 2 and ii == 50:
+                    bad = fr[ii : ii + 1]
+                    data = bad.data.copy()
+                    data[0, 7] = np.nan
+                    frame = FrameBlock(bad.layout, bad.meta.copy(), data).frame(0)
+                hub.ingest(f"p{k}", "test", frame, t[0], fps=FPS, seq=ii)
+            if i == 30 and k == 3:
+                hub.performers["p3"].update({"exaggerate": {"amount": 2.5}})
+            if i == 40 and k == 1:
+                hub.set_bypass(True, ["p1"])
+        while turns:
+            turns.pop(0)()
+    return sink.got, hub
+
+
+def test_the_hub_batched_delivers_what_it_delivers_synchronously() -> None:
+    sync, hub_s = _hub_run(False)
+    batched, hub_b = _hub_run(True)
+    assert hub_b.batches_run > 0 and hub_b.batch_rows > hub_b.batches_run  # it did batch
+    assert sync.keys() == batched.keys()
+    for pid in sync:
+        a, b = sync[pid], batched[pid]
+        assert [s for s, _ in a] == [s for s, _ in b], pid
+        assert all(np.array_equal(x, y) for (_, x), (_, y) in zip(a, b, strict=True)), pid
+    assert hub_s.performers["p2"].counters.dropped == hub_b.performers["p2"].counters.dropped == 1
+    for pid, p in hub_s.performers.items():
+        assert p.counters.as_dict() == hub_b.performers[pid].counters.as_dict()
