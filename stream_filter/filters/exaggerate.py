@@ -39,7 +39,7 @@ Look-ahead: ``W/2`` for the windowed bases, 0 otherwise.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -224,7 +224,14 @@ class Exaggerate(Filter):
 
     # -- the filter ----------------------------------------------------------------------------------------
     def process(self, data: F64, start: int, n: int) -> F64:
-        lay = self.ctx.layout
+        g = self._enter(data, start, n)
+        if g is None:
+            return self.center(data, n)
+        return self._finish(data, start, n, g)
+
+    def _enter(self, data: F64, start: int, n: int) -> _Gains | None:
+        """The bookkeeping every call does (latches, caches, gains); ``None`` when the gains are the
+        identity (the output is then the input rows)."""
         if self._first is None:
             self._first = data[self.history - start].copy() if start <= 0 else self.center(data, 1)[0].copy()
         if self.base == "neutral" and self.neutral is None:
@@ -239,7 +246,11 @@ class Exaggerate(Filter):
                 self._inc.trim(start + n - self.half)
             elif self.base in WINDOWED:
                 self._extreme_bases(data, start, n)  # keep the windows current
-            return self.center(data, n)
+            return None
+        return g
+
+    def _finish(self, data: F64, start: int, n: int, g: _Gains) -> F64:
+        lay = self.ctx.layout
         root_gain, aj = g.root, g.aj
 
         x = self.center(data, n)
@@ -258,6 +269,121 @@ class Exaggerate(Filter):
             return out  # root gain 1 about any base is the identity on the root
         self._linear(out, x, self._linear_base(data, start, n, ext, neutral), g)
         return out
+
+    @classmethod
+    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
+        """One frame of many performers (see :meth:`Filter.process_rows`): the base rotations, the
+        saturated power about them and the curves as one computation over ``[P, 1, J, …]``.
+
+        Per row it is :meth:`process` exactly: the latches, caches, ramps and gains are each row's own
+        (:meth:`_enter`, per row); the mean base's FIR is per row the ``(K,) @ (K, 3J)`` product; the
+        quaternion products keep their per-row ``(J, 4) @ (4, 16)`` shape; everything else is
+        elementwise, and a row's float gains broadcast to the same bits as its arrays. The heading split
+        (``root_yaw``, rare) and the root and position channels of rows whose root gain is not 1 run per
+        row on that row's slices. Idle rows (identity gains) cost their bookkeeping only."""
+        rows: list[F64 | None] = [None] * len(filters)
+        busy: list[int] = []
+        gains: list[_Gains] = []
+        for p, f in enumerate(filters):
+            assert isinstance(f, Exaggerate)
+            g = f._enter(windows[p], starts[p], 1)
+            if g is None:
+                rows[p] = windows[p][f.history : f.history + 1]
+            else:
+                busy.append(p)
+                gains.append(g)
+        if len(busy) < 2:
+            for p, g in zip(busy, gains, strict=True):
+                f = filters[p]
+                assert isinstance(f, Exaggerate)
+                rows[p] = f._finish(windows[p], starts[p], 1, g)
+            return rows  # type: ignore[return-value]
+        f0 = filters[busy[0]]
+        assert isinstance(f0, Exaggerate)
+        lay = f0.ctx.layout
+        j = lay.n_joints
+        hist = f0.history
+        base = f0.base
+        b = len(busy)
+        x = np.empty((b, 1, windows[busy[0]].shape[1]))
+        aj = np.empty((b, 1, j))
+        cap = np.empty((b, 1))
+        exts: list[F64 | None] = [None] * b
+        neutrals: list[F64 | None] = [None] * b
+        qb: F64 | None = None if base in ("rest", "none") else np.empty((b, 1, j, 4))
+        v: F64 | None = None
+        if base == "mean":
+            incs = np.empty((b, 2 * f0.half, 3 * j))
+        for r, p in enumerate(busy):
+            f = filters[p]
+            assert isinstance(f, Exaggerate)
+            g = gains[r]
+            start = starts[p]
+            x[r] = windows[p][hist]
+            aj[r] = g.aj
+            cap[r] = g.cap_half
+            if base == "neutral":
+                neutrals[r] = nr = f._neutral_rows(1)
+                assert qb is not None
+                qb[r] = lay.rot_view(nr)
+            elif base == "first":
+                assert qb is not None and f._first is not None
+                qb[r] = lay.rot_view(f._first[None])
+            elif base == "mean":
+                incs[r] = f._inc.window(start - f.half, start + f.half)
+            elif base in WINDOWED:
+                exts[r] = f._extreme_bases(windows[p], start, 1)
+        rot = x[..., lay.rot].reshape(b, 1, j, 4)
+        out = x.copy()
+        k = aj - 1.0
+        if base == "mean":
+            v = (f0._ctaps @ incs).reshape(b, 1, j, 3)  # per row the (K,) @ (K, 3J) product process() does
+            qb = Q.mul(rot, Q.exp(v))
+            q = Q.mul(qb, Q.exp(saturate(-v, k, cap)))
+        else:
+            if base in ("min", "max", "center"):
+                e = np.stack([ext for ext in exts if ext is not None])[..., : 3 * j]
+                qb = Q.exp(0.5 * e.reshape(b, 1, j, 3))
+            if qb is None:
+                q = saturated_power(rot, k, cap)
+            else:
+                q = Q.mul(qb, saturated_power(Q.mul_conj(qb, rot), k, cap))
+        q = np.where((aj == 1.0)[..., None], rot, q)  # weight 0 (or a gain of 1): the input, bit for bit
+        for r, p in enumerate(busy):
+            g = gains[r]
+            if g.split:
+                f = filters[p]
+                assert isinstance(f, Exaggerate)
+                q[r][:, f.heading] = f._heading(rot[r], None if qb is None else qb[r], g)
+        out[..., lay.rot] = q.reshape(b, 1, 4 * j)
+        nc = f0.n_curves
+        if base == "mean":
+            for p in busy:
+                f = filters[p]
+                assert isinstance(f, Exaggerate)
+                f._inc.trim(starts[p] + 1 - f.half)
+        if nc or f0.touch_pos or any(g.root != 1.0 for g in gains):
+            lbs: list[F64] = []
+            for r, p in enumerate(busy):
+                f = filters[p]
+                assert isinstance(f, Exaggerate)
+                lb = f._linear_base(windows[p], starts[p], 1, exts[r], neutrals[r])
+                lbs.append(lb)
+                if gains[r].root != 1.0 or f.touch_pos:
+                    f._linear(out[r], x[r], lb, gains[r], curves=False)
+            if nc:
+                curves = lay.curves
+                bc = np.empty((b, 1, nc))
+                gc = np.empty((b, 1, nc))
+                for r in range(b):
+                    bc[r] = lbs[r][..., 3 : 3 + nc]
+                    gc[r] = gains[r].gc
+                cur = bc + gc * (x[..., curves] - bc)
+                np.maximum(cur, 0.0, out=cur)
+                np.minimum(cur, 1.0, out=out[..., curves])
+        for r, p in enumerate(busy):
+            rows[p] = out[r]
+        return rows  # type: ignore[return-value]
 
     def _rotations(self, start: int, n: int, rot: F64, g: _Gains, ext: F64 | None, neutral: F64 | None) -> F64:
         """``q' = q_b · exp(saturate(log(q_b⁻¹ q)))`` about the base: ``(n, J, 4)``. Joints at weight 0 keep
@@ -296,14 +422,15 @@ class Exaggerate(Filter):
             return lay.rot_view(self._first[None])
         return None
 
-    def _linear(self, out: F64, x: F64, b: F64, g: _Gains) -> None:
-        """Root translation, curves (clamped to [0, 1]) and optional positions about their base ``b``."""
+    def _linear(self, out: F64, x: F64, b: F64, g: _Gains, curves: bool = True) -> None:
+        """Root translation, curves (clamped to [0, 1]; unless ``curves`` is false) and optional positions
+        about their base ``b``."""
         lay = self.ctx.layout
         n, j = len(x), lay.n_joints
         if g.root != 1.0:
             br = b[..., :3]
             out[:, 0:3] = br + column(g.root) * (x[:, 0:3] - br)
-        if self.n_curves:
+        if self.n_curves and curves:
             bc = b[..., 3 : 3 + self.n_curves]
             cur = bc + g.gc * (x[:, lay.curves] - bc)
             np.maximum(cur, 0.0, out=cur)

@@ -16,7 +16,7 @@ is no surprise.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -100,6 +100,52 @@ class Overlap(Filter):
         plan = _Plan(pairs, Q.slerp_coefficients(whole - lag))
         self._plan = None if ramping else ((n, width), plan)
         return plan
+
+    @classmethod
+    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
+        """One frame of many performers (see :meth:`Filter.process_rows`). Rows with no delay (nothing
+        ramping) are their centre row, as :meth:`process` returns it, with no numpy call; the rows that
+        delay gather their rotations in one ``take`` and one slerp over ``[P, 1, J, 4]`` (each row's own
+        cached plan, the same indices and coefficients :meth:`process` uses: elementwise, the same bits)."""
+        rows: list[F64 | None] = [None] * len(filters)
+        busy: list[int] = []
+        for p, f in enumerate(filters):
+            assert isinstance(f, Overlap)
+            if not f.ramping() and f.ramps["delay_ms"].current == 0.0:
+                h = f.history
+                rows[p] = windows[p][h : h + 1]
+            else:
+                busy.append(p)
+        if len(busy) < 2:
+            for p in busy:
+                rows[p] = filters[p].process(windows[p], starts[p], 1)
+            return rows  # type: ignore[return-value]
+        f0 = filters[busy[0]]
+        assert isinstance(f0, Overlap)
+        lay = f0.ctx.layout
+        j = lay.n_joints
+        b = len(busy)
+        w0 = windows[busy[0]]
+        width = w0.shape[1]
+        h = f0.history
+        stack = np.empty((b, len(w0), width))
+        pairs = np.empty((b, 2, 1, j, 4), dtype=np.intp)
+        coef = np.empty((b, 3, 1, j))
+        for r, p in enumerate(busy):
+            f = filters[p]
+            assert isinstance(f, Overlap)
+            stack[r] = windows[p]
+            plan = f._gather_plan(1, width)
+            pairs[r] = plan.pairs
+            coef[r] = plan.coef
+        pairs += (np.arange(b) * (len(w0) * width)).reshape(b, 1, 1, 1, 1)
+        ab = np.take(stack, pairs)  # (b, 2, 1, J, 4)
+        q = Q.slerp_pairs(np.moveaxis(ab, 1, 0), np.moveaxis(coef, 1, 0))  # (b, 1, J, 4)
+        out = stack[:, h : h + 1].copy()
+        out[..., lay.rot] = q.reshape(b, 1, 4 * j)
+        for r, p in enumerate(busy):
+            rows[p] = out[r]
+        return rows  # type: ignore[return-value]
 
     def process(self, data: F64, start: int, n: int) -> F64:
         x = self.center(data, n)

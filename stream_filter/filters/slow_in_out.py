@@ -16,18 +16,21 @@ than ``max_segment_ms`` (the filter's look-ahead, minus the detection delay) pas
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from stream_filter.pose import Layout
 
 from .base import Filter, FilterContext, frames_for_ms
 from .easing import FUNCTIONS, TYPES, easing_scalar
 from .params import Param, per_frame
 from .segments import KeyPoseDetector, SegmentTracker, sample_rows
 
-__all__ = ["SlowInOut"]
+__all__ = ["SlowInOut", "sample_one_each"]
 
 F64 = NDArray[np.float64]
 
@@ -75,12 +78,22 @@ class SlowInOut(Filter):
         if "min_segment_ms" in changes:
             det.min_segment = frames_for_ms(changes["min_segment_ms"], self.ctx.fps)
 
+    def _is_idle(self) -> bool:
+        return not self.ramping() and self.ramps["amount"].current == 0.0
+
     def process(self, data: F64, start: int, n: int) -> F64:
-        lay = self.ctx.layout
-        if not self.ramping() and self.ramps["amount"].current == 0.0:
+        if self._is_idle():
             # idle: no key detection; switching on starts a fresh detector on the buffered window
             self._idle = True
             return self.center(data, n)
+        offsets = self._offsets(data, start, n)
+        if offsets is None:
+            return self.center(data, n)
+        return sample_rows(data, self.history + np.arange(n), offsets, self.ctx.layout)
+
+    def _offsets(self, data: F64, start: int, n: int) -> F64 | None:
+        """Key detection and the time offset of each output frame (``None``: none moves)."""
+        lay = self.ctx.layout
         if self._idle:
             self._idle = False
             self.tracker = self._new_tracker(start)
@@ -103,7 +116,87 @@ class SlowInOut(Filter):
             if offsets is None:
                 offsets = np.zeros(n)
             offsets[i] = span * amount[i] * (seg.latched(u) - u)
-        if offsets is None:
-            return self.center(data, n)
-        out = sample_rows(data, self.history + np.arange(n), offsets, lay)
-        return out
+        return offsets
+
+    @classmethod
+    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
+        """One frame of many performers (see :meth:`Filter.process_rows`). Idle rows are their centre
+        row with no numpy call; key detection stays per row (each row's own tracker); the re-spaced rows
+        are sampled together (:func:`sample_one_each`)."""
+        rows: list[F64 | None] = [None] * len(filters)
+        want: list[tuple[int, F64, int, float]] = []
+        lay: Layout | None = None
+        for p, f in enumerate(filters):
+            assert isinstance(f, SlowInOut)
+            h = f.history
+            w = windows[p]
+            if f._is_idle():
+                f._idle = True
+                rows[p] = w[h : h + 1]
+                continue
+            offsets = f._offsets(w, starts[p], 1)
+            if offsets is None:
+                rows[p] = w[h : h + 1]
+                continue
+            want.append((p, w, h, float(offsets[0])))
+            lay = f.ctx.layout
+        if want:
+            assert lay is not None
+            for (p, _, _, _), row in zip(want, sample_one_each([(w, h, off) for _, w, h, off in want], lay),
+                                         strict=True):
+                rows[p] = row
+        return rows  # type: ignore[return-value]
+
+
+def sample_one_each(items: Sequence[tuple[F64, int, float]], layout: Layout) -> list[F64]:
+    """:func:`~stream_filter.filters.segments.sample_rows` of one row per window, for many windows at once:
+    item ``(data, row, offset)`` gives ``sample_rows(data, [row], [offset], layout)``, bit for bit.
+
+    A whole-frame offset is a copy of that row; fractional ones are mixed together over ``[m, 1, D]``
+    with the arithmetic of the one-row path (the slerp's scalar-``t`` form: its three sines as one
+    call over ``(1 − t, t, 1)·θ``)."""
+    out: list[F64 | None] = [None] * len(items)
+    frac: list[int] = []
+    fracs: list[float] = []
+    for k, (data, row, off) in enumerate(items):
+        step = math.floor(off)
+        f = off - step
+        i = row + step
+        if f == 0.0:
+            out[k] = data[i : i + 1].copy()
+        else:
+            frac.append(k)
+            fracs.append(f)
+    if len(frac) == 1:
+        k = frac[0]
+        data, row, off = items[k]
+        out[k] = sample_rows(data, np.array([row]), np.array([off]), layout)
+    elif frac:
+        m = len(frac)
+        width = items[frac[0]][0].shape[1]
+        a = np.empty((m, 1, width))
+        b = np.empty((m, 1, width))
+        for r, k in enumerate(frac):
+            data, row, off = items[k]
+            i = row + math.floor(off)
+            a[r] = data[i]
+            b[r] = data[i + 1]
+        t = np.array(fracs).reshape(m, 1, 1)
+        mixed = a + t * (b - a)
+        j = layout.n_joints
+        qa = a[..., layout.rot].reshape(m, 1, j, 4)
+        qb = b[..., layout.rot].reshape(m, 1, j, 4)
+        d = np.vecdot(qa, qb)
+        neg = d < 0.0
+        if np.count_nonzero(neg):
+            qb = np.where(neg[..., None], -qb, qb)
+            d = np.abs(d)
+        theta = np.arccos(np.minimum(d, 1.0)) + 1e-300
+        coef = np.stack([1.0 - t, t, np.ones_like(t)])  # (3, m, 1, 1): per row (1 − t, t, 1)
+        sines = np.sin(coef * theta)
+        k0 = sines[0] / sines[2]
+        k1 = sines[1] / sines[2]
+        mixed[..., layout.rot] = (qa * k0[..., None] + qb * k1[..., None]).reshape(m, 1, 4 * j)
+        for r, k in enumerate(frac):
+            out[k] = mixed[r]
+    return out  # type: ignore[return-value]

@@ -20,7 +20,7 @@ would otherwise jump by its lag); per-joint weights blend the same way.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -66,9 +66,27 @@ class Smooth(Filter):
         if "enabled" in changes:
             self.mix.set(1.0 if changes["enabled"] else 0.0)
 
+    def _off(self) -> bool:
+        return not self.mix.ramping and self.mix.current == 0.0 and not self.ramping()
+
+    @classmethod
+    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
+        """One frame of many performers (see :meth:`Filter.process_rows`). Rows switched off (the usual
+        case) are their input, as :meth:`process` returns them, with no numpy call; the recursion of a row
+        that smooths is sequential per row and runs as :meth:`process`."""
+        out: list[F64] = []
+        for f, w, s in zip(filters, windows, starts, strict=True):
+            assert isinstance(f, Smooth)
+            if f._off():
+                f._state = None
+                out.append(w)  # no history, no look-ahead: the window is the frame
+            else:
+                out.append(f.process(w, s, 1))
+        return out
+
     def process(self, data: F64, start: int, n: int) -> F64:
         x = self.center(data, n)
-        if not self.mix.ramping and self.mix.current == 0.0 and not self.ramping():
+        if self._off():
             self._state = None  # off: restart from the live input when switched on
             return x
         lay = self.ctx.layout
