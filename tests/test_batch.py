@@ -279,3 +279,171 @@ def test_the_hub_batched_delivers_what_it_delivers_synchronously() -> None:
     assert hub_s.performers["p2"].counters.dropped == hub_b.performers["p2"].counters.dropped == 1
     for pid, p in hub_s.performers.items():
         assert p.counters.as_dict() == hub_b.performers[pid].counters.as_dict()
+
+
+# -- each filter's batched form against its own solo run ------------------------------------------------------
+# Rows are bare filters (no pipeline): every row its own stream, its own live changes at its own frames (ramps
+# in flight while the batch runs), fed through its own StageRunner; the batched call of a frame is
+# ``process_rows`` over every row's window, the solo reference the same filter built and changed alike and
+# called with ``process``. Structural parameters (exaggerate's base, timing's look-ahead) are per test: rows
+# of one batch share them by construction.
+
+from stream_filter import quat as Q  # noqa: E402
+from stream_filter.filters import FILTERS, Filter, FilterContext  # noqa: E402
+from stream_filter.pipeline import StageRunner  # noqa: E402
+from stream_filter.pose import Layout  # noqa: E402
+
+#: per filter: live changes per row (cycled by row), applied at frames 0 and 9 + row % 6
+LIVE: dict[str, list[dict[str, Any]]] = {
+    "exaggerate": [
+        {"amount": 1.6, "joints": {"@legs": 0.5, "@root": 0.0, "@torso": 0.8}},
+        {"amount": 2.4, "max_angle_deg": 50.0},
+        {"amount": 1.0},
+        {"amount": 0.6, "root": 1.7},
+        {"amount": 1.9, "root_yaw": 0.6},
+        {"amount": 1.3, "joints": {"Left*": 0.0}, "root": 0.4},
+        {"amount": 3.0, "max_angle_deg": 120.0, "root_yaw": 1.0, "joints": {"@arms": 0.3}},
+    ],
+    "slow_in_out": [
+        {"amount": 0.5},
+        {"amount": 0.0},
+        {"amount": 1.0, "type": "in", "function": "cubic"},
+        {"amount": 0.8, "type": "out", "min_segment_ms": 60.0, "hysteresis": 0.2},
+        {"amount": 0.3, "joints": {"@arms": 2.0}},
+    ],
+    "timing": [
+        {"mode": "off"},
+        {"mode": "steps", "steps": 3},
+        {"mode": "steps", "steps": 2},
+        {"mode": "retime", "max_lag_ms": 40.0},
+    ],
+    "overlap": [
+        {"delay_ms": 0.0},
+        {"delay_ms": 12.0},
+        {"delay_ms": 30.0, "falloff": 0.6},
+        {"delay_ms": 8.0, "joints": {"@legs": 0.0, "Right*": 2.0}},
+    ],
+    "smooth": [
+        {"enabled": False},
+        {"enabled": True, "min_cutoff": 2.0, "beta": 0.4},
+        {"enabled": True, "min_cutoff": 0.5, "d_cutoff": 3.0, "joints": {"@arms": 0.5}},
+    ],
+    "cartoon": [
+        {"strength": 3.0},
+        {"strength": 0.0},
+        {"strength": 1.5, "root": 0.3, "joints": {"@legs": 0.3}},
+    ],
+}
+
+#: (filter, structural parameters) the per-filter tests run
+STRUCTURES: list[tuple[str, dict[str, Any]]] = [
+    *(("exaggerate", {"base": b}) for b in ("neutral", "mean", "first", "rest", "none", "min", "max", "center")),
+    ("exaggerate", {"base": "neutral", "positions": True}),
+    ("slow_in_out", {"max_segment_ms": 150.0}),
+    ("timing", {"mode": "off"}),
+    ("timing", {"mode": "steps", "hold": "middle", "base_fps": 24.0}),
+    ("timing", {"mode": "retime", "max_segment_ms": 150.0}),
+    ("overlap", {}),
+    ("smooth", {}),
+    ("cartoon", {}),
+]
+
+
+def _rows_of(name: str, struct: dict[str, Any], size: int, n: int
+             ) -> list[tuple[FilterContext, F64, Callable[[Filter, int], None]]]:
+    out = []
+    for k in range(size):
+        frames = SyntheticPerformer(fps=FPS, seed=300 + k).frames(5 * k, n)
+        data = frames.data.copy()
+        lay = frames.layout
+        lay.rot_view(data)[:], _ = Q.continuous(lay.rot_view(data))  # what ingest does
+        ctx = FilterContext(lay.skeleton, Layout(lay.skeleton, lay.aux_size), FPS, 12)
+        variants = LIVE[name]
+        first, later = variants[k % len(variants)], variants[(k + 2) % len(variants)]
+        if name == "timing" and struct["mode"] != "retime":  # retime needs its look-ahead reserved
+            first = first if first.get("mode") != "retime" else {"mode": "steps", "steps": 4}
+            later = later if later.get("mode") != "retime" else {"mode": "off"}
+        at = 9 + k % 6
+
+        def event(f: Filter, i: int, first: dict[str, Any] = first, later: dict[str, Any] = later, at: int = at,
+                  k: int = k, data: F64 = data) -> None:
+            if i == 0:
+                f.update(first)
+            elif i == at:
+                f.update(later)
+            elif i == at + 4 and k % 3 == 0 and hasattr(f, "calibrate"):
+                f.calibrate(data[i - 3])  # a new neutral pose slerping in
+        out.append((ctx, data, event))
+    return out
+
+
+F64 = np.ndarray
+
+
+def _run_filter_rows(name: str, struct: dict[str, Any], size: int, n: int, nudge: tuple[int, int] | None = None
+                     ) -> tuple[list[list[F64]], list[list[F64]]]:
+    """Every row's outputs batched and solo. ``nudge = (row, frame)`` adds 1e-15 to that row's input of
+    that frame in the batched run only."""
+    cls = FILTERS[name]
+    rows = _rows_of(name, struct, size, n)
+    params = cls.defaults() | struct
+    solo = [cls(ctx, params) for ctx, _, _ in rows]
+    batch = [cls(ctx, params) for ctx, _, _ in rows]
+    width = rows[0][1].shape[1]
+    rs = [StageRunner(f, width) for f in solo]
+    rb = [StageRunner(f, width) for f in batch]
+    got: list[list[F64]] = [[] for _ in range(size)]
+    want: list[list[F64]] = [[] for _ in range(size)]
+    for i in range(n):
+        wins, starts, who = [], [], []
+        for k, (_, data, event) in enumerate(rows):
+            event(solo[k], i)
+            event(batch[k], i)
+            o = rs[k].push(data[i : i + 1])
+            if o is not None:
+                want[k].append(o.copy())
+            row = data[i : i + 1]
+            if nudge == (k, i):
+                row = row.copy()
+                row[0, 3] += 1e-15
+            t = rb[k].take(row)
+            if t is None:
+                continue
+            w, s, m = t
+            if m != 1:
+                got[k].append(batch[k].process(w, s, m).copy())
+            else:
+                wins.append(w)
+                starts.append(s)
+                who.append(k)
+        if who:
+            outs = cls.process_rows([batch[k] for k in who], wins, starts)
+            for k, o in zip(who, outs, strict=True):
+                assert o.shape == (1, width)
+                got[k].append(np.array(o))
+    return got, want
+
+
+@pytest.mark.parametrize("size,n", [(1, 60), (7, 60), (64, 36)])
+@pytest.mark.parametrize("name,struct", STRUCTURES,
+                         ids=[f"{n}-{'-'.join(map(str, s.values()))}" for n, s in STRUCTURES])
+def test_each_filter_batched_equals_its_solo_rows_bit_for_bit(name: str, struct: dict[str, Any], size: int,
+                                                               n: int) -> None:
+    got, want = _run_filter_rows(name, struct, size, n)
+    assert sum(len(g) for g in got) > 0
+    for k in range(size):
+        assert len(got[k]) == len(want[k])
+        for i, (a, b) in enumerate(zip(got[k], want[k], strict=True)):
+            assert np.array_equal(a, b), f"{name} row {k} of {size}, output {i}: differs from its solo run"
+
+
+@pytest.mark.parametrize("name,struct", [("exaggerate", {"base": "neutral"}), ("overlap", {}), ("cartoon", {}),
+                                         ("slow_in_out", {"max_segment_ms": 150.0})])
+def test_a_perturbation_of_1e_15_in_one_row_is_caught(name: str, struct: dict[str, Any]) -> None:
+    """The comparison is bit-exact, not approximate: 1e-15 added to one input value of one row at one
+    frame makes that row (and only it) differ from its solo run."""
+    size, n = 7, 40
+    got, want = _run_filter_rows(name, struct, size, n, nudge=(4, 25))
+    differs = [k for k in range(size)
+               if not all(np.array_equal(a, b) for a, b in zip(got[k], want[k], strict=True))]
+    assert differs == [4]
