@@ -19,8 +19,18 @@ FPS = 120.0
 SIZES = (1, 8, 32, 64)
 
 
-def _setup(preset: str, p: int, n: int) -> tuple[list[Pipeline], list[FrameBlock]]:
-    cfg = load_config(preset=preset)
+#: what each measured chain is: a preset and ``--set`` overrides (cartoony without its safety pass shows
+#: the batched stages' own cost: the safety pass is batched separately)
+CHAINS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "neutral": ("neutral", ()),
+    "cartoony": ("cartoony", ()),
+    "cartoony, safety.enabled=false": ("cartoony", ("safety.enabled=false",)),
+}
+
+
+def _setup(chain: str, p: int, n: int) -> tuple[list[Pipeline], list[FrameBlock]]:
+    preset, sets = CHAINS[chain]
+    cfg = load_config(preset=preset, sets=sets)
     frames = [SyntheticPerformer(fps=FPS, seed=11 + k).frames(13 * k, n) for k in range(p)]
     pipes = []
     for k, f in enumerate(frames):
@@ -65,7 +75,8 @@ def _solo_us(preset: str, p: int, warm: int, count: int) -> float:
 def batch_cost(ctx: Context) -> list[Row]:
     rows: list[Row] = []
     warm = 60
-    for preset in ("neutral", "cartoony"):
+    for chain in CHAINS:
+        preset = chain
         for p in SIZES:
             rounds = max(20, (600 if preset == "neutral" else 200) // p) if ctx.quick else \
                 max(40, (3000 if preset == "neutral" else 800) // p)

@@ -38,7 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .pipeline import Pipeline
+from .filters import Filter
+from .pipeline import Pipeline, check_block
 from .pose import FrameBlock
 
 __all__ = ["run_batch", "BatchResult"]
@@ -81,18 +82,38 @@ def _solo(pipe: Pipeline, block: FrameBlock, checked: bool) -> BatchResult:
 
 def _run_group(items: Sequence[tuple[Pipeline, FrameBlock]], idx: list[int], results: list[BatchResult | None],
                checked: bool) -> None:
-    """One frame for each of several pipelines of one key: every stage once for all steady rows."""
-    rows: list[tuple[int, Pipeline, F64]] = []
+    """One frame for each of several pipelines of one key: every stage once for all steady rows.
+
+    The ends of the chain run for all rows at once too (:meth:`Pipeline.begin_rows`,
+    :meth:`Pipeline.end_rows`: the hemisphere handling is one call over the rows); only the validation of
+    each frame, which may fail a row alone, stays per row."""
+    ok: list[int] = []
     for i in idx:
         pipe, block = items[i]
+        if checked:
+            ok.append(i)
+            continue
         try:
-            rows.append((i, pipe, pipe.begin(block, checked)))
+            check_block(block, pipe.layout)
+            ok.append(i)
         except Exception as e:  # a frame the pipeline refuses (FrameError) fails alone
             results[i] = e
-    n_stages = len(rows[0][1].runners) if rows else 0
+    if not ok:
+        return
+    pipes = [items[i][0] for i in ok]
+    try:
+        first = Pipeline.begin_rows(pipes, [items[i][1] for i in ok], True)
+    except Exception as e:  # not expected once validated (a bookkeeping fault): these rows fail with it
+        for i in ok:
+            results[i] = e
+        return
+    rows: list[tuple[int, Pipeline, F64]] = [(i, pipe, first[r : r + 1]) for r, (i, pipe) in enumerate(zip(ok, pipes,
+                                                                                                          strict=True))]
+    n_stages = len(pipes[0].runners)
     for s in range(n_stages):
         nxt: list[tuple[int, Pipeline, F64]] = []
         batch: list[tuple[int, Pipeline]] = []
+        filters: list[Filter] = []
         wins: list[F64] = []
         starts: list[int] = []
         for i, pipe, data in rows:
@@ -106,6 +127,7 @@ def _run_group(items: Sequence[tuple[Pipeline, FrameBlock]], idx: list[int], res
                 win, start, n = got
                 if n == 1:
                     batch.append((i, pipe))
+                    filters.append(runner.filter)
                     wins.append(win)
                     starts.append(start)
                 else:  # the first window of a stage (several rows at once): this row alone
@@ -113,7 +135,6 @@ def _run_group(items: Sequence[tuple[Pipeline, FrameBlock]], idx: list[int], res
             except Exception as e:
                 results[i] = e
         if batch:
-            filters = [pipe.runners[s].filter for _, pipe in batch]
             try:
                 outs: Sequence[F64] | None = type(filters[0]).process_rows(filters, wins, starts)
             except Exception:
@@ -127,6 +148,18 @@ def _run_group(items: Sequence[tuple[Pipeline, FrameBlock]], idx: list[int], res
             else:
                 nxt += [(i, pipe, out) for (i, pipe), out in zip(batch, outs, strict=True)]
         rows = nxt
+    single = [(i, pipe, data) for i, pipe, data in rows if len(data) == 1]
+    if len(single) > 1:
+        try:
+            frames: list[BatchResult] = list(Pipeline.end_rows([pipe for _, pipe, _ in single],
+                                                               [data for _, _, data in single]))
+        except Exception as e:  # not expected (a bookkeeping fault): these rows fail with it
+            frames = [e] * len(single)
+        for (i, pipe, _), frame in zip(single, frames, strict=True):
+            results[i] = frame
+            if isinstance(frame, FrameBlock):
+                pipe.pushed(items[i][1])
+        rows = [r for r in rows if len(r[2]) != 1]
     for i, pipe, data in rows:
         try:
             results[i] = pipe.end(data)

@@ -22,7 +22,8 @@ stages keep running, so switching back is seamless).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import weakref
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -111,6 +112,33 @@ def _live_names(cls: type[Filter]) -> frozenset[str]:
     return frozenset(p.name for p in cls.PARAMS if p.live)
 
 
+class BatchKey:
+    """A :func:`batch_key` tuple with its hash computed once, interned: pipelines of equal keys share one
+    object, so grouping rows by key costs a pointer comparison per row, not a hash of the whole skeleton."""
+
+    __slots__ = ("__weakref__", "_hash", "key")
+
+    def __init__(self, key: tuple[Any, ...]) -> None:
+        self.key = key
+        self._hash = hash(key)
+
+    def __hash__(self) -> int:
+        return self._hash
+
+    def __eq__(self, other: object) -> bool:
+        return self is other or (isinstance(other, BatchKey) and self._hash == other._hash and self.key == other.key)
+
+
+_KEYS: weakref.WeakValueDictionary[tuple[Any, ...], BatchKey] = weakref.WeakValueDictionary()
+
+
+def _interned(key: tuple[Any, ...]) -> BatchKey:
+    got = _KEYS.get(key)
+    if got is None:
+        got = _KEYS[key] = BatchKey(key)
+    return got
+
+
 def batch_key(pipe: Pipeline) -> tuple[Any, ...]:
     """What must be equal for two pipelines to share a batch: the skeleton and layout (joint names,
     parents, offsets, curves, aux columns), the rate and ramp length, and each stage's filter, look-ahead,
@@ -162,7 +190,7 @@ class Pipeline:
         self._src_users = [(r, r.filter.history) for r in self.runners if r.filter.wants_source]
         #: pipelines with equal keys can run as rows of one batch (:mod:`stream_filter.batch`): same
         #: layout, rate and chain structure (every structural parameter, so every look-ahead and history)
-        self.batch_key = batch_key(self)
+        self.batch_key = _interned(batch_key(self))
         self.bypass = False
         self.n_in = 0
         self.n_out = 0
@@ -258,6 +286,65 @@ class Pipeline:
         held[:, :m] = block.meta
         held[:, m:] = block.data
         return data
+
+    @staticmethod
+    def begin_rows(pipes: Sequence[Pipeline], blocks: Sequence[FrameBlock], checked: bool = False) -> F64:
+        """:meth:`begin` of one frame for each of several pipelines of one layout: the rows ``(P, D)`` the
+        first stage takes (row ``p`` is what ``pipes[p].begin(blocks[p])`` returns, bit for bit: the
+        hemisphere flips are the same sign changes, found for every row in one call). Every block must
+        have passed :func:`check_block` (``checked``) or is checked here first, raising for the first bad
+        one before any pipeline changes."""
+        lay = pipes[0].layout
+        if not checked:
+            for pipe, block in zip(pipes, blocks, strict=True):
+                check_block(block, pipe.layout)
+        b = len(pipes)
+        data = np.concatenate([block.data for block in blocks])
+        rot = lay.rot_view(data)
+        prev = np.empty_like(rot)
+        for r, pipe in enumerate(pipes):
+            prev[r] = rot[r] if pipe._prev_rot is None else pipe._prev_rot
+        flip = np.vecdot(rot, prev) < 0.0
+        if flip.any():
+            rot[flip] *= -1.0
+        m = lay.meta_width
+        for r, (pipe, block) in enumerate(zip(pipes, blocks, strict=True)):
+            pipe._prev_rot = rot[r].copy()
+            row = data[r : r + 1]
+            if pipe._src is not None:
+                pipe._src.append(row)
+            held = pipe._held.extend(1)
+            held[:, :m] = block.meta
+            held[:, m:] = block.data
+        assert data.shape[0] == b
+        return data
+
+    @staticmethod
+    def end_rows(pipes: Sequence[Pipeline], datas: Sequence[F64]) -> list[FrameBlock]:
+        """:meth:`end` of one output row for each of several pipelines of one layout (``datas[p]`` is
+        ``(1, D)``): the hemisphere restored for every row in one call, bypass per row."""
+        lay = pipes[0].layout
+        m = lay.meta_width
+        b = len(pipes)
+        out = np.empty((b, lay.width))
+        raw = np.empty((b, lay.width))
+        metas = []
+        for r, (pipe, data) in enumerate(zip(pipes, datas, strict=True)):
+            if pipe._src is not None:
+                pipe._src.trim(min(rr.next_out - h for rr, h in pipe._src_users))
+            a = pipe.n_out
+            row = pipe._held.window(a, a + 1)
+            raw[r] = row[0, m:]
+            out[r] = data[0]
+            metas.append(row[:, :m].copy())
+            pipe._held.trim(a + 1)
+            pipe.n_out = a + 1
+        rot = lay.rot_view(out)
+        rot *= np.copysign(1.0, np.vecdot(rot, lay.rot_view(raw)))[..., None]
+        res = []
+        for r, pipe in enumerate(pipes):
+            res.append(FrameBlock(pipe.layout, metas[r], raw[r : r + 1] if pipe.bypass else out[r : r + 1]))
+        return res
 
     def end(self, data: F64 | None) -> FrameBlock:
         """Last half of a push: the last stage's output rows (``None``: none yet) become frames."""
