@@ -1395,7 +1395,7 @@ class Safety(Filter):
         w = u * u * (3.0 - 2.0 * u)
         np.subtract(1.0, w, out=w)
         w *= taper
-        return w.max(axis=1)  # type: ignore[no-any-return]
+        return w.max(axis=1)
 
     def _feet_rows(self, rot: F64, root: F64, pos: F64 | None, ws: F64, lts: F64, here: F64, pin: F64,
                    raw_rot: F64, guard: bool) -> None:
@@ -1518,8 +1518,8 @@ class Safety(Filter):
         r_t, r_h = TORSO_M * s, THIGH_M * s
         n = len(here)
         lim = np.empty((n, 4))  # per row: r_t + cl, r_h + cl and their squares (as process computes them)
-        for r, f in enumerate(fs):
-            cl = f.params["clearance_m"] * s
+        for r, row in enumerate(fs):
+            cl = row.params["clearance_m"] * s
             lim[r] = (r_t + cl, r_h + cl, (r_t + cl) ** 2, (r_h + cl) ** 2)
         close_t, close_h = d2[:, :, 0] < lim[:, 2:3], d2[:, :, 1] < lim[:, 3:4]
         if not (np.count_nonzero(close_t) or np.count_nonzero(close_h)):
