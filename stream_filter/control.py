@@ -10,6 +10,10 @@ and never half-applied. Commands (JSON objects; ``performer`` omitted or ``"*"``
 * ``{"op": "bypass", "performer": P, "on": true}`` — A/B: output the raw input (stages keep running);
 * ``{"op": "recalibrate", "performer": P}`` — take the latest pose as the performer's neutral pose (the
   ``neutral`` base of exaggeration, every preset's);
+* ``{"op": "record", "performer": P, "on": true}`` — start (or stop) recording a take of P (or of every
+  performer); carried out by the service's recorder (:mod:`stream_filter.app.recorder`);
+* ``{"op": "save", "name": "rehearsal"}`` — write the current live settings as a show file (``name``
+  optional: a plain file name, no folders);
 * ``{"op": "list"}`` — performers, their state, chain, parameters, look-ahead, latency and counters;
 * ``{"op": "describe"}`` — every filter's parameter specs (range, unit, live or structural) and the presets.
 
@@ -21,7 +25,7 @@ call: it parses, executes, counts and logs, and answers with a JSON-able reply.
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,9 +37,9 @@ from .live import LiveParams
 from .logs import RateLimitedLog, get_logger
 from .performer import Performer
 
-__all__ = ["Command", "CommandError", "Controller", "parse_command", "execute", "describe_params", "OPS"]
+__all__ = ["Command", "CommandError", "Controller", "parse_command", "execute", "describe_params", "OPS", "live_part"]
 
-OPS = ("set", "preset", "bypass", "recalibrate", "list", "describe")
+OPS = ("set", "preset", "bypass", "recalibrate", "record", "save", "list", "describe")
 log = get_logger("control")
 
 
@@ -76,10 +80,15 @@ def parse_command(msg: Any) -> Command:
         if not isinstance(msg.get("name"), str):
             raise CommandError("preset needs a name")
         return Command(op, performer, name=msg["name"])
-    if op == "bypass":
+    if op in ("bypass", "record"):
         if not isinstance(msg.get("on"), bool):
-            raise CommandError("bypass needs on: true or false")
+            raise CommandError(f"{op} needs on: true or false")
         return Command(op, performer, on=msg["on"])
+    if op == "save":
+        name = msg.get("name")
+        if name is not None and not isinstance(name, str):
+            raise CommandError("save takes an optional name: a string")
+        return Command(op, performer, name=name)
     return Command(op, performer)
 
 
@@ -125,8 +134,10 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
         assert cmd.on is not None
         if cmd.performer is None:
             hub.set_bypass(cmd.on)
+            hub.bypass_next.clear()
         else:
             _targets(hub, cmd.performer)[0].set_bypass(cmd.on)
+            hub.bypass_next.discard(cmd.performer)
         return {"bypass": cmd.on, "performer": cmd.performer or "*"}
     targets = _targets(hub, cmd.performer)
     if cmd.op == "set":
@@ -151,7 +162,7 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
                 p.replace_chain(new)
                 rebuilt.append(p.pid)
             else:
-                p.replace_chain(new, live=_live_part(new))
+                p.replace_chain(new, live=live_part(new))
             p.preset = cmd.name
         if cmd.performer is None:
             hub.global_chain, hub.global_preset = new, cmd.name
@@ -176,7 +187,7 @@ def _structural(old: ChainConfig, new: ChainConfig) -> bool:
     return False
 
 
-def _live_part(chain: ChainConfig) -> dict[str, dict[str, Any]]:
+def live_part(chain: ChainConfig) -> dict[str, dict[str, Any]]:
     return {name: {s.name: chain.filters[name][s.name] for s in FILTERS[name].PARAMS if s.live and not s.offline_only}
             for name in chain.order}
 
@@ -207,16 +218,33 @@ class Controller:
         self.logger = logger or log
         self.rejections = RateLimitedLog(self.logger, hub.clock)
         self.stats = ControlStats()
+        #: ops carried out outside the core (``record``, ``save``: the service's recorder does file I/O)
+        self.handlers: dict[str, Callable[[Command], dict[str, Any]]] = {}
+        #: told of every command carried out, with its result (the recorder notes live changes in a take)
+        self.listeners: list[Callable[[Command, dict[str, Any]], None]] = []
+        #: more for the ``list`` answer, by key (the recorder's takes)
+        self.list_extras: dict[str, Callable[[], Any]] = {}
 
     def run(self, surface: str, source: str, cmd: Command) -> dict[str, Any]:
         """Execute a parsed command; raises what :func:`execute` raises (after counting and logging)."""
         try:
-            result = execute(self.hub, cmd)
+            handler = self.handlers.get(cmd.op)
+            if handler is not None:
+                result = handler(cmd)
+            elif cmd.op in ("record", "save"):
+                raise CommandError(f"{cmd.op} is not available here (no recorder)")
+            else:
+                result = execute(self.hub, cmd)
         except (ConfigError, CommandError) as e:
             self.reject(surface, source, str(e))
             raise
+        if cmd.op == "list":
+            for key, extra in self.list_extras.items():
+                result[key] = extra()
+        for listener in self.listeners:
+            listener(cmd, result)
         self.stats.add(surface, "ok")
-        if cmd.op in ("preset", "bypass", "recalibrate"):
+        if cmd.op in ("preset", "bypass", "recalibrate", "record", "save"):
             self.logger.info("%s %s: %s %s -> %s", surface, source, cmd.op, cmd.performer or "*", result)
         elif cmd.op == "set":
             self.logger.debug("%s %s: set %s %s", surface, source, cmd.performer or "*", result["applied"])

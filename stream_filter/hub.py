@@ -96,6 +96,8 @@ class Hub:
         #: processing latency per performer, for a metrics histogram (set by the service)
         self.observe_latency: Callable[[str, float], None] | None = None
         self.global_bypass = False
+        #: performers that start bypassed when they connect (a show file's ``[show] bypass``)
+        self.bypass_next: set[str] = set()
         #: the chain of the last preset switched for every performer (None: each performer's configured one)
         self.global_chain: ChainConfig | None = None
         #: what "every performer" commands set, so a performer that (re)connects later gets it too
@@ -128,7 +130,7 @@ class Hub:
                           last_input=self.clock() if now is None else now)
             p.preset = self.global_preset if (self.global_chain or pid not in self.config.performers) else None
             p.on_rebuild = self._announce
-            if self.global_bypass:
+            if self.global_bypass or pid in self.bypass_next:
                 p.set_bypass(True)
             self.performers[pid] = p
         elif fps is not None and p.fps is None:

@@ -258,6 +258,13 @@ class Performer:
         elif event == "silence":
             self._go("silence")
 
+    def new_epoch(self) -> None:
+        """Start the pipeline afresh from the next frame (a take starts and ends one, so that it replays
+        exactly offline): what it holds drains into :attr:`tail`, paced out by the hub, so the output stays
+        continuous in time; the rate is kept. Frames held to measure the rate are kept too."""
+        if self.pipeline is not None:
+            self._end_epoch("rebuild")
+
     def take_tail(self) -> list[tuple[Frame, int]]:
         tail, self.tail = self.tail, []
         return tail

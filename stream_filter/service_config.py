@@ -1,5 +1,5 @@
-"""The service's own configuration tables — ``[service]``, ``[vmc]``, ``[mqtt]``, ``[http]``, ``[control]``
-— with defaults and validation that names the key, the value and what is allowed (the filter tables live
+"""The service's own configuration tables — ``[service]``, ``[vmc]``, ``[mqtt]``, ``[http]``, ``[control]``,
+``[record]`` and ``[show]`` — with defaults and validation that names the key, the value and what is allowed (the filter tables live
 in config.py), and the access rule that spans them: a service that binds anything beyond loopback must
 have a token."""
 
@@ -239,6 +239,24 @@ def _pem_file(v: Any, key: str) -> Any:
     return str(path)
 
 
+def _folder(v: Any, key: str) -> Any:
+    """A folder path (relative to the working directory, or absolute); it need not exist yet (it is made
+    when first written to, and a folder that cannot be made is a recording error, not a startup one)."""
+    if not isinstance(v, str) or not v.strip() or "\x00" in v or len(v.encode("utf-8", "replace")) > 4096:
+        raise ConfigError(key, v if not isinstance(v, str) else v[:64],
+                          'a folder path such as "takes" or "/var/lib/stream-filter/takes" (no NUL, at most 4096 bytes)')
+    return v
+
+
+def _bypassed(v: Any, key: str) -> Any:
+    """Performers that start bypassed (raw out): ids, or "*" for every performer."""
+    items = [v] if isinstance(v, str) else v
+    if not isinstance(items, list) or not all(isinstance(x, str) and (x == "*" or performer_id_ok(x)) for x in items):
+        raise ConfigError(key, v, f'a list of performer ids (1 to {MAX_PERFORMER_ID_BYTES} bytes) or "*", '
+                          'e.g. ["alice", "*"]')
+    return list(items)
+
+
 def _optional_endpoint(default_host: str) -> Callable[[Any, str], Any]:
     def check(v: Any, key: str) -> Any:
         if v in ("", None, False):
@@ -324,6 +342,18 @@ SECTIONS: dict[str, dict[str, Spec]] = {
         "osc_allow": ([], _hosts),
         "osc_prefix": ("/stream_filter", _osc_prefix),
         "rate_limit": (1000, _number(0, 1_000_000, integer=True)),  # OSC control messages/s per source
+    },
+    "record": {
+        # takes: one folder per take under dir, files <performer>_<raw|styled>_<UTC>.bvh (README, CONTROL.md)
+        "dir": ("takes", _folder),
+        # frames waiting for the writer thread (all performers); a full queue ends the take as incomplete
+        "queue": (8192, _number(16, 1_000_000, integer=True)),
+        "flush_s": (1.0, _number(0.05, 60)),  # written to the file system at least this often
+        "precision": (6, _number(1, 17, integer=True)),  # decimals of the styled file (raw: round-trip)
+    },
+    "show": {
+        "dir": ("shows", _folder),  # where {"op": "save"} writes show files
+        "bypass": ([], _bypassed),  # performers that start bypassed ("*": all); a saved show writes this
     },
 }
 

@@ -113,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "as recalibrate does live; default: the first frame filtered")
     ap.add_argument("--performer", metavar="ID", help="use this performer's overrides from the config")
     ap.add_argument("--precision", type=int, default=6, help="decimals written per channel (default 6)")
+    ap.add_argument("--take", metavar="TAKE.json",
+                    help="replay a recorded take exactly: its rate, neutral pose, frame times and the live changes "
+                         "at their frames (the sidecar beside the raw file); --config defaults to the take's show file")
     ap.add_argument("--no-progress", action="store_true", help="never show a progress bar")
 
     cp = sub.add_parser("check-config", help="validate a configuration and show the chain it builds")
@@ -209,6 +212,8 @@ def _cmd_apply(args: argparse.Namespace) -> int:
         raise UsageError(f"--precision {args.precision} is not valid: a whole number of decimals from 0 to "
                          f"{MAX_PRECISION}")
     _check_output(args.output)
+    if args.take:
+        return _apply_take(args)
     _check_config_args(args.config, args.preset)
     cfg = load_config(args.config, args.preset, args.sets)
     chain = cfg.chain_for(args.performer) if args.performer else cfg.chain
@@ -247,6 +252,45 @@ def _cmd_apply(args: argparse.Namespace) -> int:
         from stream_filter.docgen.quality import apply_report
 
         print(apply_report(clip, out, result, chain))
+    return 0
+
+
+def _apply_take(args: argparse.Namespace) -> int:
+    from stream_filter.offline.apply import apply_take
+    from stream_filter.offline.bvh import read_bvh, write_bvh
+    from stream_filter.take import TakeInfo
+
+    side = Path(args.take)
+    try:
+        info = TakeInfo.from_json(side.read_text())
+    except OSError as e:
+        raise InputError(f"cannot read the take {_shown(args.take)}: {e.strerror or e}") from None
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{_shown(args.take)} is not a take sidecar: {e}") from None
+    config = args.config or str(side.parent / info.show)
+    _check_config_args(config, args.preset)
+    cfg = load_config(config, args.preset, args.sets)
+    t0 = time.perf_counter()
+    clip = read_bvh(args.input, unit_m=info.unit_m)
+    times = None
+    times_path = side.parent / info.times
+    if times_path.is_file():
+        try:
+            times = [float(x) for x in times_path.read_text().split()]
+        except ValueError:
+            raise InputError(f"{_shown(str(times_path))} holds a value that is not a time") from None
+    out = apply_take(clip, cfg.chain, info.fps, changes=info.changes, neutral=info.neutral, curves=info.curves,
+                     bypass=info.bypass, times=times, convention=info.convention, up_axis=info.up_axis,
+                     joints=info.joints)
+    try:
+        write_bvh(args.output, out, precision=args.precision)
+    except OSError as e:
+        if Path(args.output).is_file():
+            with contextlib.suppress(OSError):
+                os.unlink(args.output)
+        raise OutputError(f"cannot write {_shown(args.output)}: {e.strerror or e}") from None
+    print(f"{args.input} -> {args.output}: {out.n_frames} frames, take {info.started_utc} of {info.performer} "
+          f"replayed with {len(info.changes)} live change(s), {time.perf_counter() - t0:.2f} s")
     return 0
 
 

@@ -36,6 +36,7 @@ from stream_filter.performer import State
 from stream_filter.synthetic import SyntheticPerformer
 
 from .access import Access, RedactTokens
+from .recorder import Recorder
 from .telemetry import CONTENT_TYPE, Telemetry
 from .webpage import SECURITY_HEADERS, StaticFiles
 
@@ -97,6 +98,10 @@ class Service:
         self.control_ws = ControlEndpoint(self.controller)
         control_cfg = config.section("control")
         self.osc_control = OscControl(self.controller, dict(control_cfg)) if control_cfg["osc_listen"] else None
+        show_cfg = config.section("show")
+        self.hub.global_bypass = "*" in show_cfg["bypass"]
+        self.hub.bypass_next = set(show_cfg["bypass"]) - {"*"}
+        self.recorder = Recorder(self.hub, self.controller, config.section("record"), show_cfg, clock)
         self.access = Access(http_cfg["token"], http_cfg["origins"], self.log, http_cfg["hosts"])
         self.http: HttpWsServer | None = None
         self.mqtt: MqttBridge | None = None
@@ -106,7 +111,7 @@ class Service:
             self.hub.sinks.append(self.mqtt)
         providers: dict[str, Any] = {"vmc_in": self.vmc_source, "vmc_out": self.vmc_sink, "ws_ingest": self.ingest,
                                      "ws_subscribers": self.subscribers, "control": self.controller.stats,
-                                     "access": self.access, "faults": self.faults}
+                                     "access": self.access, "faults": self.faults, "recorder": self.recorder}
         if self.mqtt is not None:
             providers["mqtt"] = self.mqtt
         if self.osc_control is not None:
@@ -299,6 +304,7 @@ class Service:
                 for lst in self.vmc_source.listeners:
                     tg.create_task(self.vmc_source.run(lst), name=f"vmc-listen-{lst.port}")
                 tg.create_task(self._ticker(), name="tick")
+                tg.create_task(self.recorder.run(), name="recorder")
                 every = float(self.config.section("service")["stats_s"])
                 if every:
                     tg.create_task(self._stats(every), name="stats")
@@ -318,6 +324,8 @@ class Service:
             await self._close()
 
     async def _close(self) -> None:
+        with contextlib.suppress(Exception):
+            await self.recorder.close()
         self.vmc_source.close()
         self.vmc_sink.close()
         if self.osc_control is not None:

@@ -89,6 +89,18 @@ FAMILIES: tuple[tuple[str, str, str, str, tuple[str, ...], Samples], ...] = (
      ("surface", "outcome"), _all),
     ("access", "stream_filter_http_refused", "counter", "HTTP requests and WebSocket upgrades refused (foreign "
      "Host, duplicated header, wrong origin, no token)", ("reason",), _all),
+    ("recorder", "stream_filter_recording", "gauge", "Takes being recorded now", (), _one("recording")),
+    ("recorder", "stream_filter_record_takes", "counter", "Takes recorded, by outcome (incomplete: frames "
+     "missing, a disk error or the writer fell behind)", ("outcome",),
+     lambda s: [(("complete",), s.get("takes_complete", 0)), (("incomplete",), s.get("takes_incomplete", 0))]),
+    ("recorder", "stream_filter_record_frames", "counter", "Frames handed to the take writer", ("stream",),
+     lambda s: [(("raw",), s.get("frames_raw", 0)), (("styled",), s.get("frames_styled", 0))]),
+    ("recorder", "stream_filter_record_dropped", "counter", "Frames that could not be queued for the take "
+     "writer (the disk fell behind)", (), _one("frames_dropped")),
+    ("recorder", "stream_filter_record_errors", "counter", "Recording errors by kind (disk_full, permission, "
+     "read_only, missing_folder, file_too_large, queue_full, io, writer)", ("kind",),
+     lambda s: [((k.split(":", 1)[1],), v) for k, v in sorted(s.items()) if k.startswith("error:")]),
+    ("recorder", "stream_filter_shows_saved", "counter", "Show files saved", (), _one("shows_saved")),
     ("faults", "stream_filter_internal_errors", "counter", "Unexpected exceptions caught at a fault boundary (the "
      "performer or connection was reset)", ("component",), _all),
 )

@@ -13,8 +13,9 @@ no live equivalent (ALGORITHMS.md §4):
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,12 +25,12 @@ from stream_filter.config import ChainConfig
 from stream_filter.errors import UsageError
 from stream_filter.filters.segments import sample_rows
 from stream_filter.pipeline import Pipeline
-from stream_filter.pose import FrameBlock
+from stream_filter.pose import FrameBlock, Layout
 
-from .bvh import BvhClip
+from .bvh import BvhClip, reorder
 
 __all__ = ["apply_frames", "apply_clip", "retime_offline", "source_times", "looks_like_tpose", "ApplyResult",
-           "neutral_frame"]
+           "neutral_frame", "apply_take"]
 
 F64 = NDArray[np.float64]
 
@@ -155,3 +156,61 @@ def apply_clip(
         src = source_times(clip.n_frames, clip.fps, float(timing["scale"]), timing["range"] or None)
         ref = clip.motion[np.rint(src).astype(np.intp)]
     return clip.with_frames(result.frames, ref_motion=ref), result
+
+
+def apply_take(clip: BvhClip, chain: ChainConfig, fps: float, *, changes: Sequence[Mapping[str, Any]] = (),
+               neutral: Sequence[float] | None = None, curves: int = 0, bypass: bool = False,
+               times: Sequence[float] | None = None, convention: str | None = None,
+               up_axis: int | None = None, joints: Sequence[str] | None = None) -> BvhClip:
+    """Replay a recorded take exactly as it went live (``apply --take``): the pipeline at the take's own
+    rate, started calibrated to its ``neutral`` pose (a live data row; its last ``curves`` blend-shape
+    columns, which a BVH does not hold, are left out), bypassed or not, with each live change applied
+    before the raw frame it took effect at (``{"frame": i, "params": {...}}``, ``{"frame": i, "bypass":
+    b}``, ``{"frame": i, "recalibrate": k}``), the capture ``times`` of the raw frames when recorded, and
+    flushed at the end as the take's end flushed it. No T-pose handling and no offline-only retiming: a
+    live take had neither. ``convention``, ``up_axis`` and the order of the ``joints``: the live skeleton's
+    (a BVH says neither and lists joints depth first): the pipeline runs on the joints as they were live."""
+    file_clip = clip
+    if joints is not None and tuple(joints) != clip.skeleton.names:
+        sk0, fr0 = reorder(clip.skeleton, clip.frames, joints)
+        assert fr0 is not None
+        clip = replace(clip, skeleton=sk0, frames=fr0)
+    sk = clip.skeleton
+    if (convention or sk.convention) != sk.convention or (up_axis if up_axis is not None else sk.up_axis) != sk.up_axis:
+        sk = replace(sk, convention=convention or sk.convention, up_axis=sk.up_axis if up_axis is None else up_axis)
+        clip = replace(clip, skeleton=sk, frames=FrameBlock(Layout(sk), clip.frames.meta, clip.frames.data))
+    frames = clip.frames
+    n = len(frames)
+    if times is not None and len(times) >= n:
+        frames = FrameBlock(frames.layout, frames.meta.copy(), frames.data)
+        frames.meta[:, 0] = np.asarray(times[:n], dtype=np.float64)
+    pipe = Pipeline(frames.layout.skeleton, chain, fps, frames.layout.aux_size)
+    if neutral is not None:
+        row = np.asarray(neutral, dtype=np.float64)
+        row = row[: len(row) - curves] if curves else row
+        if len(row) != frames.layout.width:
+            raise UsageError(f"the take's neutral pose has {len(row)} values, the skeleton {frames.layout.width}")
+        pipe.calibrate(row)
+    pipe.bypass = bypass
+    events = sorted(changes, key=lambda c: int(c["frame"]))
+    outs = []
+    at = 0
+    for ev in [*events, {"frame": n}]:
+        until = min(max(int(ev["frame"]), at), n)
+        if until > at:
+            outs.append(pipe.push_block(frames[at:until]))
+            at = until
+        if "params" in ev:
+            pipe.update(ev["params"])
+        if "bypass" in ev:
+            pipe.bypass = bool(ev["bypass"])
+        if "recalibrate" in ev and 0 <= int(ev["recalibrate"]) < n:
+            pipe.calibrate(frames.data[int(ev["recalibrate"])])
+    outs.append(pipe.flush())
+    out = FrameBlock.concat(frames.layout, outs)
+    out = FrameBlock(out.layout, out.meta.copy(), out.data)
+    out.meta[:, 0] = file_clip.frames.meta[: len(out), 0]
+    _, back = reorder(out.layout.skeleton, out, file_clip.skeleton.names)
+    assert back is not None
+    back = FrameBlock(file_clip.frames.layout, back.meta, back.data)
+    return file_clip.with_frames(back, ref_motion=file_clip.motion)

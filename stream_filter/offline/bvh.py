@@ -40,8 +40,9 @@ from stream_filter import quat as Q
 from stream_filter.errors import BVHError, FrameError
 from stream_filter.pose import FrameBlock, Layout, Skeleton
 
-__all__ = ["BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose", "MIN_FRAME_TIME",
-           "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION"]
+__all__ = ["file_order", "reorder", "BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose", "MIN_FRAME_TIME",
+           "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION", "FRAMES_WIDTH", "skeleton_clip", "stream_header",
+           "frames_field", "motion_text"]
 
 F64 = NDArray[np.float64]
 
@@ -492,3 +493,95 @@ def drop_tpose(clip: BvhClip) -> BvhClip:
     frames = FrameBlock(frames.layout, frames.meta.copy(), frames.data.copy())
     frames.meta[:, 0] -= clip.frame_time
     return replace(clip, motion=clip.motion[1:].copy(), frames=frames)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# streaming writer parts (the take recorder writes a file as frames come, see stream_filter.app.recorder)
+#: the width of the frame count in a streamed file's ``Frames:`` line: the count is rewritten in place as
+#: the file grows, so the line keeps its length (a reader splits on whitespace, padding is harmless)
+FRAMES_WIDTH = 12
+
+
+def file_order(skeleton: Skeleton) -> tuple[str, ...]:
+    """The joints in the order a BVH file lists them (depth first, children in index order)."""
+    children: dict[int, list[int]] = {}
+    for j, p in enumerate(skeleton.parents):
+        children.setdefault(p, []).append(j)
+    out: list[int] = []
+    todo = list(reversed(children.get(-1, [])))
+    while todo:
+        j = todo.pop()
+        out.append(j)
+        todo.extend(reversed(children.get(j, [])))
+    return tuple(skeleton.names[j] for j in out)
+
+
+def reorder(skeleton: Skeleton, frames: FrameBlock | None, names: Sequence[str]) -> tuple[Skeleton, FrameBlock | None]:
+    """The same skeleton (and frames) with its joints in the order ``names`` gives (every parent before its
+    children). Blend-shape columns are kept; only joint columns move."""
+    index = {n: i for i, n in enumerate(skeleton.names)}
+    perm = np.array([index[n] for n in names], dtype=np.intp)
+    if np.array_equal(perm, np.arange(len(perm))):
+        return skeleton, frames
+    where = np.empty_like(perm)
+    where[perm] = np.arange(len(perm))
+    parents = tuple(-1 if skeleton.parents[j] < 0 else int(where[skeleton.parents[j]]) for j in perm)
+    sk = replace(skeleton, names=tuple(names), parents=parents, offsets=skeleton.offsets[perm])
+    if frames is None:
+        return sk, None
+    lay = Layout(sk, frames.layout.aux_size)
+    old = frames.layout
+    data = frames.data.copy()
+    rot = lay.rot_view(data)
+    rot[:] = old.rot_view(frames.data)[:, perm]
+    if old.pos is not None and lay.pos is not None:
+        n = len(frames)
+        data[:, lay.pos] = frames.data[:, old.pos].reshape(n, -1, 3)[:, perm].reshape(n, -1)
+    return sk, FrameBlock(lay, frames.meta, data)
+
+
+def skeleton_clip(skeleton: Skeleton, fps: float) -> BvhClip:
+    """An empty clip (no frames) for a live skeleton at ``fps``, its joints in file order (:func:`file_order`:
+    reorder frames with :func:`reorder` before :func:`motion_text`; blend shapes are left out, a BVH has no
+    place for them): the root has position channels, every joint rotation channels in ZXY order (CMU's),
+    plus positions when the skeleton carries them. ``Frame Time`` is written with every digit (``repr``), so
+    a reader gets the rate back as close as a float allows."""
+    skeleton, _ = reorder(skeleton, None, file_order(skeleton))
+    n = skeleton.n_joints
+    rot = ("Zrotation", "Xrotation", "Yrotation")
+    pos = ("Xposition", "Yposition", "Zposition")
+    channels = tuple((pos + rot) if j == 0 or skeleton.has_positions else rot for j in range(n))
+    sk = Skeleton(skeleton.names, skeleton.parents, skeleton.offsets, (), skeleton.has_positions, skeleton.unit_m,
+                  skeleton.up_axis, "bvh")
+    ft = 1.0 / float(fps)
+    clip = BvhClip(sk, channels, (), ft, repr(ft), np.zeros((0, sum(len(c) for c in channels))),
+                   FrameBlock.empty(Layout(sk), 0))
+    return clip
+
+
+def stream_header(clip: BvhClip, n_frames: int = 0) -> tuple[str, int, int]:
+    """The text of a streamed file up to its motion rows, with ``Frames:`` padded to :data:`FRAMES_WIDTH`;
+    also where the count starts (a byte offset, for rewriting it in place) and its width."""
+    nl = clip.newline
+    lines = _hierarchy_text(clip) + ["MOTION"]
+    head = nl.join(lines) + nl + "Frames: "
+    at = len(head.encode("utf-8"))
+    text = head + frames_field(n_frames) + nl + f"Frame Time: {clip.frame_time_text}" + nl
+    return text, at, FRAMES_WIDTH
+
+
+def frames_field(n: int) -> str:
+    return str(int(n)).ljust(FRAMES_WIDTH)
+
+
+def motion_text(clip: BvhClip, frames: FrameBlock, ref_motion: F64 | None = None,
+                precision: int | None = None) -> tuple[str, F64]:
+    """Motion rows for ``frames`` (in ``clip``'s channel layout) as text, and the channel values. ``precision``
+    decimals, or ``None`` for round-trip values (17 significant digits: reading them back gives the same
+    floats). ``ref_motion`` picks each angle's Euler solution (see :meth:`BvhClip.with_frames`)."""
+    motion = _motion_from_frames(clip, frames, ref_motion) + 0.0
+    if not len(motion):
+        return "", motion
+    fmt = "%.17g" if precision is None else f"%.{precision}f"
+    row = " ".join([fmt] * motion.shape[1]) + clip.newline
+    return (row * len(motion)) % tuple(motion.ravel().tolist()), motion

@@ -149,15 +149,15 @@ def command_from_osc(address: str, args: Sequence[Any], prefix: str = "/stream_f
     parts = address[len(prefix) + 1 :].split("/")
     if len(parts) < 2 or not parts[0]:
         raise CommandError(f"address {address!r}: expected {prefix}/<performer|*>/<filter>/<param>, .../bypass, "
-                           ".../preset or .../recalibrate")
+                           ".../record, .../preset or .../recalibrate")
     who: str | None = None if parts[0] == "*" else parts[0]
     rest = parts[1:]
     first = args[0] if args else None
-    if rest == ["bypass"]:
+    if rest in (["bypass"], ["record"]):
         on = _switch(first) if args else None
         if on is None:
             raise CommandError(f"{address} needs 1/0, true/false or on/off")
-        return Command("bypass", who, on=on)
+        return Command(rest[0], who, on=on)
     if rest == ["recalibrate"] or (rest[0] == "preset" and len(rest) == 2):
         press = True if not args else _switch(first)
         if press is None:

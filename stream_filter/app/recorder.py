@@ -1,0 +1,758 @@
+"""The take recorder: raw input and stylised output of chosen performers, written as BVH off the event loop.
+
+Theory of operation
+-------------------
+The tap is cheap and never blocks: the hub's ``on_input`` callback and this sink's :meth:`Recorder.frames`
+copy the data row of each frame of a performer being recorded into a list (one dict look-up for everyone
+else). Every :data:`TICK_S` the recorder task packs what the lists hold into one batch and hands it to a
+bounded :class:`multiprocessing.Queue` with ``put_nowait``; a separate *writer process* turns rows into Euler
+angles, formats the text (the costly part: in a process of its own, so it holds neither this process's GIL
+nor its event loop) and writes the files. A full queue (a disk that cannot keep up) never waits: the frames
+of that batch are counted as dropped, each take in it is marked incomplete and stopped, and the reason is
+logged (at a limited rate) and shown in ``list`` (the operator page). A disk error in the writer (full,
+no permission, a folder that cannot be made) ends that take the same way, counted by kind in
+``stream_filter_record_errors_total``; nothing here raises into the service.
+
+A take is one pipeline epoch: starting it starts the performer's pipeline afresh (:meth:`Performer.new_epoch`:
+what the old one held drains out paced, so the output stays continuous in time) and stopping it drains the
+pipeline again, so the styled file holds exactly what ``apply --take`` computes from the raw file (the
+sidecar lists the live changes with their frame; :mod:`stream_filter.take`). Starting and stopping a take
+therefore restarts the filters' memory, as a sender restart does.
+
+Crash safety: the writer flushes every ``[record] flush_s`` and then rewrites the fixed-width ``Frames:``
+count in place, so a file is a valid BVH of everything flushed whatever happens next; the writer notices
+when the service is gone (even SIGKILLed), writes what it still has and closes the takes; a take left open
+by a writer that died too is repaired (count fixed, partial line cut) when the writer next starts.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import logging
+import multiprocessing as mp
+import os
+import queue
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from stream_filter.control import Command, CommandError, Controller, live_part
+from stream_filter.hub import Hub
+from stream_filter.logs import RateLimitedLog, get_logger
+from stream_filter.performer import Performer, State
+from stream_filter.pose import Frame, Skeleton
+from stream_filter.take import TakeInfo, file_stem, show_name, show_toml, take_files, take_show_toml, utc_stamp
+
+__all__ = ["Recorder", "TICK_S", "repair_takes"]
+
+log = get_logger("recorder")
+TICK_S = 0.05
+#: how long a stopped take waits for the pipeline's drained frames before it closes without them
+STOP_GRACE_S = 3.0
+_KINDS = {errno.ENOSPC: "disk_full", errno.EDQUOT: "disk_full", errno.EFBIG: "file_too_large",
+          errno.EACCES: "permission", errno.EPERM: "permission", errno.EROFS: "read_only",
+          errno.ENOENT: "missing_folder", errno.ENOTDIR: "missing_folder"}
+
+
+def error_kind(e: OSError) -> str:
+    return _KINDS.get(e.errno or 0, "io")
+
+
+def describe_error(e: OSError, what: str) -> str:
+    name = errno.errorcode.get(e.errno or 0, "")
+    text = {"disk_full": "the disk is full", "file_too_large": "the file is too large for this file system or "
+            "limit", "permission": "no permission", "read_only": "the file system is read-only",
+            "missing_folder": "the folder does not exist and cannot be made"}.get(error_kind(e), e.strerror or str(e))
+    return f"{text} ({name}) writing {what}" if name else f"{text} writing {what}"
+
+
+@dataclass
+class _Take:
+    tid: int
+    pid: str
+    stamp: str
+    folder: Path
+    files: dict[str, str]
+    started: float
+    state: str = "armed"  # armed (waiting for the new pipeline) → recording → stopping → closed
+    first_seq: int | None = None
+    last_raw_seq: int = -1
+    n_raw: int = 0
+    n_styled: int = 0
+    dropped: int = 0
+    raw_rows: list[Any] = field(default_factory=list)
+    raw_times: list[float] = field(default_factory=list)
+    styled_rows: list[Any] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+    opened: bool = False
+    open_op: tuple[Any, ...] | None = None
+    deadline: float = 0.0
+    reason: str = ""
+    complete: bool | None = None
+    failed: bool = False
+
+    def status(self, now: float) -> dict[str, Any]:
+        return {"performer": self.pid, "folder": str(self.folder), "files": [self.files["raw"], self.files["styled"]],
+                "state": self.state, "seconds": round(now - self.started, 1), "raw": self.n_raw,
+                "styled": self.n_styled, "dropped": self.dropped, "complete": self.complete, "reason": self.reason}
+
+
+class Recorder:
+    """The recorder: a hub sink and input tap, the ``record``/``save`` ops, a task, a stats provider."""
+
+    name = "recorder"
+
+    def __init__(self, hub: Hub, controller: Controller, settings: Mapping[str, Any], show: Mapping[str, Any],
+                 clock: Callable[[], float]) -> None:
+        self.hub = hub
+        self.controller = controller
+        self.dir = Path(settings["dir"])
+        self.show_dir = Path(show["dir"])
+        self.queue_size = int(settings["queue"])
+        self.flush_s = float(settings["flush_s"])
+        self.precision = int(settings["precision"])
+        self.clock = clock
+        self.log = RateLimitedLog(log, clock)
+        self.active: dict[str, _Take] = {}
+        self.finished: dict[str, dict[str, Any]] = {}
+        self.closing: list[_Take] = []
+        self.all_on = False
+        self._next_id = 1
+        self._proc: Any = None
+        self._q: Any = None
+        self._status: Any = None
+        self._retry: list[tuple[Any, ...]] = []
+        self.shows: dict[str, Any] = {}
+        self.counts: dict[str, int] = {"takes_started": 0, "takes_complete": 0, "takes_incomplete": 0,
+                                       "frames_raw": 0, "frames_styled": 0, "frames_dropped": 0, "shows_saved": 0}
+        self.errors: dict[str, int] = {}
+        hub.on_input.append(self.tap)
+        hub.sinks.append(self)
+        controller.handlers["record"] = self.command
+        controller.handlers["save"] = self.save
+        controller.listeners.append(self.noted)
+        controller.list_extras["recording"] = self.status
+
+    # -- the writer process ---------------------------------------------------------------------------------
+    def _writer(self) -> bool:
+        if self._proc is not None and self._proc.is_alive():
+            return True
+        if self._proc is not None:  # it died: whatever it had is lost, the takes end
+            self._writer_died()
+        ctx = mp.get_context("spawn")
+        self._q = ctx.Queue(self.queue_size)
+        self._status = ctx.Queue()
+        self._proc = ctx.Process(target=writer_main, name="stream-filter-recorder", daemon=True,
+                                 args=(self._q, self._status, os.getpid(), str(self.dir), self.flush_s,
+                                       self.precision))
+        try:
+            self._proc.start()
+        except OSError as e:
+            self._proc = None
+            self.log.warn("recorder", "writer", f"cannot start the writer process: {e}")
+            return False
+        return True
+
+    def _writer_died(self) -> None:
+        for t in list(self.active.values()) + self.closing:
+            self._fail(t, "the writer process exited", "writer")
+        self.closing = []
+        self._proc = None
+        self._retry = []
+
+    def _send(self, op: tuple[Any, ...]) -> bool:
+        try:
+            self._q.put_nowait(op)
+            return True
+        except queue.Full:
+            return False
+        except (ValueError, OSError, AssertionError):  # the queue is closed
+            return False
+
+    # -- control --------------------------------------------------------------------------------------------
+    def command(self, cmd: Command) -> dict[str, Any]:
+        assert cmd.on is not None
+        if cmd.performer is None:
+            targets = list(self.hub.performers.values())
+            self.all_on = cmd.on
+        else:
+            p = self.hub.performers.get(cmd.performer)
+            if p is None:
+                raise CommandError(f"no performer {cmd.performer!r}; known: " + ", ".join(sorted(self.hub.performers)))
+            targets = [p]
+        done = []
+        if cmd.on:
+            if not self._writer():
+                raise CommandError("the recorder's writer process could not be started (see the log)")
+            for p in targets:
+                if p.pid not in self.active and p.state is not State.GONE:
+                    self._arm(p)
+                    done.append(p.pid)
+        else:
+            for p in targets:
+                t = self.active.get(p.pid)
+                if t is not None:
+                    self._stop(t, p, "stopped")
+                    done.append(p.pid)
+        return {"record": cmd.on, "performer": cmd.performer or "*", "performers": done, "dir": str(self.dir)}
+
+    def _arm(self, p: Performer, at_build: bool = False) -> _Take:
+        stamp = utc_stamp()
+        t = _Take(self._next_id, p.pid, stamp, self.dir / f"{stamp}_{file_stem(p.pid)}", take_files(p.pid, stamp),
+                  self.clock())
+        self._next_id += 1
+        self.active[p.pid] = t
+        self.finished.pop(p.pid, None)
+        self.counts["takes_started"] += 1
+        if at_build:  # called from the pipeline's build: the frames it holds are this take's start
+            held = list(zip(p._held[:-1], list(p._seqs)[:-1], strict=False))
+            self._record_held(t, held)
+            self._opened(t, p)
+        elif p.pipeline is not None:
+            p.new_epoch()  # the take starts a fresh pipeline at the next frame (the module docstring)
+        else:
+            self._record_held(t, list(zip(p._held, list(p._seqs), strict=False)))
+        log.info("take %s: recording performer %s into %s", stamp, p.pid, t.folder)
+        return t
+
+    def _record_held(self, t: _Take, held: list[tuple[Frame, int]]) -> None:
+        for f, seq in held:
+            self._raw(t, f, seq)
+
+    def _stop(self, t: _Take, p: Performer | None, reason: str) -> None:
+        """No more raw frames; the styled ones up to the last raw frame still come (drained)."""
+        if t.state in ("stopping", "closed"):
+            return
+        if t.state == "armed" or t.n_raw == 0:
+            t.reason = reason
+            self._finish(t)
+            return
+        t.state = "stopping"
+        t.reason = reason
+        t.deadline = self.clock() + STOP_GRACE_S + (p.lookahead_ms / 1000.0 if p is not None else 0.0)
+        if p is not None and p.state is not State.STALE:
+            p.new_epoch()
+        if t.n_styled >= t.n_raw:
+            self._finish(t)
+
+    def _finish(self, t: _Take) -> None:
+        if t.state == "closed":
+            return
+        t.state = "closed"
+        if self.active.get(t.pid) is t:
+            del self.active[t.pid]
+        t.complete = (not t.failed and t.dropped == 0 and t.n_styled == t.n_raw and t.n_raw > 0)
+        self.counts["takes_complete" if t.complete else "takes_incomplete"] += 1
+        if t.opened or t.raw_rows or t.styled_rows:
+            self.closing.append(t)
+        self.finished[t.pid] = t.status(self.clock())
+        lvl = logging.INFO if t.complete else logging.WARNING
+        log.log(lvl, "take %s of %s: %s, %d raw and %d styled frames%s (%s)", t.stamp, t.pid,
+                "complete" if t.complete else "INCOMPLETE", t.n_raw, t.n_styled,
+                f", {t.dropped} dropped" if t.dropped else "", t.reason or "stopped")
+
+    def _fail(self, t: _Take, reason: str, kind: str) -> None:
+        t.failed = True
+        self.errors[kind] = self.errors.get(kind, 0) + 1
+        self.log.warn(f"take {t.stamp}", kind, f"recording of {t.pid} stopped: {reason}")
+        t.reason = reason
+        t.raw_rows, t.raw_times, t.styled_rows = [], [], []
+        if t.state != "closed":
+            self._finish(t)
+        self.finished[t.pid] = t.status(self.clock())
+
+    def save(self, cmd: Command) -> dict[str, Any]:
+        stamp = utc_stamp()
+        name = show_name(cmd.name, stamp)
+        text = show_toml(self.hub, stamp)
+        path = self.show_dir / name
+        if not self._writer() or not self._send(("save", str(path), text)):
+            raise CommandError("the recorder's writer is not available (or its queue is full); nothing saved")
+        self.shows[str(path)] = {"file": str(path), "state": "saving"}
+        return {"saved": str(path), "file": name}
+
+    def noted(self, cmd: Command, result: dict[str, Any]) -> None:
+        """A command was carried out: a live change to a performer being recorded goes in its take, at the
+        raw frame it takes effect at (the next one in)."""
+        try:
+            if cmd.op not in ("set", "preset", "bypass", "recalibrate"):
+                return
+            for pid, t in list(self.active.items()):
+                if t.state != "recording" or (cmd.performer is not None and cmd.performer != pid):
+                    continue
+                p = self.hub.performers.get(pid)
+                if p is None:
+                    continue
+                ev: dict[str, Any] = {"frame": t.n_raw}
+                if cmd.op == "set" and pid in result.get("performers", ()):
+                    ev["params"] = result["applied"]
+                elif cmd.op == "preset" and pid in result.get("performers", ()) and pid not in result["rebuilt"]:
+                    ev["params"] = live_part(p.chain)
+                elif cmd.op == "bypass":
+                    ev["bypass"] = bool(cmd.on)
+                elif cmd.op == "recalibrate" and pid in result.get("recalibrated", ()):
+                    ev["recalibrate"] = t.n_raw - 1
+                else:
+                    continue
+                t.events.append(ev)
+        except Exception as e:  # never into the controller
+            self.hub.faults.record("recorder", e, "noting a live change")
+
+    # -- the tap (hot path) -----------------------------------------------------------------------------------
+    def tap(self, p: Performer, frame: Frame) -> None:
+        t = self.active.get(p.pid)
+        if t is None or t.state not in ("armed", "recording"):
+            return
+        self._raw(t, frame, p.last_seq)
+
+    def _raw(self, t: _Take, frame: Frame, seq: int) -> None:
+        if t.first_seq is None:
+            t.first_seq = seq
+        t.raw_rows.append(frame.data.copy())
+        t.raw_times.append(float(frame.meta[0]))
+        t.last_raw_seq = seq
+        t.n_raw += 1
+
+    # -- the sink --------------------------------------------------------------------------------------------
+    def hello(self, performer: Performer) -> None:
+        t = self.active.get(performer.pid)
+        if t is None:
+            if self.all_on and performer.state is not State.GONE:
+                self._arm(performer, at_build=True)
+            return
+        if t.state == "armed":
+            self._opened(t, performer)
+        elif t.state == "recording":
+            self._stop(t, None, "the performer's pipeline was rebuilt (new skeleton, a sender restart or a "
+                                "structural preset change)")
+
+    def _opened(self, t: _Take, p: Performer) -> None:
+        """The take's pipeline is built: its settings are the take's (show file and sidecar)."""
+        assert p.layout is not None and p.pipeline is not None
+        t.state = "recording"
+        sk = p.layout.skeleton
+        info = TakeInfo(p.pid, t.stamp, float(p.pipeline.fps), float(sk.unit_m), t.files["show"], t.files["raw"],
+                        t.files["styled"], t.files["times"], preset=p.preset, convention=sk.convention,
+                        up_axis=int(sk.up_axis), joints=list(sk.names),
+                        neutral=None if p.neutral_row is None else [float(x) for x in p.neutral_row],
+                        curves=p.layout.n_curves, bypass=bool(p.bypass))
+        if p.live.changes:
+            info.changes.append({"frame": 0, "params": {f: dict(v) for f, v in p.live.changes.items()}})
+        show = take_show_toml(p.live, p.preset, t.stamp)
+        t.open_op = ("open", t.tid, str(t.folder), t.files, sk, p.layout.aux_size, float(p.pipeline.fps), show,
+                     info.__dict__)
+
+    def frames(self, performer: Performer, frames: list[Frame], seqs: list[int]) -> None:
+        t = self.active.get(performer.pid)
+        if t is None or t.first_seq is None or t.state == "armed":
+            return
+        last = t.last_raw_seq if t.state == "stopping" else None
+        for f, s in zip(frames, seqs, strict=False):
+            if s < t.first_seq or (last is not None and s > last):
+                continue
+            t.styled_rows.append(f.data.copy())
+            t.n_styled += 1
+        if t.state == "stopping" and t.n_styled >= t.n_raw:
+            self._finish(t)
+
+    def gone(self, performer: Performer) -> None:
+        t = self.active.get(performer.pid)
+        if t is not None:
+            t.reason = t.reason or "the performer went away"
+            self._finish(t)
+
+    def reset(self, performer: Performer) -> None:
+        t = self.active.get(performer.pid)
+        if t is not None:
+            self._fail(t, "an internal error in the recorder (logged)", "internal")
+
+    # -- the task ---------------------------------------------------------------------------------------------
+    async def run(self) -> None:
+        while True:
+            await asyncio.sleep(TICK_S)
+            try:
+                self.tick()
+            except Exception as e:
+                self.hub.faults.record("recorder", e, "tick")
+
+    def tick(self) -> None:
+        now = self.clock()
+        for pid, t in list(self.active.items()):
+            p = self.hub.performers.get(pid)
+            if t.state == "recording" and (p is None or p.state is State.STALE):
+                self._stop(t, p, "the performer went quiet")
+            elif t.state == "stopping" and now >= t.deadline:
+                t.reason += "; the pipeline's last frames did not come"
+                self._finish(t)
+        if self._proc is None:
+            return
+        if not self._proc.is_alive():
+            self._writer_died()
+            return
+        self._read_status()
+        batch: list[tuple[Any, ...]] = []
+        takes = [t for t in self.active.values() if t.open_op is not None or t.opened] + self.closing
+        for t in takes:
+            if t.open_op is not None:
+                batch.append(t.open_op)
+                t.open_op = None
+                t.opened = True
+            if not t.opened or t.failed:
+                continue
+            if t.raw_rows or t.styled_rows:
+                raw = np.stack(t.raw_rows) if t.raw_rows else None
+                styled = np.stack(t.styled_rows) if t.styled_rows else None
+                batch.append(("rows", t.tid, raw, np.asarray(t.raw_times), styled))
+                self.counts["frames_raw"] += len(t.raw_rows)
+                self.counts["frames_styled"] += len(t.styled_rows)
+                t.raw_rows, t.raw_times, t.styled_rows = [], [], []
+            if t.events:
+                batch.append(("events", t.tid, t.events))
+                t.events = []
+        for t in self.closing:
+            if t.opened:
+                batch.append(("close", t.tid, bool(t.complete), t.reason, t.dropped))
+        self.closing = []
+        if self._retry:
+            if not self._send(("batch", self._retry)):
+                return
+            self._retry = []
+        if not batch:
+            return
+        if self._send(("batch", batch)):
+            return
+        # the writer is behind: these frames are lost; their takes end, their closes retry next tick
+        for op in batch:
+            if op[0] == "rows":
+                t = self._by_tid(op[1])
+                n = max(0 if op[2] is None else len(op[2]), 0 if op[4] is None else len(op[4]))
+                self.counts["frames_dropped"] += n
+                if t is not None:
+                    t.dropped += n
+                    self.errors["queue_full"] = self.errors.get("queue_full", 0) + 1
+                    self.log.warn(f"take {t.stamp}", "queue full", f"recording of {t.pid} stopped: the writer "
+                                  f"fell behind (disk too slow?): {t.dropped} frames not written")
+                    t.reason = f"the writer fell behind (disk too slow?): {t.dropped} frames not written"
+                    t.failed = True
+                    self._finish(t)
+                    self.finished[t.pid] = t.status(self.clock())
+        self._retry = [op for op in batch if op[0] in ("open", "close", "save")]
+        for t in self.closing:
+            self._retry.append(("close", t.tid, False, t.reason, t.dropped))
+        self.closing = []
+
+    def _by_tid(self, tid: int) -> _Take | None:
+        for t in self.active.values():
+            if t.tid == tid:
+                return t
+        return None
+
+    def _read_status(self) -> None:
+        for _ in range(1000):
+            try:
+                msg = self._status.get_nowait()
+            except queue.Empty:
+                return
+            except (OSError, ValueError, EOFError):
+                return
+            kind = msg[0]
+            if kind == "error":
+                _, tid, reason, what = msg
+                t = self._by_tid(tid)
+                if t is not None:
+                    self._fail(t, reason, what)
+                else:
+                    self.errors[what] = self.errors.get(what, 0) + 1
+                    self.log.warn("recorder", what, reason)
+                    for pid, st in self.finished.items():
+                        if st.get("tid") == tid:
+                            self.finished[pid] = {**st, "complete": False, "reason": reason}
+            elif kind == "saved":
+                self.counts["shows_saved"] += 1
+                self.shows[msg[1]] = {"file": msg[1], "state": "saved"}
+                log.info("show saved to %s", msg[1])
+            elif kind == "save_error":
+                self.errors[msg[3]] = self.errors.get(msg[3], 0) + 1
+                self.shows[msg[1]] = {"file": msg[1], "state": "failed", "reason": msg[2]}
+                self.log.warn("recorder", "save", msg[2])
+            elif kind == "repaired":
+                log.warning("take file %s was left open (the service stopped during a take): repaired, %d frames",
+                            msg[1], msg[2])
+            elif kind == "closed":
+                pass
+
+    def status(self) -> dict[str, Any]:
+        now = self.clock()
+        return {"all": self.all_on, "dir": str(self.dir), "takes": {pid: t.status(now) for pid, t in self.active.items()},
+                "last": dict(self.finished), "shows": list(self.shows.values())[-5:],
+                "errors": dict(self.errors)}
+
+    def stats(self) -> dict[str, int]:
+        out = dict(self.counts)
+        out["recording"] = len(self.active)
+        for k, v in self.errors.items():
+            out[f"error:{k}"] = v
+        return out
+
+    async def close(self) -> None:
+        """Stop every take (their files are closed whole) and end the writer process."""
+        for t in list(self.active.values()):
+            t.reason = t.reason or "the service stopped"
+            self._finish(t)
+        if self._proc is None:
+            return
+        with contextlib.suppress(Exception):
+            self.tick()
+            for _ in range(40):
+                if not self._retry:
+                    break
+                await asyncio.sleep(TICK_S)
+                self.tick()
+            self._send(("quit",))
+            await asyncio.to_thread(self._proc.join, 10.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+
+
+# -- the writer process -----------------------------------------------------------------------------------------
+class _File:
+    def __init__(self, path: Path, header: str = "", count_at: int = -1) -> None:
+        self.path = path
+        self.f = open(path, "w", newline="", buffering=1 << 16)  # noqa: SIM115 - held for the take's life
+        self.count_at = count_at
+        self.n = 0
+        if header:
+            self.f.write(header)
+
+    def flush(self) -> None:
+        from stream_filter.offline.bvh import frames_field
+
+        self.f.flush()
+        if self.count_at >= 0:
+            os.pwrite(self.f.fileno(), frames_field(self.n).encode(), self.count_at)
+
+    def close(self) -> None:
+        try:
+            self.flush()
+        finally:
+            self.f.close()
+
+
+class _WTake:
+    def __init__(self, tid: int, folder: Path, files: dict[str, str], skeleton: Skeleton, aux: int, fps: float,
+                 show: str, info: dict[str, Any], precision: int) -> None:
+        from stream_filter.offline.bvh import file_order, skeleton_clip, stream_header
+        from stream_filter.pose import Layout
+
+        self.tid = tid
+        self.folder = folder
+        self.names = files
+        self.info = info
+        self.precision = precision
+        self.clip = skeleton_clip(skeleton, fps)
+        self.layout = Layout(skeleton, aux)
+        self.skeleton = skeleton
+        self.order = file_order(skeleton)
+        self.ref: list[Any] = []  # raw channel rows not yet matched by a styled row (the Euler references)
+        self.dirty = True
+        self.files: dict[str, _File] = {}
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / files["show"]).write_text(show)
+        self.write_info()
+        header, at, _ = stream_header(self.clip)
+        for k in ("raw", "styled"):
+            self.files[k] = _File(folder / files[k], header, at)
+        self.files["times"] = _File(folder / files["times"])
+
+    def write_info(self) -> None:
+        tmp = self.folder / (self.names["take"] + ".tmp")
+        tmp.write_text(TakeInfo(**self.info).to_json())
+        os.replace(tmp, self.folder / self.names["take"])
+        self.dirty = False
+
+    def block(self, rows: Any) -> Any:
+        from stream_filter.offline.bvh import reorder
+        from stream_filter.pose import FrameBlock
+
+        _, out = reorder(self.skeleton, FrameBlock(self.layout, np.zeros((len(rows), self.layout.meta_width)), rows),
+                         self.order)
+        return out
+
+    def rows(self, raw: Any, times: Any, styled: Any) -> None:
+        from stream_filter.offline.bvh import motion_text
+
+        if raw is not None and len(raw):
+            text, motion = motion_text(self.clip, self.block(raw))
+            self.files["raw"].f.write(text)
+            self.files["raw"].n += len(raw)
+            self.files["times"].f.write("".join(f"{t!r}\n" for t in times.tolist()))
+            self.ref.extend(motion)
+        if styled is not None and len(styled):
+            k = min(len(styled), len(self.ref))
+            styled = styled[:k]
+            ref = np.stack(self.ref[:k]) if k else None
+            del self.ref[:k]
+            if k:
+                text, _ = motion_text(self.clip, self.block(styled), ref, self.precision)
+                self.files["styled"].f.write(text)
+                self.files["styled"].n += k
+        self.info["frames"] = {"raw": self.files["raw"].n, "styled": self.files["styled"].n}
+
+    def flush(self) -> None:
+        for f in self.files.values():
+            f.flush()
+        if self.dirty:
+            self.write_info()
+
+    def close(self, complete: bool | None, reason: str, dropped: int) -> None:
+        self.info["frames"] = {"raw": self.files["raw"].n, "styled": self.files["styled"].n}
+        self.info["complete"] = complete
+        self.info["reason"] = reason
+        self.info["dropped"] = dropped
+        for f in self.files.values():
+            f.close()
+        self.write_info()
+
+
+def _report(status: Any, *msg: Any) -> None:
+    with contextlib.suppress(Exception):
+        status.put_nowait(msg)
+
+
+def writer_main(q: Any, status: Any, parent: int, folder: str, flush_s: float, precision: int) -> None:
+    """The writer process: batches in, files out (see the module docstring). Never raises."""
+    import signal
+    import time
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service stops it (Ctrl-C reaches the whole group)
+    takes: dict[int, _WTake] = {}
+    dead: set[int] = set()
+    for path, n in repair_takes(Path(folder)):
+        _report(status, "repaired", str(path), n)
+    next_flush = time.monotonic() + flush_s
+
+    def fail(tid: int, e: OSError, what: str) -> None:
+        t = takes.pop(tid, None)
+        dead.add(tid)
+        _report(status, "error", tid, describe_error(e, what), error_kind(e))
+        if t is not None:
+            for f in t.files.values():
+                with contextlib.suppress(Exception):
+                    f.f.close()
+
+    def handle(op: tuple[Any, ...]) -> bool:
+        kind = op[0]
+        if kind == "quit":
+            return False
+        if kind == "batch":
+            for sub in op[1]:
+                handle(sub)
+            return True
+        if kind == "save":
+            path = Path(op[1])
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_name(path.name + ".tmp")
+                tmp.write_text(op[2])
+                os.replace(tmp, path)
+                _report(status, "saved", str(path))
+            except OSError as e:
+                _report(status, "save_error", str(path), describe_error(e, str(path)), error_kind(e))
+            return True
+        tid = op[1]
+        if tid in dead:
+            return True
+        try:
+            if kind == "open":
+                _, _, fold, files, sk, aux, fps, show, info = op
+                takes[tid] = _WTake(tid, Path(fold), files, sk, aux, fps, show, dict(info), precision)
+            elif kind == "rows" and tid in takes:
+                takes[tid].rows(op[2], op[3], op[4])
+            elif kind == "events" and tid in takes:
+                takes[tid].info["changes"].extend(op[2])
+                takes[tid].dirty = True
+            elif kind == "close" and tid in takes:
+                takes.pop(tid).close(op[2], op[3], op[4])
+                _report(status, "closed", tid)
+        except OSError as e:
+            fail(tid, e, str(op[2]) if kind == "open" else str(takes[tid].folder) if tid in takes else "the take")
+        return True
+
+    running = True
+    while running:
+        try:
+            op = q.get(timeout=min(flush_s, 0.25))
+        except queue.Empty:
+            op = None
+        except (EOFError, OSError):
+            break
+        if op is not None:
+            running = handle(op)
+        if os.getppid() != parent:  # the service is gone (killed): write what is queued, close, leave
+            while True:
+                try:
+                    op = q.get(timeout=0.2)
+                except Exception:
+                    break
+                if not handle(op):
+                    break
+            break
+        if time.monotonic() >= next_flush or not running:
+            next_flush = time.monotonic() + flush_s
+            for tid, t in list(takes.items()):
+                try:
+                    t.flush()
+                except OSError as e:
+                    fail(tid, e, str(t.folder))
+    for tid, t in list(takes.items()):
+        try:
+            t.close(False, "the service stopped without closing the take", 0)
+        except OSError as e:
+            fail(tid, e, str(t.folder))
+
+
+def repair_takes(folder: Path) -> list[tuple[Path, int]]:
+    """Takes left open (sidecar ``complete`` still null: the service and its writer died during the take):
+    cut a partial last line, set ``Frames:`` to the rows there are, mark the take incomplete."""
+    from stream_filter.offline.bvh import frames_field
+
+    out: list[tuple[Path, int]] = []
+    try:
+        sidecars = sorted(folder.glob("*/*.take.json"))
+    except OSError:
+        return out
+    for side in sidecars:
+        try:
+            info = TakeInfo.from_json(side.read_text())
+            if info.complete is not None:
+                continue
+            counts = {}
+            for key in ("raw", "styled"):
+                path = side.parent / getattr(info, key)
+                data = path.read_bytes()
+                head = data.find(b"Frame Time:")
+                body_at = data.find(b"\n", head) + 1
+                at = data.find(b"Frames:")
+                if head < 0 or body_at <= 0 or at < 0:
+                    continue
+                end = data.rfind(b"\n") + 1
+                body = data[body_at:end]
+                n = body.count(b"\n")
+                with open(path, "r+b") as f:
+                    f.truncate(end)
+                    f.seek(at + len(b"Frames: "))
+                    f.write(frames_field(n).encode())
+                counts[key] = n
+                out.append((path, n))
+            info.frames = {"raw": counts.get("raw", 0), "styled": counts.get("styled", 0)}
+            info.complete = False
+            info.reason = "the service stopped during the take (repaired when the recorder next started)"
+            side.write_text(info.to_json())
+        except (OSError, ValueError, TypeError):
+            continue
+    return out
