@@ -138,3 +138,245 @@ def test_take_replays_exactly(tmp_path: Path) -> None:
     raw_vals = np.array(raw_rows, dtype=float)
     styled_vals = np.array(styled_rows, dtype=float)
     assert np.abs(raw_vals - styled_vals).max() > 1.0  # stylised, not a copy of the input
+
+
+def _start_demo(*args: str) -> tuple[subprocess.Popen[str], int]:
+    """``stream-filter demo`` (the synthetic performer, cartoony) in its own session, on ephemeral ports."""
+    import re
+    import time
+
+    from tests.netutil import EPHEMERAL
+
+    proc = subprocess.Popen([EXE, "demo", "--http", "127.0.0.1:0", *EPHEMERAL, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 30
+    seen = ""
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        seen += line
+        m = re.search(r"operator page http://127\.0\.0\.1:(\d+)/", line)
+        if m:
+            return proc, int(m.group(1))
+        if proc.poll() is not None:
+            break
+    proc.kill()
+    raise AssertionError(f"the demo did not start:\n{seen}")
+
+
+def test_sigkill_mid_take_leaves_readable_files(tmp_path: Path) -> None:
+    """SIGKILL the whole service (and its writer process) mid-take: both files parse, holding all but at
+    most the last second (flush_s = 0.5); the next recorder start repairs the count exactly."""
+    import os
+    import signal
+    import time
+
+    from stream_filter.app.recorder import repair_takes
+
+    rec = tmp_path / "takes"
+    proc, port = _start_demo("--set", f"record.dir={json.dumps(str(rec))}", "--set", "record.flush_s=0.5")
+    try:
+        async def start() -> None:
+            async def streaming() -> bool:
+                [r] = await control(port, {"op": "list"})
+                return any(p["id"] == "synthetic" and p["state"] == "streaming" for p in r["result"]["performers"])
+
+            for _ in range(200):
+                if await streaming():
+                    break
+                await asyncio.sleep(0.05)
+            [r] = await control(port, {"op": "record", "performer": "*", "on": True})
+            assert r["ok"] and r["result"]["performers"] == ["synthetic"], r
+
+        asyncio.run(start())
+        t0 = time.monotonic()
+        time.sleep(4.0)
+        os.killpg(proc.pid, signal.SIGKILL)
+        elapsed = time.monotonic() - t0
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    time.sleep(0.5)
+    side, info = take_of(rec, "synthetic")
+    assert info["complete"] is None  # nobody closed it
+    expect = (elapsed - 1.0 - 0.3) * 60.0  # all but the last second (and the start's look-ahead, 0.3 s)
+    counts = {}
+    for key in ("raw", "styled"):
+        n, ft, _, _ = read_motion(side.parent / info[key], strict=False)
+        assert abs(1.0 / ft - 60.0) < 1e-9
+        counts[key] = n
+        assert n >= expect, f"{key}: {n} frames after {elapsed:.1f} s, expected at least {expect:.0f}"
+    repaired = repair_takes(rec)
+    assert {p.name for p, _ in repaired} == {info["raw"], info["styled"]}
+    for key in ("raw", "styled"):
+        n, _, _, _ = read_motion(side.parent / info[key], strict=True)
+        assert n >= counts[key]
+    after = json.loads(side.read_text())
+    assert after["complete"] is False and "stopped during the take" in after["reason"]
+
+
+def _mount(where: Path, *opts: str) -> bool:
+    where.mkdir(parents=True, exist_ok=True)
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", ",".join(opts), "tmpfs", str(where)],
+                          capture_output=True).returncode == 0
+
+
+def _umount(where: Path) -> None:
+    subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+async def _record_into(folder: Path, seconds: float) -> tuple[dict[str, Any], dict[str, Any], dict[str, int]]:
+    """Record the synthetic performer into ``folder`` for ``seconds``: the take's status, the performer's
+    counters (before, after) from list."""
+    async with running_service("cartoony", extra={"record": {"dir": str(folder), "flush_s": 0.1}}) as svc:
+        src = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, svc.clock))
+        port = svc.endpoints["http"][1]
+        await eventually(lambda: "synthetic" in svc.hub.performers
+                         and svc.hub.performers["synthetic"].counters.frames_out > 0, 10, "stylised frames")
+        p = svc.hub.performers["synthetic"]
+        before = dict(p.counters.as_dict())
+        [r] = await control(port, {"op": "record", "performer": "synthetic", "on": True})
+        assert r["ok"], r
+        await eventually(lambda: "synthetic" in svc.recorder.finished, seconds + 10, "the take to end by itself")
+        await asyncio.sleep(seconds)
+        after = dict(p.counters.as_dict())
+        [lst] = await control(port, {"op": "list"})
+        metrics = svc.telemetry.exposition().decode()
+        src.cancel()
+        return lst["result"]["recording"]["last"]["synthetic"], {"before": before, "after": after,
+                                                                   "metrics": metrics}, svc.recorder.errors
+
+
+def _relayed_all(counters: dict[str, Any], seconds: float) -> None:
+    b, a = counters["before"], counters["after"]
+    assert a["dropped"] == b["dropped"] == 0
+    sent = a["frames_out"] - b["frames_out"]
+    received = a["frames_in"] - b["frames_in"]
+    # every frame that came in went out (the take's start drains the look-ahead: paced, none lost)
+    assert sent >= received - 30, (sent, received)
+    assert received >= seconds * 60 * 0.9
+
+
+def test_full_disk_take_incomplete_relay_unharmed(tmp_path: Path) -> None:
+    """A 64 KiB tmpfs fills within a second: ENOSPC ends the take, marked incomplete with the reason; the
+    relay goes on frame for frame. (Needs root to mount; without it RLIMIT_FSIZE gives EFBIG instead.)"""
+    where = tmp_path / "full"
+    if not _mount(where, "size=64k"):
+        pytest.skip("cannot mount a tmpfs here (not root); see test_file_size_limit_take_incomplete")
+    try:
+        status, counters, errors = asyncio.run(_record_into(where, 3.0))
+    finally:
+        _umount(where)
+    assert status["complete"] is False, status
+    assert "disk is full" in status["reason"] and "ENOSPC" in status["reason"], status
+    assert errors.get("disk_full", 0) >= 1
+    assert 'stream_filter_record_errors_total{kind="disk_full"}' in counters["metrics"]
+    _relayed_all(counters, 3.0)
+
+
+def test_read_only_folder_take_incomplete_relay_unharmed(tmp_path: Path) -> None:
+    """A read-only folder (a tmpfs mounted ro as root, where chmod does not stop writes; chmod 0555 otherwise)."""
+    import os
+
+    where = tmp_path / "ro"
+    mounted = os.geteuid() == 0 and _mount(where, "size=1m", "ro")
+    if not mounted:
+        where.mkdir()
+        where.chmod(0o555)
+    try:
+        status, counters, errors = asyncio.run(_record_into(where / "takes", 2.0))
+    finally:
+        if mounted:
+            _umount(where)
+        else:
+            where.chmod(0o755)
+    assert status["complete"] is False, status
+    assert ("read-only" in status["reason"] or "no permission" in status["reason"]), status
+    assert errors.get("read_only", 0) + errors.get("permission", 0) >= 1
+    _relayed_all(counters, 2.0)
+
+
+def test_show_file_brings_the_look_back(tmp_path: Path) -> None:
+    """Three parameters changed on two performers (and one bypassed), saved, restarted with --config that
+    file: the same parameters and bypass states; check-config accepts it; a name leaving the folder is refused."""
+    from stream_filter.app.service import Service
+    from stream_filter.config import load_config
+
+    shows = tmp_path / "shows"
+    over = {"vmc": {"listen": ["127.0.0.1:0"], "targets": []}, "http": {"listen": "127.0.0.1:0"},
+            "control": {"osc_listen": "127.0.0.1:0"}, "service": {"stats_s": 0}}
+
+    async def session(config: Any, changes: bool) -> tuple[dict[str, Any], dict[str, Any]]:
+        svc = Service(config)
+        task = asyncio.create_task(svc.run())
+        await svc.wait_ready(task, 10)
+        srcs = [asyncio.create_task(SyntheticSource(pid, 60.0).run(svc.hub, svc.clock)) for pid in ("alice", "bob")]
+        try:
+            port = svc.endpoints["http"][1]
+            await eventually(lambda: {"alice", "bob"} <= set(svc.hub.performers), 10, "both performers")
+            saved: dict[str, Any] = {}
+            if changes:
+                rs = await control(port,
+                                   {"op": "set", "performer": "alice", "params": {"exaggerate": {"amount": 2.1},
+                                                                                  "cartoon": {"strength": 1.25}}},
+                                   {"op": "set", "performer": "bob", "params": {"overlap": {"falloff": 0.5}}},
+                                   {"op": "bypass", "performer": "bob", "on": True},
+                                   {"op": "save", "name": "../escape"},
+                                   {"op": "save", "name": "rehearsal"})
+                assert all(r["ok"] for r in rs[:3]), rs
+                assert not rs[3]["ok"] and "plain file name" in rs[3]["error"], rs[3]
+                assert rs[4]["ok"], rs[4]
+                saved = rs[4]["result"]
+                await eventually(lambda: (shows / "rehearsal.toml").is_file(), 10, "the show file")
+            [lst, desc] = await control(port, {"op": "list"}, {"op": "describe"})
+            return {p["id"]: {"params": p["params"], "bypass": p["bypass"]}
+                    for p in lst["result"]["performers"]}, {"describe": desc["result"]["chain"], **saved}
+        finally:
+            for s in srcs:
+                s.cancel()
+            svc.stop()
+            await asyncio.wait_for(task, 10)
+
+    first, info = asyncio.run(session(load_config(preset="cartoony", extra={**over, "show": {"dir": str(shows)}}),
+                                      True))
+    assert not (tmp_path / "escape.toml").exists()
+    path = shows / "rehearsal.toml"
+    assert first["alice"]["params"]["exaggerate"]["amount"] == 2.1
+    assert first["bob"]["bypass"] is True and first["alice"]["bypass"] is False
+    res = subprocess.run([EXE, "check-config", str(path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "OK" in res.stdout, res.stdout + res.stderr
+    second, info2 = asyncio.run(session(load_config(path, extra=over), False))
+    assert second == first
+    assert info2["describe"] == info["describe"]
+    # and not by accident: a fresh cartoony service has other values
+    third, _ = asyncio.run(session(load_config(preset="cartoony", extra=over), False))
+    assert third["alice"]["params"] != first["alice"]["params"] and third["bob"]["bypass"] is False
+
+
+def test_osc_record_starts_and_stops_a_take(tmp_path: Path) -> None:
+    """/stream_filter/*/record 1, then 0, over UDP: a complete take of the synthetic performer."""
+    import socket
+
+    from protocols.osc.codec import encode_message
+
+    rec = tmp_path / "takes"
+
+    async def main() -> dict[str, Any]:
+        async with running_service("cartoony", extra={"record": {"dir": str(rec)}}) as svc:
+            src = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, svc.clock))
+            await eventually(lambda: "synthetic" in svc.hub.performers
+                             and svc.hub.performers["synthetic"].pipeline is not None, 10, "the performer")
+            host, port = svc.endpoints["osc_control"]
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.sendto(encode_message("/stream_filter/*/record", [1]), (host, port))
+            await eventually(lambda: "synthetic" in svc.recorder.active, 5, "recording")
+            await asyncio.sleep(1.5)
+            sock.sendto(encode_message("/stream_filter/*/record", [0]), (host, port))
+            _, info = await wait_closed(rec, "synthetic")
+            sock.close()
+            src.cancel()
+            return info
+
+    info = asyncio.run(main())
+    assert info["complete"] is True and info["frames"]["raw"] == info["frames"]["styled"] >= 60
