@@ -1,7 +1,7 @@
-"""The service's own configuration tables — ``[service]``, ``[vmc]``, ``[mqtt]``, ``[http]``, ``[control]``,
-``[record]`` and ``[show]`` — with defaults and validation that names the key, the value and what is allowed (the filter tables live
-in config.py), and the access rule that spans them: a service that binds anything beyond loopback must
-have a token."""
+"""The service's own configuration tables — ``[service]``, ``[vmc]``, ``[mqtt]``, ``[http]``,
+``[control]``, ``[record]`` and ``[show]`` — with defaults and validation that names the key, the value
+and what is allowed (the filter tables live in config.py), and the access rule that spans them: a service
+that binds anything beyond loopback must have a token."""
 
 from __future__ import annotations
 
@@ -244,7 +244,8 @@ def _folder(v: Any, key: str) -> Any:
     when first written to, and a folder that cannot be made is a recording error, not a startup one)."""
     if not isinstance(v, str) or not v.strip() or "\x00" in v or len(v.encode("utf-8", "replace")) > 4096:
         raise ConfigError(key, v if not isinstance(v, str) else v[:64],
-                          'a folder path such as "takes" or "/var/lib/stream-filter/takes" (no NUL, at most 4096 bytes)')
+                          'a folder path such as "takes" or "/var/lib/stream-filter/takes" '
+                          '(no NUL, at most 4096 bytes)')
     return v
 
 

@@ -174,3 +174,49 @@ async def test_the_page_asks_for_the_token() -> None:
         finally:
             feed.cancel()
         assert svc.access.refused_total == 0  # the page never tried a stream without the token
+
+
+async def test_page_records_a_take_and_saves_a_show(tmp_path: Path) -> None:
+    """The record button starts a take (its timer runs), the stop button ends it: both BVH files are in the
+    take's folder and parse; "save show" writes a show file."""
+    rec, shows = tmp_path / "takes", tmp_path / "shows"
+    proc, port, _ = start_cli("demo", "--set", "vmc.targets=[]", "--set", f"record.dir={json.dumps(str(rec))}",
+                              "--set", f"show.dir={json.dumps(str(shows))}")
+    host = f"127.0.0.1:{port}"
+    try:
+        async with launch() as page:
+            await _open(page, host)
+            btn = "#performers tbody tr[data-id=\"synthetic\"] button.rec"
+            assert await page.evaluate(f"document.querySelector('{btn}').textContent") == "● rec"
+            await page.click(btn)
+            await page.wait_for(f"document.querySelector('{btn}').textContent.startsWith('■ stop')", 5, "recording")
+            await page.wait_for(f"/■ stop 0:0[2-9]/.test(document.querySelector('{btn}').textContent)", 8,
+                                "the timer running")
+            await page.click(btn)
+            await page.wait_for(f"document.querySelector('{btn}').textContent === '● rec'", 5, "stopped")
+            await page.wait_for("document.querySelector('#take-status').textContent.includes('complete')", 10,
+                                "the take's outcome on the page")
+            status = await page.evaluate("document.querySelector('#take-status').textContent")
+            assert "INCOMPLETE" not in status, status
+            await page.click("#save-show")
+            await page.wait_for("document.querySelector('#take-status').textContent.startsWith('show saved')", 5,
+                                "the show saved")
+            assert page.exceptions == []
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (list(rec.glob("*/*_styled_*.bvh")) and list(shows.glob("*.toml"))):
+            await asyncio.sleep(0.1)
+        [raw] = rec.glob("*/synthetic_raw_*.bvh")
+        [styled] = rec.glob("*/synthetic_styled_*.bvh")
+        for f in (raw, styled):
+            text = f.read_text()
+            n = int(text.split("Frames:")[1].split()[0])
+            rows = [ln for ln in text.split("Frame Time:")[1].splitlines()[1:] if ln.strip()]
+            assert n == len(rows) >= 60 * 1.5, (f.name, n, len(rows))
+        [show] = shows.glob("show_*.toml")
+        assert 'preset = "cartoony"' in show.read_text()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=15)
+        except Exception:
+            proc.kill()

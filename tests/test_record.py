@@ -106,7 +106,7 @@ def test_take_replays_exactly(tmp_path: Path) -> None:
     assert info["complete"] is True, info
     assert got["last"]["complete"] is True
     assert [c for c in info["changes"] if c["frame"] > 0], "the live change is not in the take"
-    change = [c for c in info["changes"] if c["frame"] > 0][0]
+    change = next(c for c in info["changes"] if c["frame"] > 0)
     assert change["params"] == {"exaggerate": {"amount": 2.2}}
     assert 200 < change["frame"] < 400, change  # about 5 s in at 60 fps
     raw = side.parent / info["raw"]

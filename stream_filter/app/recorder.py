@@ -429,18 +429,18 @@ class Recorder:
         # the writer is behind: these frames are lost; their takes end, their closes retry next tick
         for op in batch:
             if op[0] == "rows":
-                t = self._by_tid(op[1])
+                tk = self._by_tid(op[1])
                 n = max(0 if op[2] is None else len(op[2]), 0 if op[4] is None else len(op[4]))
                 self.counts["frames_dropped"] += n
-                if t is not None:
-                    t.dropped += n
+                if tk is not None:
+                    tk.dropped += n
                     self.errors["queue_full"] = self.errors.get("queue_full", 0) + 1
-                    self.log.warn(f"take {t.stamp}", "queue full", f"recording of {t.pid} stopped: the writer "
-                                  f"fell behind (disk too slow?): {t.dropped} frames not written")
-                    t.reason = f"the writer fell behind (disk too slow?): {t.dropped} frames not written"
-                    t.failed = True
-                    self._finish(t)
-                    self.finished[t.pid] = t.status(self.clock())
+                    self.log.warn(f"take {tk.stamp}", "queue full", f"recording of {tk.pid} stopped: the writer "
+                                  f"fell behind (disk too slow?): {tk.dropped} frames not written")
+                    tk.reason = f"the writer fell behind (disk too slow?): {tk.dropped} frames not written"
+                    tk.failed = True
+                    self._finish(tk)
+                    self.finished[tk.pid] = tk.status(self.clock())
         self._retry = [op for op in batch if op[0] in ("open", "close", "save")]
         for t in self.closing:
             self._retry.append(("close", t.tid, False, t.reason, t.dropped))
@@ -488,7 +488,8 @@ class Recorder:
 
     def status(self) -> dict[str, Any]:
         now = self.clock()
-        return {"all": self.all_on, "dir": str(self.dir), "takes": {pid: t.status(now) for pid, t in self.active.items()},
+        return {"all": self.all_on, "dir": str(self.dir),
+                "takes": {pid: t.status(now) for pid, t in self.active.items()},
                 "last": dict(self.finished), "shows": list(self.shows.values())[-5:],
                 "errors": dict(self.errors)}
 

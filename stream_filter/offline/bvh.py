@@ -40,9 +40,9 @@ from stream_filter import quat as Q
 from stream_filter.errors import BVHError, FrameError
 from stream_filter.pose import FrameBlock, Layout, Skeleton
 
-__all__ = ["file_order", "reorder", "BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose", "MIN_FRAME_TIME",
-           "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION", "FRAMES_WIDTH", "skeleton_clip", "stream_header",
-           "frames_field", "motion_text"]
+__all__ = ["file_order", "reorder", "BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose",
+           "MIN_FRAME_TIME", "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION", "FRAMES_WIDTH",
+           "skeleton_clip", "stream_header", "frames_field", "motion_text"]
 
 F64 = NDArray[np.float64]
 
@@ -563,7 +563,7 @@ def stream_header(clip: BvhClip, n_frames: int = 0) -> tuple[str, int, int]:
     """The text of a streamed file up to its motion rows, with ``Frames:`` padded to :data:`FRAMES_WIDTH`;
     also where the count starts (a byte offset, for rewriting it in place) and its width."""
     nl = clip.newline
-    lines = _hierarchy_text(clip) + ["MOTION"]
+    lines = [*_hierarchy_text(clip), "MOTION"]
     head = nl.join(lines) + nl + "Frames: "
     at = len(head.encode("utf-8"))
     text = head + frames_field(n_frames) + nl + f"Frame Time: {clip.frame_time_text}" + nl

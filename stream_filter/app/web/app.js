@@ -28,6 +28,7 @@ function watch(pid) {
 }
 
 performers.init({ onSelect: (id) => { controls.render(true); watch(id); } });
+document.getElementById("save-show").addEventListener("click", performers.saveShow);
 controls.init();
 plot.init();
 skeleton.init();
