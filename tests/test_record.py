@@ -380,3 +380,48 @@ def test_osc_record_starts_and_stops_a_take(tmp_path: Path) -> None:
 
     info = asyncio.run(main())
     assert info["complete"] is True and info["frames"]["raw"] == info["frames"]["styled"] >= 60
+
+
+def test_writer_falling_behind_stops_the_take_not_the_relay(tmp_path: Path) -> None:
+    """The writer process frozen (SIGSTOP: a disk that does not answer): within 16 batches the queue is full,
+    the frames that cannot be queued are counted, the take is stopped as incomplete with the reason; the
+    relay goes on frame for frame; the writer, let go again, closes the take."""
+    import os
+    import signal
+
+    rec = tmp_path / "takes"
+
+    async def main() -> tuple[dict[str, Any], dict[str, Any], dict[str, int], dict[str, Any]]:
+        async with running_service("cartoony", extra={"record": {"dir": str(rec), "queue": 16}}) as svc:
+            src = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, svc.clock))
+            port = svc.endpoints["http"][1]
+            await eventually(lambda: "synthetic" in svc.hub.performers
+                             and svc.hub.performers["synthetic"].counters.frames_out > 0, 10, "stylised frames")
+            p = svc.hub.performers["synthetic"]
+            [r] = await control(port, {"op": "record", "performer": "synthetic", "on": True})
+            assert r["ok"], r
+            await eventually(lambda: any(rec.glob("*/*.take.json")), 15, "the writer opened the take")
+            writer = svc.recorder._proc.pid
+            before = dict(p.counters.as_dict())
+            os.kill(writer, signal.SIGSTOP)
+            try:
+                await eventually(lambda: "synthetic" in svc.recorder.finished, 10, "the take stopped")
+                await asyncio.sleep(1.0)
+                after = dict(p.counters.as_dict())
+            finally:
+                os.kill(writer, signal.SIGCONT)
+            [lst] = await control(port, {"op": "list"})
+            stats = svc.recorder.stats()
+            src.cancel()
+            status = lst["result"]["recording"]["last"]["synthetic"]
+        _, info = await wait_closed(rec, "synthetic")
+        return status, {"before": before, "after": after}, stats, info
+
+    status, counters, stats, info = asyncio.run(main())
+    assert status["complete"] is False and "fell behind" in status["reason"], status
+    assert status["dropped"] > 0 and stats["frames_dropped"] >= status["dropped"]
+    assert stats["error:queue_full"] >= 1
+    b, a = counters["before"], counters["after"]
+    assert a["dropped"] == b["dropped"] == 0
+    assert a["frames_out"] - b["frames_out"] >= (a["frames_in"] - b["frames_in"]) - 30
+    assert info["complete"] is False and info["dropped"] == status["dropped"]
