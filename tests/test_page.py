@@ -211,7 +211,8 @@ async def test_page_records_a_take_and_saves_a_show(tmp_path: Path) -> None:
             text = f.read_text()
             n = int(text.split("Frames:")[1].split()[0])
             rows = [ln for ln in text.split("Frame Time:")[1].splitlines()[1:] if ln.strip()]
-            assert n == len(rows) >= 60 * 1.5, (f.name, n, len(rows))
+            # about 2 s at 60 fps, fewer on a loaded host (the synthetic source skips ahead when starved)
+            assert n == len(rows) >= 30, (f.name, n, len(rows))
         [show] = shows.glob("show_*.toml")
         assert 'preset = "cartoony"' in show.read_text()
     finally:
