@@ -298,8 +298,16 @@ class Performer:
     def new_epoch(self) -> None:
         """Start the pipeline afresh from the next frame (a take starts and ends one, so that it replays
         exactly offline): what it holds drains into :attr:`tail`, paced out by the hub, so the output stays
-        continuous in time; the rate is kept. Frames held to measure the rate are kept too."""
+        continuous in time; the rate is kept. Frames held to measure the rate are kept too.
+
+        The neutral pose the old pipeline latched goes on to the new one (:attr:`neutral_row`, which the
+        take's sidecar records for ``apply --take``): pressing record must not re-latch the look on
+        whatever pose the performer holds at that moment."""
         if self.pipeline is not None:
+            self._settle()  # frames queued for this turn's batch belong to the old epoch
+            pose = self.pipeline.neutral_pose()
+            if pose is not None:
+                self.neutral_row = pose
             self._end_epoch("rebuild")
 
     def take_tail(self) -> list[tuple[Frame, int]]:

@@ -247,6 +247,16 @@ class Pipeline:
                 done += 1
         return done
 
+    def neutral_pose(self) -> F64 | None:
+        """The neutral pose a filter has latched (exaggerate's ``neutral`` base: the first frame, or the
+        last recalibration), ``None`` if none has: what a fresh pipeline must start calibrated to for the
+        look to carry on unchanged."""
+        for f in self.filters:
+            pose = getattr(f, "neutral", None)
+            if pose is not None:
+                return np.array(pose, dtype=np.float64)
+        return None
+
     def _ingest(self, block: FrameBlock, checked: bool = False) -> F64:
         """Validated (:func:`check_block`, unless the caller already did), hemisphere-continuous copy of the
         block's data rows."""

@@ -107,3 +107,29 @@ def test_layout_change_rebuilds_the_pipeline() -> None:
     p = hub.performers["v"]
     assert p.counters.rebuilds == 1 and p.layout is not None and p.layout.n_curves == 2
     assert p.counters.frames_out == 40
+
+
+def test_a_new_epoch_keeps_the_latched_neutral_pose() -> None:
+    """A take starts a fresh pipeline (so that it replays exactly); the look must not change with it: the
+    new pipeline starts from the neutral pose the old one latched at its first frame, not from whatever
+    pose the performer holds when record is pressed."""
+    cfg = load_config(preset="cartoony")
+    clock = Clock()
+    hub = Hub(cfg, clock)
+    frames = SyntheticPerformer(fps=60.0).frames(0, 200)
+    for i in range(120):
+        clock.t = 100.0 + i / 60
+        hub.ingest("a", "test", frames.frame(i), clock.t)
+    p = hub.performers["a"]
+    assert p.pipeline is not None
+    before = p.pipeline.neutral_pose()
+    assert before is not None
+    assert not np.allclose(before, frames.data[119])  # the pose when "record" is pressed is another
+    p.new_epoch()
+    assert p.neutral_row is not None and np.array_equal(p.neutral_row, before)
+    for i in range(120, 140):
+        clock.t = 100.0 + i / 60
+        hub.ingest("a", "test", frames.frame(i), clock.t)
+    assert p.pipeline is not None and p.pipeline.n_in > 0
+    after = p.pipeline.neutral_pose()
+    assert after is not None and np.array_equal(after, before)

@@ -17,7 +17,8 @@ A take is one pipeline epoch: starting it starts the performer's pipeline afresh
 what the old one held drains out paced, so the output stays continuous in time) and stopping it drains the
 pipeline again, so the styled file holds exactly what ``apply --take`` computes from the raw file (the
 sidecar lists the live changes with their frame; :mod:`stream_filter.take`). Starting and stopping a take
-therefore restarts the filters' memory, as a sender restart does.
+therefore restarts the filters' short memory (look-ahead and history); the neutral pose the old pipeline
+latched carries over (:meth:`Performer.new_epoch`), so pressing record does not change the look.
 
 Crash safety: the writer flushes every ``[record] flush_s`` and then rewrites the fixed-width ``Frames:``
 count in place, so a file is a valid BVH of everything flushed whatever happens next; the writer notices
