@@ -306,6 +306,28 @@ class UdpSender:
         except OSError:
             self.errors += 1
 
+    def send_many(self, datagrams: list[Any], addr: Address) -> None:
+        """Several datagrams to one destination, in order: one route lookup for all, then one ``sendto``
+        each (UDP keeps datagram boundaries only one per call: ``sendmsg`` with several buffers would send
+        them as one datagram)."""
+        route = self._routes.get(addr)
+        if route is not None:
+            transport, to = route
+        elif self._default is not None:
+            transport, to = self._default, addr
+        else:  # not a declared destination
+            self.errors += len(datagrams)
+            return
+        if transport.is_closing():
+            return
+        sendto = transport.sendto
+        for d in datagrams:
+            try:
+                sendto(d, to)
+                self.sent += 1
+            except OSError:
+                self.errors += 1
+
     def close(self) -> None:
         for t in self._transports:
             t.close()

@@ -355,12 +355,20 @@ class VmcDecoder:
 
 
 # --- assembly ---------------------------------------------------------------------------------------------
+def _bits(mask: NDArray[np.bool_]) -> int:
+    """A boolean mask as the bits of an int (bit i: mask[i])."""
+    bits = 0
+    for i in np.flatnonzero(mask).tolist():
+        bits |= 1 << i
+    return bits
+
+
 @dataclass(frozen=True, eq=False)
 class AssembledFrame:
     """A closed frame: packed pose plus what the encoder needs to write it back out."""
 
     frame: Frame
-    sent: NDArray[np.bool_]  # which bones the sender has sent so far
+    sent: NDArray[np.bool_]  # which bones the sender has sent so far (shared by frames while it is the same: read only)
     sender_time: float | None
     new_layout: bool  # the set of blend shapes changed: the performer's pipeline must be rebuilt
     restart: bool = False  # a new epoch: the sender restarted (or came back after a silence)
@@ -403,8 +411,17 @@ class FrameAssembler:
         self._layout_changed = False
         self._applies = False  # the sender ends its frames with Blend/Apply
         self._name_cache: dict[tuple[str, ...], _BoneRun] = {}
+        #: per bone run: (flat destinations in the row, flat sources in the run's (k, 7) values, bone bits);
+        #: valid for one layout (cleared when it changes)
+        self._flat_cache: dict[tuple[str, ...], tuple[NDArray[np.intp], NDArray[np.intp], int]] = {}
+        self._tbits = 0  # the bones touched in the frame being built, as bits (mirrors _touched)
+        self._sent_bits = 0  # the bones in ``sent``, as bits
+        self._sent_out: NDArray[np.bool_] | None = None  # the copy of ``sent`` handed out while it is unchanged
         self._curve_cache: dict[tuple[str, ...], NDArray[np.intp]] = {}
         self.late = 0
+        #: bumped with every count below that is bad input (late, invalid, bad_time, dropped_curves): one
+        #: comparison per datagram tells the source whether there is anything to count
+        self.events = 0
         self.unknown_bones = 0
         self.invalid = 0  # frames dropped for values that are not a pose (their entries left the table)
         self.bad_time = 0  # /VMC/Ext/T values that are no clock (ignored: the frame is timed by arrival)
@@ -427,6 +444,8 @@ class FrameAssembler:
             pos[0] = 0.0
         self._layout = layout
         self._row = row
+        if hasattr(self, "_flat_cache"):
+            self._flat_cache.clear()
         self._rot = row[layout.rot].reshape(layout.n_joints, 4)
         assert layout.pos is not None
         self._pos = row[layout.pos].reshape(layout.n_joints, 3)
@@ -439,6 +458,11 @@ class FrameAssembler:
     @property
     def layout(self) -> Layout:
         return self._layout
+
+    @property
+    def is_open(self) -> bool:
+        """A frame is being built (:meth:`poll` may close it)."""
+        return self._open
 
     @property
     def rot(self) -> F64:
@@ -469,6 +493,30 @@ class FrameAssembler:
             got = (at, None if len(keep) == len(names) else np.asarray(keep, dtype=np.intp),
                    hips, len(set(idx)) == len(idx), dest)
             self._name_cache[names] = got
+        return got
+
+    def _flat(self, names: tuple[str, ...], run: _BoneRun) -> tuple[NDArray[np.intp], NDArray[np.intp], int]:
+        """A run of bones as one scatter: row positions of every value it sets (positions, rotations and,
+        for Hips, the root translation) and where each comes from in the run's flattened ``(k, 7)`` values."""
+        got = self._flat_cache.get(names)
+        if got is None:
+            at, keep, hips, _, _ = run
+            lay = self._layout
+            assert lay.pos is not None
+            ix = np.arange(lay.width)
+            rows = np.arange(len(names)) if keep is None else keep
+            dst = [ix[lay.pos].reshape(-1, 3)[at].ravel(), ix[lay.rot].reshape(-1, 4)[at].ravel()]
+            src = [(rows[:, None] * 7 + np.arange(3)).ravel(), (rows[:, None] * 7 + np.arange(3, 7)).ravel()]
+            if hips >= 0:
+                dst.append(np.arange(3))
+                src.append(int(rows[hips]) * 7 + np.arange(3))
+            bits = 0
+            for i in at.tolist():
+                bits |= 1 << i
+            got = (np.concatenate(dst).astype(np.intp), np.concatenate(src).astype(np.intp), bits)
+            if len(self._flat_cache) >= 256:
+                self._flat_cache.clear()
+            self._flat_cache[names] = got
         return got
 
     def _curve_indices(self, names: tuple[str, ...]) -> NDArray[np.intp]:
@@ -506,24 +554,31 @@ class FrameAssembler:
             k = op.kind
             if k == BONES:
                 assert op.values is not None
-                idx, keep, hips, unique, dest = self._indices(op.names)
+                run = self._indices(op.names)
+                idx, keep, _, unique, dest = run
                 if not len(idx):
                     continue
-                vals = op.values if keep is None else op.values[keep]
-                if not unique or np.count_nonzero(self._touched[dest]):
+                dst, src, bits = self._flat(op.names, run)
+                if not unique or self._tbits & bits:
                     # a repeated bone starts the next frame: apply the run one bone at a time
+                    vals = op.values if keep is None else op.values[keep]
                     for i, v in zip(idx.tolist(), vals, strict=True):
                         if self._touched[i]:
                             self._close(out, now)
                         self._set_bones(np.array([i]), v[None], 0 if i == 0 else -1)
                 else:
-                    self._set_bones(dest, vals, hips)
+                    # the usual case: every value of the run lands in the row with one scatter
+                    self._row[dst] = op.values.reshape(-1)[src]
+                    self._touched[dest] = True
+                    self._tbits |= bits
+                    self._open = True
             elif k == BLENDS:
                 assert op.values is not None
                 ci = self._curve_indices(op.names)
                 if ci.size and ci.min() < 0:
                     ok = ci >= 0
                     self.dropped_curves += int(len(ci) - np.count_nonzero(ok))
+                    self.events += 1
                     self._curves[ci[ok]] = op.values[ok]
                     self._curve_touched[ci[ok]] = True
                 else:
@@ -540,6 +595,7 @@ class FrameAssembler:
                 t_val = float(op.args[0])
                 if not plausible_time(t_val):
                     self.bad_time += 1  # no clock: ignored, the frame is timed by arrival
+                    self.events += 1
                     continue
                 if self._frame_t is not None and self._open:
                     self._close(out, now)
@@ -559,6 +615,11 @@ class FrameAssembler:
         if hips >= 0:
             self._row[0:3] = vals[hips, 0:3]  # Hips' local position is the moving root translation
         self._touched[idx] = True
+        if isinstance(idx, slice):
+            self._tbits |= ((1 << idx.stop) - 1) ^ ((1 << idx.start) - 1)
+        else:
+            for i in np.asarray(idx).tolist():
+                self._tbits |= 1 << i
         self._open = True
 
     def poll(self, now: float) -> list[AssembledFrame]:
@@ -617,6 +678,8 @@ class FrameAssembler:
         if not self._touched[0]:
             self._row[0:3] = 0.0
         self.sent[:] = False
+        self._sent_bits = 0
+        self._sent_out = None
         on = self._curve_touched
         if len(self.curve_names) and not on.all():
             keep = [n for n, k in zip(self.curve_names, on.tolist(), strict=True) if k]
@@ -649,7 +712,10 @@ class FrameAssembler:
         self._rot[bad] = rest[lay.rot].reshape(lay.n_joints, 4)[bad]
         assert lay.pos is not None
         self._pos[bad] = rest[lay.pos].reshape(lay.n_joints, 3)[bad]
-        self.sent[bad] = False
+        if bad.any():
+            self.sent[bad] = False
+            self._sent_bits = _bits(self.sent)
+            self._sent_out = None
         if not np.isfinite(row[0:3]).all() or bad[0]:
             row[0:3] = 0.0
         self._curves[~np.isfinite(self._curves)] = 0.0
@@ -671,18 +737,26 @@ class FrameAssembler:
             if not self._restarting:
                 self._forget_untouched()
             self._restarting = False
-        self.sent |= self._touched
+        if self._tbits & ~self._sent_bits:
+            self.sent |= self._touched
+            self._sent_bits |= self._tbits
+            self._sent_out = None
         self._touched[:] = False
+        self._tbits = 0
         self._curve_touched[:] = False
         self._frame_t = None
         if t is None:
             self.late += 1
+            self.events += 1
             return
         self._meta[0] = t
         frame = Frame(self._layout, self._meta.copy(), self._row.copy())
         if not self._scrub():
             self.invalid += 1  # the frame still goes out as it came: the performer drops and counts it
-        out.append(AssembledFrame(frame, self.sent.copy(), sender_t, self._layout_changed, restart))
+            self.events += 1
+        if self._sent_out is None:  # one copy while the set of bones sent stays the same: never written to
+            self._sent_out = self.sent.copy()
+        out.append(AssembledFrame(frame, self._sent_out, sender_t, self._layout_changed, restart))
         self._layout_changed = False
 
 

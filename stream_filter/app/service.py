@@ -35,6 +35,7 @@ from stream_filter.logs import RateLimitedLog, get_logger
 from stream_filter.performer import State
 from stream_filter.synthetic import SyntheticPerformer
 
+from . import gcpolicy
 from .access import Access, RedactTokens
 from .telemetry import CONTENT_TYPE, Telemetry
 from .webpage import SECURITY_HEADERS, StaticFiles
@@ -294,6 +295,7 @@ class Service:
         except BaseException:
             await self._close()
             raise
+        settled = False
         try:
             async with asyncio.TaskGroup() as tg:
                 for lst in self.vmc_source.listeners:
@@ -311,11 +313,15 @@ class Service:
                 for add in self.extra_tasks:
                     add(tg)
                 tg.create_task(self._wait_stop(), name="stop")
+                gcpolicy.settle()  # start-up is done: no full collection walks it again (gcpolicy.py)
+                settled = True
                 self.ready.set()
         except* _Stop:
             pass
         finally:
             await self._close()
+            if settled:
+                gcpolicy.release()
 
     async def _close(self) -> None:
         self.vmc_source.close()

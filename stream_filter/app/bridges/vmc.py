@@ -147,10 +147,11 @@ class VmcSource:
             if passed:
                 # one datagram out per datagram in: all of it when it held nothing else, else one bundle
                 self.sink.passthrough(pid, data if len(passed) == len(dg.ops) else osc.encode_bundle(passed))
+        events = asm.events  # any bad input the assembler counts bumps it: one compare per datagram
         before = (asm.late, asm.invalid, asm.bad_time, asm.dropped_curves)
         for af in asm.feed(dg, now):
             self._ingest(pid, asm, af, now)
-        if (asm.late, asm.invalid, asm.bad_time, asm.dropped_curves) != before:
+        if asm.events != events:
             self._count_assembly(pid, addr, asm, before)
 
     def _count_assembly(self, pid: str, addr: Address, asm: FrameAssembler, before: tuple[int, int, int, int]) -> None:
@@ -172,12 +173,21 @@ class VmcSource:
                           f"more than {asm.max_curves} names (vmc.max_blendshapes); the new ones are ignored")
 
     def _ingest(self, pid: str, asm: FrameAssembler, af: Any, now: float) -> None:
-        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout, restart=af.restart,
-                        extras={"sent": af.sent, "wire_names": asm.wire_names, "curve_names": asm.curve_names,
-                                "status": asm.status})
+        # the facts the sink needs go to the performer only when one changed (or the performer is new):
+        # the assembler hands out the same ``sent`` array while the set of bones sent stays the same
+        p = self.hub.performers.get(pid)
+        ex = p.extras if p is not None else None
+        extras = None
+        if (ex is None or ex.get("sent") is not af.sent or ex.get("status") is not asm.status
+                or ex.get("wire_names") is not asm.wire_names or ex.get("curve_names") is not asm.curve_names):
+            extras = {"sent": af.sent, "wire_names": asm.wire_names, "curve_names": asm.curve_names,
+                      "status": asm.status}
+        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout, restart=af.restart, extras=extras)
 
     def tick(self, now: float) -> None:
         for pid, asm in list(self._assemblers.items()):
+            if not asm.is_open:
+                continue  # nothing to close: the common case, every tick, for every performer
             try:
                 for af in asm.poll(now):
                     self._ingest(pid, asm, af, now)
@@ -257,16 +267,20 @@ class VmcSink:
         if not targets:
             return
         ex = performer.extras
+        sent0 = ex.get("sent")
+        names0 = ex.get("wire_names")
+        status = ex.get("status") or (1, 3, 0, 1)
+        if not isinstance(status, tuple):
+            status = tuple(status)
         for f in frames:
             j = f.layout.n_joints
-            sent = ex.get("sent")
+            sent = sent0
             if sent is None or len(sent) != j:
                 sent = np.ones(j, dtype=bool)  # a source that does not say: every joint
-            names = ex.get("wire_names")
+            names = names0
             if names is None or len(names) != j:
                 names = f.layout.skeleton.names  # the wire names describe another layout (or none were given)
             t_rel = f.time - (performer.started or 0.0)
-            status = tuple(ex.get("status") or (1, 3, 0, 1))
             for addr in targets:
                 self._send(self._target(addr), addr, performer, f, sent, names, t_rel, status, False)
 
@@ -280,8 +294,7 @@ class VmcSink:
             bones=force or c % p[2] == 0, root=force or c % p[1] == 0, blends=force or c % p[3] == 0,
             force_ok=force or (p[0] > 1 and c % p[0] == 0),
         )
-        for d in dgs:
-            self.sender.send(d, addr)
+        self.sender.send_many(dgs, addr)
         tg.last = (performer, f, sent, names, t_rel, status)
 
     def stats(self) -> dict[str, int]:
