@@ -3,6 +3,7 @@ collection policy that keeps the sockets read while the service runs. Real socke
 
 from __future__ import annotations
 
+import asyncio
 import gc
 import socket
 
@@ -148,3 +149,51 @@ async def test_a_performer_that_comes_back_gets_its_wire_names_again() -> None:
             s.close()
     finally:
         rx.close()
+
+
+@pytest.mark.parametrize("size", [0, 125, 126, 65535, 65536])
+def test_ws_frame_is_what_websockets_would_send(size: int) -> None:
+    from websockets.frames import Frame, Opcode
+
+    from stream_filter.app.bridges.ws import ws_frame
+
+    data = bytes(range(256)) * (size // 256) + bytes(size % 256)
+    assert ws_frame(data, False) == Frame(Opcode.BINARY, data).serialize(mask=False)
+    assert ws_frame(data, True) == Frame(Opcode.TEXT, data).serialize(mask=False)
+
+
+async def test_subscribers_that_keep_up_get_every_frame_written_once_for_all() -> None:
+    """The fan-out path: frames written straight to each transport arrive whole, in order, to a real
+    websockets client; a client with a rate limit still goes through its task (and gets the latest)."""
+    import time
+
+    from websockets.asyncio.client import connect
+
+    from protocols.pose.codec import FrameMessage, decode_message
+    from stream_filter.app.service import SyntheticSource
+
+    async with running_service() as svc:
+        host, port = svc.endpoints["http"]
+        url = f"ws://{host}:{port}/ws/subscribe"
+        clients = [await connect(url + "?format=binary") for _ in range(3)]
+        clients.append(await connect(url + "?format=json"))
+        limited = await connect(url + "?format=binary&rate=30")
+        task = asyncio.create_task(SyntheticSource(fps=120.0).run(svc.hub, time.monotonic))
+        try:
+            seqs: list[list[int]] = [[] for _ in clients]
+            for i, c in enumerate(clients):
+                while len(seqs[i]) < 60:
+                    msg = decode_message(await asyncio.wait_for(c.recv(), 5))
+                    if isinstance(msg, FrameMessage):
+                        seqs[i].append(msg.seq)
+            for s in seqs:
+                assert s == list(range(s[0], s[0] + 60))  # every frame, in order
+            got = [decode_message(await asyncio.wait_for(limited.recv(), 5)) for _ in range(4)]
+            assert any(isinstance(m, FrameMessage) for m in got)
+            direct = {c.binary: c.direct for c in svc.subscribers.clients if not c.min_interval}
+            assert direct[True] > 0 and direct[False] > 0
+            assert all(c.direct == 0 for c in svc.subscribers.clients if c.min_interval)
+        finally:
+            task.cancel()
+            for c in (*clients, limited):
+                await c.close()

@@ -7,6 +7,12 @@ queues hold when its socket can take it. A client that keeps up gets every frame
 come out of the pipeline at once included — and a slow one skips the oldest (counted), never delaying the
 pipeline or another client; its memory is a few frames per performer.
 
+Fan-out: a frame is encoded once per format, and framed as a WebSocket message once (a server's frames are
+not masked and no compression is negotiated, so the bytes are the same for every subscriber). A client
+that keeps up — nothing queued for it, its task not sending, nothing waiting in its transport's buffer, no
+``rate`` limit — gets those bytes written straight to its transport, without waking its task; any other
+goes through its queue as above, so order and the skipping of a slow client are what they were.
+
 Ingest orders frames by ``seq`` with a stream epoch (:mod:`stream_filter.epoch`): a sender that starts
 counting again from 0 is a restart, not a flood of late frames. Every message is handled inside a fault
 boundary: an unexpected exception is counted and closes that connection (1011), nothing else.
@@ -27,6 +33,7 @@ from typing import Any
 import orjson
 from websockets.asyncio.server import ServerConnection
 from websockets.exceptions import ConnectionClosed
+from websockets.protocol import State
 
 from protocols.pose.codec import (
     FrameMessage,
@@ -153,11 +160,24 @@ class Client:
     sent: int = 0
     skipped: int = 0
     last_send: float = 0.0
+    direct: int = 0  # messages written straight to the transport (the fan-out path)
+    busy: bool = False  # the client's task is sending: what comes meanwhile queues behind it
+    transport: Any = None  # set when the connection allows direct writes (no extension negotiated)
 
     def wants(self, pid: str) -> bool:
         return self.performers is None or pid in self.performers
 
-    def offer(self, pid: str, msg: bytes) -> None:
+    def offer(self, pid: str, msg: bytes, framed: bytes | None = None) -> None:
+        """Queue ``msg`` for the client's task — or, given the message ``framed`` for the wire and a client
+        that keeps up with nothing ahead of it, write it to the transport now."""
+        t = self.transport
+        if (framed is not None and t is not None and not self.busy and not self.slots and not self.hellos
+                and not self.min_interval and self.conn.protocol.state is State.OPEN and not t.is_closing()
+                and not t.get_write_buffer_size()):
+            t.write(framed)
+            self.sent += 1
+            self.direct += 1
+            return
         q = self.slots.get(pid)
         if q is None:
             q = self.slots[pid] = deque(maxlen=SLOT_FRAMES)
@@ -172,15 +192,29 @@ class Client:
         self.event.set()
 
 
+def ws_frame(msg: bytes, text: bool) -> bytes:
+    """``msg`` as one unmasked, unfragmented WebSocket message (RFC 6455 §5.2), as a server sends it."""
+    n = len(msg)
+    b0 = 0x81 if text else 0x82
+    if n < 126:
+        head = bytes((b0, n))
+    elif n < 65536:
+        head = bytes((b0, 126)) + n.to_bytes(2, "big")
+    else:
+        head = bytes((b0, 127)) + n.to_bytes(8, "big")
+    return head + msg
+
+
 def _offer(clients: set[Client], pid: str, seq: int, frame: Frame) -> None:
-    """One frame to every client that wants it, encoded once per format."""
-    encoded: dict[bool, bytes] = {}
+    """One frame to every client that wants it, encoded (and framed for the wire) once per format."""
+    encoded: dict[bool, tuple[bytes, bytes]] = {}
     for c in clients:
         if c.wants(pid):
-            msg = encoded.get(c.binary)
-            if msg is None:
-                msg = encoded[c.binary] = encode_frame("binary" if c.binary else "json", pid, seq, frame)
-            c.offer(pid, msg)
+            got = encoded.get(c.binary)
+            if got is None:
+                msg = encode_frame("binary" if c.binary else "json", pid, seq, frame)
+                got = encoded[c.binary] = (msg, ws_frame(msg, not c.binary))
+            c.offer(pid, got[0], got[1])
 
 
 class Subscribers:
@@ -272,6 +306,8 @@ class Subscribers:
             return
         client = Client(conn, set(n for n in names.split(",") if n) or None, fmt == "binary",
                         1.0 / rate if rate else 0.0, raw=stream == "raw")
+        if not conn.protocol.extensions:  # the bytes of a message are then the same for every client
+            client.transport = conn.transport
         sock = conn.transport.get_extra_info("socket")
         if sock is not None and self.settings["send_buffer"]:
             # a small kernel buffer keeps a slow client's backlog short: past it, latest-wins takes over
@@ -326,21 +362,25 @@ class Subscribers:
         while True:
             await c.event.wait()
             c.event.clear()
-            if c.min_interval:
-                wait = c.last_send + c.min_interval - self.clock()
-                if wait > 0:
-                    await asyncio.sleep(wait)
-            hellos, c.hellos = c.hellos, {}
-            slots, c.slots = c.slots, {}
-            for m in hellos.values():
-                await c.conn.send(m, text=m[:1] == b"{")  # JSON as text frames, without a decode copy
-            for q in slots.values():
-                if c.min_interval and len(q) > 1:  # a client that asked for a lower rate wants the latest
-                    c.skipped += len(q) - 1
-                    q = deque((q[-1],))
-                for m in q:
-                    await c.conn.send(m, text=m[:1] == b"{")
-                c.sent += len(q)
+            c.busy = True  # from here, new frames queue behind what this turn sends
+            try:
+                if c.min_interval:
+                    wait = c.last_send + c.min_interval - self.clock()
+                    if wait > 0:
+                        await asyncio.sleep(wait)
+                hellos, c.hellos = c.hellos, {}
+                slots, c.slots = c.slots, {}
+                for m in hellos.values():
+                    await c.conn.send(m, text=m[:1] == b"{")  # JSON as text frames, without a decode copy
+                for q in slots.values():
+                    if c.min_interval and len(q) > 1:  # a client that asked for a lower rate wants the latest
+                        c.skipped += len(q) - 1
+                        q = deque((q[-1],))
+                    for m in q:
+                        await c.conn.send(m, text=m[:1] == b"{")
+                    c.sent += len(q)
+            finally:
+                c.busy = bool(c.hellos or c.slots)  # more came while sending: the next turn sends it first
             c.last_send = self.clock()
 
     def stats(self) -> dict[str, int]:
