@@ -232,7 +232,7 @@ class LayoutCache:
     hits: int = 0
     _raw: NDArray[np.uint32] = field(init=False, repr=False)  # the datagram being matched, as words
     _raw_bytes: memoryview = field(init=False, repr=False)
-    _raw_f4: NDArray[Any] = field(init=False, repr=False)  # the same words as big-endian floats
+    _raw_f4: NDArray[Any] = field(init=False, repr=False)  # the same words as native floats, once swapped
     _scratch: NDArray[np.uint32] = field(init=False, repr=False)
     _plan: tuple[_PlanItem, ...] = field(init=False, repr=False)
 
@@ -279,7 +279,9 @@ class LayoutCache:
         np.bitwise_and(self._raw, self.mask, out=self._scratch)
         if self._scratch.tobytes() != self.static:
             return None
-        # the same words read as big-endian float32, all at once (float32 values: the assembler widens them)
+        # the words to native byte order in place (one pass), then every float at once: native float32 values
+        # (the assembler widens them), so that nothing downstream converts from big-endian element by element
+        self._raw.byteswap(inplace=True)
         floats = self._raw_f4[self.words]
         self.hits += 1
         ops = []
@@ -297,7 +299,7 @@ class LayoutCache:
     def __post_init__(self) -> None:
         self._raw = np.zeros(self.size // 4, dtype=np.uint32)
         self._raw_bytes = self._raw.data.cast("B")
-        self._raw_f4 = self._raw.view(">f4")
+        self._raw_f4 = self._raw.view(np.float32)
         self._scratch = np.empty_like(self._raw)
         # where each op's floats sit in the gathered run: (kind, names, first, end, bone shape, constant)
         plan: list[_PlanItem] = []
