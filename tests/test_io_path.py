@@ -197,3 +197,66 @@ async def test_subscribers_that_keep_up_get_every_frame_written_once_for_all() -
             task.cancel()
             for c in (*clients, limited):
                 await c.close()
+
+
+def test_a_long_batch_lets_the_loop_read_the_socket_between_its_slices(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A burst of datagrams whose handling takes longer than a slice (bridges/vmc.py SLICE_S) is handled in
+    slices, the loop reading the socket between them, so the kernel's receive buffer is not left unread.
+    On uvloop (as the service runs), which reads up to 32 datagrams a loop turn: 32 slow ones would be 64 ms
+    of handling in one stretch."""
+    import time
+
+    import uvloop
+
+    from protocols.osc.udp import UdpListener
+    from stream_filter.app.bridges.vmc import VmcSource
+
+    events: list[tuple[str, float]] = []
+    real_received = UdpListener._received
+    real_handle = VmcSource.handle
+
+    def received(self: UdpListener, data: bytes, addr: tuple[str, int]) -> None:
+        events.append(("read", time.perf_counter()))
+        real_received(self, data, addr)
+
+    def handle(self: VmcSource, port: int, addr: tuple[str, int], data: bytes, now: float) -> None:
+        events.append(("handle", time.perf_counter()))
+        t = time.perf_counter() + 0.002  # a slow datagram: 2 ms
+        while time.perf_counter() < t:
+            pass
+        real_handle(self, port, addr, data, now)
+
+    monkeypatch.setattr(UdpListener, "_received", received)
+    monkeypatch.setattr(VmcSource, "handle", handle)
+    uvloop.run(_long_batch(events))
+
+
+async def _long_batch(events: list[tuple[str, float]]) -> None:
+    import subprocess
+    import sys
+
+    async with running_service(http=False) as svc:
+        host, port = svc.endpoints["vmc_in"][0]
+        # the sender is another process: a thread here would wait for the GIL the slow handling holds
+        script = ("import socket, time\n"
+                  "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+                  "end = time.monotonic() + 30\n"
+                  "while time.monotonic() < end:\n"
+                  "    for _ in range(20):\n"
+                  f"        s.sendto(b'/junk\\x00\\x00\\x00,\\x00\\x00\\x00', ('{host}', {port}))\n"
+                  "    time.sleep(0.002)\n")
+        sender = subprocess.Popen([sys.executable, "-c", script])
+        try:
+            await eventually(lambda: sum(1 for k, _ in events if k == "handle") > 300, 30, "datagrams handled")
+            upto = len(events)  # while the sender still sends (after it stops there is nothing to read)
+        finally:
+            sender.kill()
+            sender.wait(5)
+        del events[upto:]
+        # the longest run of handling with no read in between stays near a slice (a slice is 2 ms: one or two of
+        # these datagrams), never a loop turn's worth (32): counted, not timed, so a host stall cannot fail it
+        longest, run = 0, 0
+        for kind, _ in events:
+            run = run + 1 if kind == "handle" else 0
+            longest = max(longest, run)
+        assert longest <= 8, f"{longest} datagrams handled without reading the socket"
