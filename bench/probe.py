@@ -105,22 +105,28 @@ class Probe:
         self._reads.clear()
 
     def overhead_ns(self) -> float:
-        """What one wrapped call costs on top of the call itself, measured now."""
+        """What one wrapped call costs on top of the call itself, measured now (median of rounds)."""
         def nothing() -> None:
             return None
 
         wrapped = Probe()._wrap("x", nothing)
-        best = float("inf")
-        for _ in range(5):
+        plain, timed = [], []
+        for _ in range(7):
             t0 = time.perf_counter_ns()
             for _ in range(20_000):
-                wrapped()
+                nothing()
             t1 = time.perf_counter_ns()
             for _ in range(20_000):
-                nothing()
+                wrapped()
             t2 = time.perf_counter_ns()
-            best = min(best, ((t1 - t0) - (t2 - t1)) / 20_000)
-        return best
+            plain.append(t1 - t0)
+            timed.append(t2 - t1)
+        return max(0.0, (float(np.median(timed)) - float(np.median(plain))) / 20_000)
+
+    def contended(self, cpu_s: float) -> bool:
+        """The probed methods' wall time exceeds the process's CPU: the host took the core away meanwhile
+        (another process ran), so the categories are inflated and ``rest`` is unknown."""
+        return sum(self.ns.values()) > cpu_s * 1e9
 
     def breakdown(self, cpu_s: float, frames: int) -> dict[str, float]:
         """Microseconds per relayed frame in each category; ``rest`` is the process CPU not covered."""

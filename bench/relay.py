@@ -306,11 +306,14 @@ def _describe(steps: list[tuple[int, list[dict[str, Any]]]]) -> str:
     return "; ".join(parts)
 
 
-def _best_cpu(steps: list[tuple[int, list[dict[str, Any]]]], best: int) -> float | None:
-    """Median CPU per frame relayed at the largest N that passed."""
+def _best_cpu(steps: list[tuple[int, list[dict[str, Any]]]], best: int) -> tuple[float, int] | None:
+    """The least CPU per frame relayed among the lossless trials at the largest N that passed — or, when no
+    N passed, among the trials at the first N (CPU per frame *relayed* still compares) — and that N."""
     for n, rs in steps:
         if n == best:
-            return sorted(_per_frame_us(r) for r in rs if _lossless(r))[0]
+            return min(_per_frame_us(r) for r in rs if _lossless(r)), n
+    if steps:
+        return min(_per_frame_us(r) for r in steps[0][1]), steps[0][0]
     return None
 
 
@@ -325,6 +328,7 @@ def breakdown(preset: str, n: int, seconds: float) -> dict[str, Any]:
     r["calls_per_frame"] = probe.calls_per_frame(frames)
     r["probe_ns"] = probe.overhead_ns()
     r["gap_p99_ms"], r["gap_max_ms"] = probe.gaps()
+    r["contended"] = probe.contended(r["cpu_s"])
     return r
 
 
@@ -346,10 +350,12 @@ def relay(ctx: Context) -> list[Row]:
             total = sum(b.values())
             cells = ", ".join(f"{k} {b[k]:.0f}" for k in CATEGORIES)
             top = ", ".join(f"{k} {v:.1f}" for k, v in list(r["detail"].items())[:6])
+            warn = ("; HOST CONTENTION: the probed methods' wall time exceeded the process CPU, so these are "
+                    "inflated and rest is unknown" if r["contended"] else "")
             rows.append(Row("relay", f"{'identity' if preset == 'neutral' else preset}: us per frame, N={n}", total,
                             "us", note=f"{cells} (us/frame; {r['received']}/{r['sent']} frames; "
                             f"{r['calls_per_frame']:.0f} probed calls/frame at {r['probe_ns']:.0f} ns each, in "
-                            f"the figures; top: {top})"))
+                            f"the figures; top: {top}{warn})"))
             if n in (1, 48):
                 rows.append(Row("relay", f"{'identity' if preset == 'neutral' else preset}: longest read gap, N={n}",
                                 r["gap_max_ms"], "ms", goal="< 20 ms" if n == 48 else None,
@@ -358,9 +364,9 @@ def relay(ctx: Context) -> list[Row]:
                                      f"arrive in bursts every 8.3 ms, so an idle loop shows up to that)"))
 
     # capacity: identity and cartoony, with each sender
-    ident_steps = [48] if ctx.quick else [48, 64, 80, 100, 128]
-    cart_steps = [24] if ctx.quick else [24, 32, 48, 64, 80, 100]
-    cpu_ours: float | None = None
+    ident_steps = [32] if ctx.quick else [16, 32, 48, 64, 80, 100, 128]
+    cart_steps = [16] if ctx.quick else [8, 16, 24, 32, 48, 64, 80, 100]
+    cpu_ours: tuple[float, int] | None = None
     for preset, steps, goal in (("neutral", ident_steps, 100), ("cartoony", cart_steps, 64)):
         for sender in SENDERS:
             best, t = _ladder(lambda n, p=preset, s=sender: _run_ours(p, n, seconds, s), steps, trials)
@@ -371,16 +377,17 @@ def relay(ctx: Context) -> list[Row]:
                 cpu_ours = _best_cpu(t, best)
 
     # the python-osc relay: its capacity, and its CPU per frame against ours
-    base_steps = [2] if ctx.quick else [2, 4, 6, 8, 12]
+    base_steps = [2] if ctx.quick else [1, 2, 4, 6, 8, 12]
     base, t3 = _ladder(lambda n: asyncio.run(_trial_python_osc(n, seconds)), base_steps, trials)
     rows.append(Row("relay", "python-osc relay (baseline, identity): performers", base, "perf",
                     note=_describe(t3)))
     cpu_base = _best_cpu(t3, base) if base else None
     if cpu_ours and cpu_base:
-        rows.append(Row("relay", "relay CPU per frame, identity (vs python-osc relay)", cpu_ours, "us",
-                        baseline="python-osc", baseline_value=cpu_base, ratio=cpu_base / cpu_ours, goal=">= 16x",
-                        ok=cpu_base / cpu_ours >= 16,
-                        note="each at the largest N it relays without loss, in this run"))
+        ratio = cpu_base[0] / cpu_ours[0]
+        rows.append(Row("relay", "relay CPU per frame, identity (vs python-osc relay)", cpu_ours[0], "us",
+                        baseline="python-osc", baseline_value=cpu_base[0], ratio=ratio, goal=">= 16x", ok=ratio >= 16,
+                        note=f"ours at N={cpu_ours[1]}, python-osc at N={cpu_base[1]}: each at the largest N it "
+                             "relays without loss in this run (or its first N when none), CPU per frame relayed"))
 
     for n in (1, 48):
         r = lat[n]

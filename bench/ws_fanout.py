@@ -193,7 +193,7 @@ def _ok(r: dict[str, Any]) -> bool:
 @suite("ws")
 def ws_fanout(ctx: Context) -> list[Row]:
     seconds = 2.0 if ctx.quick else 3.0
-    steps = [100] if ctx.quick else [100, 200, 300, 400, 500]
+    steps = [100] if ctx.quick else [100, 200, 300, 400, 600]
     base = _run(0, seconds)
     base_us = 1e6 * base["cpu_s"] / max(base["frames"], 1)
     best = 0

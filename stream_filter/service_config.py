@@ -304,7 +304,8 @@ SECTIONS: dict[str, dict[str, Spec]] = {
     "http": {
         "listen": ("127.0.0.1:8765", _optional_endpoint("127.0.0.1")),
         "max_message": (1024 * 1024, _number(1024, 64 * 1024 * 1024, integer=True)),
-        "max_subscribers": (64, _number(1, 10000, integer=True)),
+        # what one core fans out to at 120 Hz (bench ws suite); beyond it, subscribe through the MQTT broker
+        "max_subscribers": (256, _number(1, 10000, integer=True)),
         "subscribe_rate": (0.0, _number(0, 1000)),
         # per-subscriber kernel send buffer: bounds how stale a slow client's frames can get
         "send_buffer": (65536, _number(0, 64 * 1024 * 1024, integer=True)),
