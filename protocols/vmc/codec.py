@@ -357,6 +357,12 @@ class VmcDecoder:
 
 
 # --- assembly ---------------------------------------------------------------------------------------------
+def _mask(bits: int, n: int) -> NDArray[np.bool_]:
+    """The first ``n`` bits of an int as a boolean mask (mask[i]: bit i)."""
+    raw = np.frombuffer(bits.to_bytes((n + 7) // 8, "little"), dtype=np.uint8)
+    return np.unpackbits(raw, count=n, bitorder="little").astype(bool)
+
+
 def _bits(mask: NDArray[np.bool_]) -> int:
     """A boolean mask as the bits of an int (bit i: mask[i])."""
     bits = 0
@@ -397,7 +403,6 @@ class FrameAssembler:
         self.wire_names: list[str] = list(sk.names)
         j = sk.n_joints
         self.sent = np.zeros(j, dtype=bool)
-        self._touched = np.zeros(j, dtype=bool)
         self._meta = np.zeros(1 + ROOT_AUX)
         self._meta[7] = 1.0  # identity root rotation
         self._layout: Layout = Layout(sk, ROOT_AUX)
@@ -413,10 +418,10 @@ class FrameAssembler:
         self._layout_changed = False
         self._applies = False  # the sender ends its frames with Blend/Apply
         self._name_cache: dict[tuple[str, ...], _BoneRun] = {}
-        #: per bone run: (flat destinations in the row, flat sources in the run's (k, 7) values, bone bits);
-        #: valid for one layout (cleared when it changes)
-        self._flat_cache: dict[tuple[str, ...], tuple[NDArray[np.intp], NDArray[np.intp], int]] = {}
-        self._tbits = 0  # the bones touched in the frame being built, as bits (mirrors _touched)
+        #: per bone run: where each of its (k, 7) values goes in the row, and its bones as bits; valid for one
+        #: layout (cleared when it changes)
+        self._flat_cache: dict[tuple[str, ...], tuple[NDArray[np.intp], int]] = {}
+        self._tbits = 0  # the bones touched in the frame being built, as bits (bit i: table row i)
         self._sent_bits = 0  # the bones in ``sent``, as bits
         self._sent_out: NDArray[np.bool_] | None = None  # the copy of ``sent`` handed out while it is unchanged
         self._curve_cache: dict[tuple[str, ...], NDArray[np.intp]] = {}
@@ -497,29 +502,28 @@ class FrameAssembler:
             self._name_cache[names] = got
         return got
 
-    def _flat(self, names: tuple[str, ...], run: _BoneRun) -> tuple[NDArray[np.intp], NDArray[np.intp], int]:
-        """A run of bones as one scatter: row positions of every value it sets (positions, rotations and,
-        for Hips, the root translation) and where each comes from in the run's flattened ``(k, 7)`` values."""
+    def _flat(self, names: tuple[str, ...], run: _BoneRun) -> tuple[NDArray[np.intp], int]:
+        """A run of bones as one scatter: for each of its ``(k, 7)`` values (the run's bones the table knows,
+        in order) the row position it is written to, and the run's bones as bits."""
         got = self._flat_cache.get(names)
         if got is None:
-            at, keep, hips, _, _ = run
+            at = run[0]
             lay = self._layout
             assert lay.pos is not None
             ix = np.arange(lay.width)
-            rows = np.arange(len(names)) if keep is None else keep
-            dst = [ix[lay.pos].reshape(-1, 3)[at].ravel(), ix[lay.rot].reshape(-1, 4)[at].ravel()]
-            src = [(rows[:, None] * 7 + np.arange(3)).ravel(), (rows[:, None] * 7 + np.arange(3, 7)).ravel()]
-            if hips >= 0:
-                dst.append(np.arange(3))
-                src.append(int(rows[hips]) * 7 + np.arange(3))
+            dst = np.concatenate([ix[lay.pos].reshape(-1, 3)[at], ix[lay.rot].reshape(-1, 4)[at]], axis=1)
             bits = 0
             for i in at.tolist():
                 bits |= 1 << i
-            got = (np.concatenate(dst).astype(np.intp), np.concatenate(src).astype(np.intp), bits)
+            got = (dst.astype(np.intp), bits)
             if len(self._flat_cache) >= 256:
                 self._flat_cache.clear()
             self._flat_cache[names] = got
         return got
+
+    def _touched_mask(self) -> NDArray[np.bool_]:
+        """The bones touched in the frame being built, as a mask (from the bits; only off the hot path)."""
+        return _mask(self._tbits, len(self.sent))
 
     def _curve_indices(self, names: tuple[str, ...]) -> NDArray[np.intp]:
         """Where a run of blend-shape names goes (cached per run, like the bones; a new name re-lays the
@@ -557,21 +561,22 @@ class FrameAssembler:
             if k == BONES:
                 assert op.values is not None
                 run = self._indices(op.names)
-                idx, keep, _, unique, dest = run
+                idx, keep, hips, unique, _ = run
                 if not len(idx):
                     continue
-                dst, src, bits = self._flat(op.names, run)
+                dst, bits = self._flat(op.names, run)
+                vals = op.values if keep is None else op.values[keep]
                 if not unique or self._tbits & bits:
                     # a repeated bone starts the next frame: apply the run one bone at a time
-                    vals = op.values if keep is None else op.values[keep]
                     for i, v in zip(idx.tolist(), vals, strict=True):
-                        if self._touched[i]:
+                        if self._tbits >> i & 1:
                             self._close(out, now)
                         self._set_bones(np.array([i]), v[None], 0 if i == 0 else -1)
                 else:
                     # the usual case: every value of the run lands in the row with one scatter
-                    self._row[dst] = op.values.reshape(-1)[src]
-                    self._touched[dest] = True
+                    self._row[dst] = vals
+                    if hips >= 0:
+                        self._row[0:3] = vals[hips, 0:3]  # Hips' local position is the moving root translation
                     self._tbits |= bits
                     self._open = True
             elif k == BLENDS:
@@ -616,7 +621,6 @@ class FrameAssembler:
         self._rot[idx] = vals[:, 3:7]
         if hips >= 0:
             self._row[0:3] = vals[hips, 0:3]  # Hips' local position is the moving root translation
-        self._touched[idx] = True
         if isinstance(idx, slice):
             self._tbits |= ((1 << idx.stop) - 1) ^ ((1 << idx.start) - 1)
         else:
@@ -673,11 +677,12 @@ class FrameAssembler:
         to the rest pose and unsent, blend shapes not sent in this frame leave the table)."""
         lay = self._layout
         rest = lay.identity_row()
-        stale = ~self._touched
+        touched = self._touched_mask()
+        stale = ~touched
         self._rot[stale] = rest[lay.rot].reshape(lay.n_joints, 4)[stale]
         assert lay.pos is not None
         self._pos[stale] = rest[lay.pos].reshape(lay.n_joints, 3)[stale]
-        if not self._touched[0]:
+        if not touched[0]:
             self._row[0:3] = 0.0
         self.sent[:] = False
         self._sent_bits = 0
@@ -740,10 +745,9 @@ class FrameAssembler:
                 self._forget_untouched()
             self._restarting = False
         if self._tbits & ~self._sent_bits:
-            self.sent |= self._touched
+            self.sent |= self._touched_mask()
             self._sent_bits |= self._tbits
             self._sent_out = None
-        self._touched[:] = False
         self._tbits = 0
         self._curve_touched[:] = False
         self._frame_t = None
