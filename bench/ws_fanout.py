@@ -118,17 +118,21 @@ def _clients(k: int, port: int, seconds: float, ready_q: Any, result_q: Any, go:
     result_q.put(counts)
 
 
-async def _performer(hub: Hub, clock: Any, seconds: float) -> None:
+async def _performer(hub: Hub, clock: Any, seconds: float) -> float:
+    """Frames on an absolute schedule; returns how far behind it the last one went out (seconds)."""
     block = SyntheticPerformer(fps=FPS).frames(0, 16)
     frames = [block.frame(i) for i in range(16)]
     start = clock()
+    behind = 0.0
     for i in range(int(seconds * FPS)):
         f = frames[i % 16]
         meta = f.meta.copy()
         meta[0] = i / FPS
         hub.ingest("fanout", "bench", Frame(f.layout, meta, f.data), clock(), fps=FPS)
         delay = start + (i + 1) / FPS - clock()
+        behind = max(behind, -delay)
         await asyncio.sleep(max(delay, 0.0))
+    return behind
 
 
 async def _trial(k: int, seconds: float, relay_cpu: int | None, gen_cpu: int | None) -> dict[str, Any]:
@@ -158,7 +162,7 @@ async def _trial(k: int, seconds: float, relay_cpu: int | None, gen_cpu: int | N
     cpu0 = time.process_time()
     t0 = time.monotonic()
     go.set()
-    await _performer(svc.hub, svc.clock, seconds)
+    behind = await _performer(svc.hub, svc.clock, seconds)
     await asyncio.sleep(0.3)  # the last frames reach the clients
     cpu = time.process_time() - cpu0
     wall = time.monotonic() - t0
@@ -173,7 +177,8 @@ async def _trial(k: int, seconds: float, relay_cpu: int | None, gen_cpu: int | N
     svc.stop()
     await task
     return {"k": k, "frames": frames, "cpu_s": cpu, "wall_s": wall, "skipped": st["skipped"],
-            "min_got": min(counts) if counts else frames, "sent": st["sent"], "direct": direct}
+            "min_got": min(counts) if counts else frames, "sent": st["sent"], "direct": direct,
+            "behind_s": behind}
 
 
 def _run(k: int, seconds: float) -> dict[str, Any]:
@@ -187,7 +192,9 @@ def _run(k: int, seconds: float) -> dict[str, Any]:
 
 
 def _ok(r: dict[str, Any]) -> bool:
-    return bool(r["skipped"] == 0 and r["frames"] > 0 and r["min_got"] >= r["frames"])
+    """No skipped frame, every client got every frame, and the 120 Hz schedule held (a core that cannot
+    keep up slows the source down instead of skipping: that is a failure too)."""
+    return bool(r["skipped"] == 0 and r["frames"] > 0 and r["min_got"] >= r["frames"] and r["behind_s"] < 0.1)
 
 
 @suite("ws")
@@ -208,9 +215,9 @@ def ws_fanout(ctx: Context) -> list[Row]:
         passed = sum(map(_ok, got)) >= (1 if ctx.quick else 2)
         r = got[0]
         us = (1e6 * r["cpu_s"] / max(r["frames"], 1) - base_us) / k
-        notes.append(f"K={k}: " + ", ".join(f"skipped {x['skipped']}, least got {x['min_got']}/{x['frames']}"
-                                            for x in got) + f", {us:.1f} us/frame/subscriber, "
-                     f"{100 * r['cpu_s'] / r['wall_s']:.0f}% of a core")
+        notes.append(f"K={k}: " + ", ".join(f"skipped {x['skipped']}, least got {x['min_got']}/{x['frames']}, "
+                                            f"{1000 * x['behind_s']:.0f} ms behind" for x in got)
+                     + f", {us:.1f} us/frame/subscriber, {100 * r['cpu_s'] / r['wall_s']:.0f}% of a core")
         if not passed:
             break
         best = k
