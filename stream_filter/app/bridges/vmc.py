@@ -9,11 +9,9 @@ bundles."""
 
 from __future__ import annotations
 
-import asyncio
-import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Final
+from typing import Any
 
 import numpy as np
 
@@ -38,11 +36,6 @@ from stream_filter.pose import Frame
 __all__ = ["VmcSource", "VmcSink"]
 
 Address = tuple[str, int]
-
-#: the longest stretch a batch of datagrams is handled without letting the loop read the sockets (seconds):
-#: a burst (after a host stall, or from many performers at once) must not keep the receive buffer unread
-#: for longer than it can hold
-SLICE_S: Final = 0.002
 
 
 class VmcSource:
@@ -96,19 +89,13 @@ class VmcSource:
 
     async def run(self, listener: UdpListener) -> None:
         port = listener.port
-        clock = time.perf_counter
         async for batch in listener:
-            until = clock() + SLICE_S
             for addr, data, t in batch:
                 try:
                     self.handle(port, addr, data, t)
                 except Exception as e:  # the fault boundary: this source starts over, the rest goes on
                     self.faults.record("vmc-source", e, f"from {addr[0]}:{addr[1]}")
                     self._reset(port, addr)
-                if clock() > until:
-                    # a long batch: let the loop read what arrived meanwhile (it queues behind this batch)
-                    await asyncio.sleep(0)
-                    until = clock() + SLICE_S
 
     def _reset(self, port: int, addr: Address) -> None:
         self._decoders.pop(addr, None)
