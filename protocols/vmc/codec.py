@@ -232,7 +232,7 @@ class LayoutCache:
     hits: int = 0
     _raw: NDArray[np.uint32] = field(init=False, repr=False)  # the datagram being matched, as words
     _raw_bytes: memoryview = field(init=False, repr=False)
-    _raw_f4: NDArray[Any] = field(init=False, repr=False)  # the same words as big-endian floats
+    _raw_f4: NDArray[Any] = field(init=False, repr=False)  # the same words as native floats, once swapped
     _scratch: NDArray[np.uint32] = field(init=False, repr=False)
     _plan: tuple[_PlanItem, ...] = field(init=False, repr=False)
 
@@ -279,7 +279,9 @@ class LayoutCache:
         np.bitwise_and(self._raw, self.mask, out=self._scratch)
         if self._scratch.tobytes() != self.static:
             return None
-        # the same words read as big-endian float32, all at once (float32 values: the assembler widens them)
+        # the words to native byte order in place (one pass), then every float at once: native float32 values
+        # (the assembler widens them), so that nothing downstream converts from big-endian element by element
+        self._raw.byteswap(inplace=True)
         floats = self._raw_f4[self.words]
         self.hits += 1
         ops = []
@@ -297,7 +299,7 @@ class LayoutCache:
     def __post_init__(self) -> None:
         self._raw = np.zeros(self.size // 4, dtype=np.uint32)
         self._raw_bytes = self._raw.data.cast("B")
-        self._raw_f4 = self._raw.view(">f4")
+        self._raw_f4 = self._raw.view(np.float32)
         self._scratch = np.empty_like(self._raw)
         # where each op's floats sit in the gathered run: (kind, names, first, end, bone shape, constant)
         plan: list[_PlanItem] = []
@@ -355,12 +357,26 @@ class VmcDecoder:
 
 
 # --- assembly ---------------------------------------------------------------------------------------------
+def _mask(bits: int, n: int) -> NDArray[np.bool_]:
+    """The first ``n`` bits of an int as a boolean mask (mask[i]: bit i)."""
+    raw = np.frombuffer(bits.to_bytes((n + 7) // 8, "little"), dtype=np.uint8)
+    return np.unpackbits(raw, count=n, bitorder="little").astype(bool)
+
+
+def _bits(mask: NDArray[np.bool_]) -> int:
+    """A boolean mask as the bits of an int (bit i: mask[i])."""
+    bits = 0
+    for i in np.flatnonzero(mask).tolist():
+        bits |= 1 << i
+    return bits
+
+
 @dataclass(frozen=True, eq=False)
 class AssembledFrame:
     """A closed frame: packed pose plus what the encoder needs to write it back out."""
 
     frame: Frame
-    sent: NDArray[np.bool_]  # which bones the sender has sent so far
+    sent: NDArray[np.bool_]  # which bones the sender has sent so far (shared by frames while it is the same: read only)
     sender_time: float | None
     new_layout: bool  # the set of blend shapes changed: the performer's pipeline must be rebuilt
     restart: bool = False  # a new epoch: the sender restarted (or came back after a silence)
@@ -387,7 +403,6 @@ class FrameAssembler:
         self.wire_names: list[str] = list(sk.names)
         j = sk.n_joints
         self.sent = np.zeros(j, dtype=bool)
-        self._touched = np.zeros(j, dtype=bool)
         self._meta = np.zeros(1 + ROOT_AUX)
         self._meta[7] = 1.0  # identity root rotation
         self._layout: Layout = Layout(sk, ROOT_AUX)
@@ -403,8 +418,17 @@ class FrameAssembler:
         self._layout_changed = False
         self._applies = False  # the sender ends its frames with Blend/Apply
         self._name_cache: dict[tuple[str, ...], _BoneRun] = {}
+        #: per bone run: where each of its (k, 7) values goes in the row, and its bones as bits; valid for one
+        #: layout (cleared when it changes)
+        self._flat_cache: dict[tuple[str, ...], tuple[NDArray[np.intp], int]] = {}
+        self._tbits = 0  # the bones touched in the frame being built, as bits (bit i: table row i)
+        self._sent_bits = 0  # the bones in ``sent``, as bits
+        self._sent_out: NDArray[np.bool_] | None = None  # the copy of ``sent`` handed out while it is unchanged
         self._curve_cache: dict[tuple[str, ...], NDArray[np.intp]] = {}
         self.late = 0
+        #: bumped with every count below that is bad input (late, invalid, bad_time, dropped_curves): one
+        #: comparison per datagram tells the source whether there is anything to count
+        self.events = 0
         self.unknown_bones = 0
         self.invalid = 0  # frames dropped for values that are not a pose (their entries left the table)
         self.bad_time = 0  # /VMC/Ext/T values that are no clock (ignored: the frame is timed by arrival)
@@ -427,6 +451,8 @@ class FrameAssembler:
             pos[0] = 0.0
         self._layout = layout
         self._row = row
+        if hasattr(self, "_flat_cache"):
+            self._flat_cache.clear()
         self._rot = row[layout.rot].reshape(layout.n_joints, 4)
         assert layout.pos is not None
         self._pos = row[layout.pos].reshape(layout.n_joints, 3)
@@ -439,6 +465,11 @@ class FrameAssembler:
     @property
     def layout(self) -> Layout:
         return self._layout
+
+    @property
+    def is_open(self) -> bool:
+        """A frame is being built (:meth:`poll` may close it)."""
+        return self._open
 
     @property
     def rot(self) -> F64:
@@ -470,6 +501,29 @@ class FrameAssembler:
                    hips, len(set(idx)) == len(idx), dest)
             self._name_cache[names] = got
         return got
+
+    def _flat(self, names: tuple[str, ...], run: _BoneRun) -> tuple[NDArray[np.intp], int]:
+        """A run of bones as one scatter: for each of its ``(k, 7)`` values (the run's bones the table knows,
+        in order) the row position it is written to, and the run's bones as bits."""
+        got = self._flat_cache.get(names)
+        if got is None:
+            at = run[0]
+            lay = self._layout
+            assert lay.pos is not None
+            ix = np.arange(lay.width)
+            dst = np.concatenate([ix[lay.pos].reshape(-1, 3)[at], ix[lay.rot].reshape(-1, 4)[at]], axis=1)
+            bits = 0
+            for i in at.tolist():
+                bits |= 1 << i
+            got = (dst.astype(np.intp), bits)
+            if len(self._flat_cache) >= 256:
+                self._flat_cache.clear()
+            self._flat_cache[names] = got
+        return got
+
+    def _touched_mask(self) -> NDArray[np.bool_]:
+        """The bones touched in the frame being built, as a mask (from the bits; only off the hot path)."""
+        return _mask(self._tbits, len(self.sent))
 
     def _curve_indices(self, names: tuple[str, ...]) -> NDArray[np.intp]:
         """Where a run of blend-shape names goes (cached per run, like the bones; a new name re-lays the
@@ -506,24 +560,32 @@ class FrameAssembler:
             k = op.kind
             if k == BONES:
                 assert op.values is not None
-                idx, keep, hips, unique, dest = self._indices(op.names)
+                run = self._indices(op.names)
+                idx, keep, hips, unique, _ = run
                 if not len(idx):
                     continue
+                dst, bits = self._flat(op.names, run)
                 vals = op.values if keep is None else op.values[keep]
-                if not unique or np.count_nonzero(self._touched[dest]):
+                if not unique or self._tbits & bits:
                     # a repeated bone starts the next frame: apply the run one bone at a time
                     for i, v in zip(idx.tolist(), vals, strict=True):
-                        if self._touched[i]:
+                        if self._tbits >> i & 1:
                             self._close(out, now)
                         self._set_bones(np.array([i]), v[None], 0 if i == 0 else -1)
                 else:
-                    self._set_bones(dest, vals, hips)
+                    # the usual case: every value of the run lands in the row with one scatter
+                    self._row[dst] = vals
+                    if hips >= 0:
+                        self._row[0:3] = vals[hips, 0:3]  # Hips' local position is the moving root translation
+                    self._tbits |= bits
+                    self._open = True
             elif k == BLENDS:
                 assert op.values is not None
                 ci = self._curve_indices(op.names)
                 if ci.size and ci.min() < 0:
                     ok = ci >= 0
                     self.dropped_curves += int(len(ci) - np.count_nonzero(ok))
+                    self.events += 1
                     self._curves[ci[ok]] = op.values[ok]
                     self._curve_touched[ci[ok]] = True
                 else:
@@ -540,6 +602,7 @@ class FrameAssembler:
                 t_val = float(op.args[0])
                 if not plausible_time(t_val):
                     self.bad_time += 1  # no clock: ignored, the frame is timed by arrival
+                    self.events += 1
                     continue
                 if self._frame_t is not None and self._open:
                     self._close(out, now)
@@ -558,7 +621,11 @@ class FrameAssembler:
         self._rot[idx] = vals[:, 3:7]
         if hips >= 0:
             self._row[0:3] = vals[hips, 0:3]  # Hips' local position is the moving root translation
-        self._touched[idx] = True
+        if isinstance(idx, slice):
+            self._tbits |= ((1 << idx.stop) - 1) ^ ((1 << idx.start) - 1)
+        else:
+            for i in np.asarray(idx).tolist():
+                self._tbits |= 1 << i
         self._open = True
 
     def poll(self, now: float) -> list[AssembledFrame]:
@@ -610,13 +677,16 @@ class FrameAssembler:
         to the rest pose and unsent, blend shapes not sent in this frame leave the table)."""
         lay = self._layout
         rest = lay.identity_row()
-        stale = ~self._touched
+        touched = self._touched_mask()
+        stale = ~touched
         self._rot[stale] = rest[lay.rot].reshape(lay.n_joints, 4)[stale]
         assert lay.pos is not None
         self._pos[stale] = rest[lay.pos].reshape(lay.n_joints, 3)[stale]
-        if not self._touched[0]:
+        if not touched[0]:
             self._row[0:3] = 0.0
         self.sent[:] = False
+        self._sent_bits = 0
+        self._sent_out = None
         on = self._curve_touched
         if len(self.curve_names) and not on.all():
             keep = [n for n, k in zip(self.curve_names, on.tolist(), strict=True) if k]
@@ -649,7 +719,10 @@ class FrameAssembler:
         self._rot[bad] = rest[lay.rot].reshape(lay.n_joints, 4)[bad]
         assert lay.pos is not None
         self._pos[bad] = rest[lay.pos].reshape(lay.n_joints, 3)[bad]
-        self.sent[bad] = False
+        if bad.any():
+            self.sent[bad] = False
+            self._sent_bits = _bits(self.sent)
+            self._sent_out = None
         if not np.isfinite(row[0:3]).all() or bad[0]:
             row[0:3] = 0.0
         self._curves[~np.isfinite(self._curves)] = 0.0
@@ -671,18 +744,25 @@ class FrameAssembler:
             if not self._restarting:
                 self._forget_untouched()
             self._restarting = False
-        self.sent |= self._touched
-        self._touched[:] = False
+        if self._tbits & ~self._sent_bits:
+            self.sent |= self._touched_mask()
+            self._sent_bits |= self._tbits
+            self._sent_out = None
+        self._tbits = 0
         self._curve_touched[:] = False
         self._frame_t = None
         if t is None:
             self.late += 1
+            self.events += 1
             return
         self._meta[0] = t
         frame = Frame(self._layout, self._meta.copy(), self._row.copy())
         if not self._scrub():
             self.invalid += 1  # the frame still goes out as it came: the performer drops and counts it
-        out.append(AssembledFrame(frame, self.sent.copy(), sender_t, self._layout_changed, restart))
+            self.events += 1
+        if self._sent_out is None:  # one copy while the set of bones sent stays the same: never written to
+            self._sent_out = self.sent.copy()
+        out.append(AssembledFrame(frame, self._sent_out, sender_t, self._layout_changed, restart))
         self._layout_changed = False
 
 

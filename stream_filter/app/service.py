@@ -35,6 +35,7 @@ from stream_filter.logs import RateLimitedLog, get_logger
 from stream_filter.performer import State
 from stream_filter.synthetic import SyntheticPerformer
 
+from . import gcpolicy
 from .access import Access, RedactTokens
 from .recorder import Recorder
 from .telemetry import CONTENT_TYPE, Telemetry
@@ -301,6 +302,7 @@ class Service:
             raise
         # frames completed in one loop turn go through their chains batched, at the end of that turn
         self.hub.batch_with(asyncio.get_running_loop().call_soon)
+        settled = False
         try:
             async with asyncio.TaskGroup() as tg:
                 for lst in self.vmc_source.listeners:
@@ -319,11 +321,15 @@ class Service:
                 for add in self.extra_tasks:
                     add(tg)
                 tg.create_task(self._wait_stop(), name="stop")
+                gcpolicy.settle()  # start-up is done: no full collection walks it again (gcpolicy.py)
+                settled = True
                 self.ready.set()
         except* _Stop:
             pass
         finally:
             await self._close()
+            if settled:
+                gcpolicy.release()
 
     async def _close(self) -> None:
         try:
