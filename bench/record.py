@@ -20,7 +20,7 @@ from stream_filter.config import load_config
 from stream_filter.control import Command
 
 from .harness import Context, Row, suite
-from .relay import _cpus, _spawn
+from .relay import _cpus, _Load
 
 PERFORMERS = 8
 
@@ -38,8 +38,10 @@ async def _trial(record: bool, seconds: float, folder: str) -> dict[str, Any]:
     relay_cpu, gen_cpu = _cpus()
     if relay_cpu is not None:
         os.sched_setaffinity(0, {relay_cpu})
+    load = await asyncio.to_thread(_Load, "ours", PERFORMERS, seconds, gen_cpu)  # first: its port is a target
     cfg = load_config(preset="cartoony", extra={
-        "vmc": {"listen": ["127.0.0.1:0"], "targets": [], "performer_by": "address", "rate_limit": 0},
+        "vmc": {"listen": ["127.0.0.1:0"], "targets": [f"127.0.0.1:{load.recv_port}"], "performer_by": "address",
+                "rate_limit": 0},
         "http": {"listen": ""}, "control": {"osc_listen": ""}, "service": {"stats_s": 0, "stale_ms": 500},
         "record": {"dir": folder},
     })
@@ -49,23 +51,18 @@ async def _trial(record: bool, seconds: float, folder: str) -> dict[str, Any]:
     if record:  # every performer, from its first frame
         svc.controller.run("bench", "bench", Command("record", None, on=True))
         await asyncio.sleep(2.0)  # the writer process starts (spawn) before the clock does
-    port = svc.endpoints["vmc_in"][0][1]
-    proc, res_q, evt, recv_port = await asyncio.to_thread(_spawn, PERFORMERS, seconds, port, gen_cpu)
-    svc.vmc_sink.default_targets[:] = [("127.0.0.1", recv_port)]
     writer = svc.recorder._proc.pid if svc.recorder._proc is not None else None
     cpu0 = time.process_time()
     w0 = _proc_cpu(writer) if writer else 0.0
-    evt.set()
-    result = await asyncio.to_thread(res_q.get, True, seconds + 60)
+    load.go(svc.endpoints["vmc_in"][0][1])
+    result = await asyncio.to_thread(load.result)
     cpu = time.process_time() - cpu0
     wcpu = (_proc_cpu(writer) - w0) if writer else 0.0
     takes = dict(svc.recorder.counts)
-    # frames the relay stylised and handed on (the generator's own count of what came back is not used:
-    # it counts /VMC/Ext/Blend/Apply, which this relay's sender may bundle differently)
+    # frames the relay stylised and handed on (the hub's count: what the generator got back is in "received")
     result["relayed"] = sum(p.counters.frames_out for p in svc.hub.performers.values())
     svc.stop()
     await task
-    proc.join(5)
     result.update(cpu_s=cpu, writer_cpu_s=wcpu, takes=takes)
     return result
 

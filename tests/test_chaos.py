@@ -272,11 +272,21 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
         await asyncio.sleep(SECONDS)
         stop.set()
         await asyncio.gather(*tasks)
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:  # the last frames drain after the performers go quiet
+        # the last frames drain after the performers go quiet. On a slow host the hostile mix can keep the
+        # service's core busy, so the good frames wait in the socket queue and come out late (never lost,
+        # never reordered): wait while they still come, and fail only when they stop coming short
+        t_stop = time.monotonic()
+        progress = (t_stop, -1)
+        while time.monotonic() < t_stop + 120:
+            have = sum(len(rx.datagrams) for rx in receivers)
             if all(len(rx.datagrams) >= len(w) for rx, w in zip(receivers, wanted, strict=True)):
                 break
+            if have != progress[1]:
+                progress = (time.monotonic(), have)
+            elif time.monotonic() - progress[0] > 5.0:
+                break  # nothing for 5 s: what is missing is lost
             await asyncio.sleep(0.1)
+        drained = time.monotonic() - t_stop
         assert misses == [], f"the service did not answer: {misses[:5]}"
         for k, (rx, want) in enumerate(zip(receivers, wanted, strict=True)):
             strict = StrictReceiver()
@@ -295,8 +305,8 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
         stopped = time.monotonic() - t0
         exchanges = sum(v for k, v in chaos.kinds.items() if k.startswith("ws:"))
         print(f"chaos: {SECONDS:g} s, {chaos.sent} hostile datagrams and {exchanges} hostile WebSocket/HTTP "
-              f"exchanges of {len(chaos.kinds)} kinds; {GOOD} performers x {len(wanted[0])} frames bit-exact; "
-              f"SIGTERM to exit {stopped:.2f} s")
+              f"exchanges of {len(chaos.kinds)} kinds; {GOOD} performers x {len(wanted[0])} frames bit-exact, the "
+              f"last {drained:.1f} s after the senders stopped; SIGTERM to exit {stopped:.2f} s")
         assert stopped < 2.0 and proc.returncode == 0
         drain.join(5)
         out = "".join(output)

@@ -203,8 +203,10 @@ def _check(m: osc.Message) -> str | None:
     return None
 
 
-def decode_general(data: bytes) -> Datagram:
-    packet = osc.decode(data)
+def decode_general(data: bytes, packet: osc.Packet | None = None) -> Datagram:
+    """The ops of any datagram (``packet``: ``data`` already decoded as OSC, when the caller has it)."""
+    if packet is None:
+        packet = osc.decode(data)
     rejected: list[tuple[int, str]] = list(packet.skipped)
     ops = _ops_from_messages(osc.iter_messages(packet.root), data, rejected)
     return Datagram(tuple(ops), rejected=tuple(rejected))
@@ -237,10 +239,13 @@ class LayoutCache:
     _plan: tuple[_PlanItem, ...] = field(init=False, repr=False)
 
     @classmethod
-    def learn(cls, data: bytes, datagram: Datagram) -> LayoutCache | None:
-        """Build the template of ``data`` (already decoded as ``datagram``), or ``None`` when its layout
-        is not one the fast path handles (anything but a flat sequence of pose messages in bundles)."""
-        packet = osc.decode(data)
+    def learn(cls, data: bytes, datagram: Datagram, packet: osc.Packet | None = None) -> LayoutCache | None:
+        """Build the template of ``data`` (already decoded as ``datagram``, and as OSC ``packet`` when the
+        caller has it: a general decode is most of what a datagram costs, so it is done once), or ``None``
+        when its layout is not one the fast path handles (anything but a flat sequence of pose messages in
+        bundles)."""
+        if packet is None:
+            packet = osc.decode(data)
         msgs = list(osc.iter_messages(packet.root))
         if datagram.rejected or packet.skipped or any(
                 m.address not in (BONE, ROOT, BLEND_VAL, BLEND_APPLY, TIME, OK) for m in msgs):
@@ -340,10 +345,11 @@ class VmcDecoder:
             if got is not None:
                 self.fast_hits += 1
                 return got
-        out = decode_general(data)
+        packet = osc.decode(data)
+        out = decode_general(data, packet)
         self.general += 1
         try:
-            learned = LayoutCache.learn(data, out)
+            learned = LayoutCache.learn(data, out, packet)
         except (ValueError, DecodeError):  # pragma: no cover - decode_general already validated it
             learned = None
         if learned is not None:
