@@ -1,4 +1,4 @@
-"""Recording's cost: the relay's CPU per frame with 8 performers at 120 Hz through cartoony, recording
+"""Recording's cost: the relay's CPU per frame with 8 performers at 120 Hz through the neutral chain, recording
 every performer (raw and styled takes) against the same without recording, in the same run.
 
 The relay process is pinned to one core and the load generator to the other (bench/relay.py's harness);
@@ -23,6 +23,9 @@ from .harness import Context, Row, suite
 from .relay import _cpus, _Load
 
 PERFORMERS = 8
+#: the neutral chain: a stylising chain for 8 performers at 120 Hz saturates the relay's core on this VM
+#: class, and a saturated relay's CPU per frame says nothing about what recording adds
+PRESET = "neutral"
 
 
 def _proc_cpu(pid: int) -> float:
@@ -39,7 +42,7 @@ async def _trial(record: bool, seconds: float, folder: str) -> dict[str, Any]:
     if relay_cpu is not None:
         os.sched_setaffinity(0, {relay_cpu})
     load = await asyncio.to_thread(_Load, "ours", PERFORMERS, seconds, gen_cpu)  # first: its port is a target
-    cfg = load_config(preset="cartoony", extra={
+    cfg = load_config(preset=PRESET, extra={
         "vmc": {"listen": ["127.0.0.1:0"], "targets": [f"127.0.0.1:{load.recv_port}"], "performer_by": "address",
                 "rate_limit": 0},
         "http": {"listen": ""}, "control": {"osc_listen": ""}, "service": {"stats_s": 0, "stale_ms": 500},
@@ -52,6 +55,8 @@ async def _trial(record: bool, seconds: float, folder: str) -> dict[str, Any]:
         svc.controller.run("bench", "bench", Command("record", None, on=True))
         await asyncio.sleep(2.0)  # the writer process starts (spawn) before the clock does
     writer = svc.recorder._proc.pid if svc.recorder._proc is not None else None
+    if writer is not None and gen_cpu is not None:  # it inherited the relay's pinned core: off it
+        os.sched_setaffinity(writer, {gen_cpu})
     cpu0 = time.process_time()
     w0 = _proc_cpu(writer) if writer else 0.0
     load.go(svc.endpoints["vmc_in"][0][1])
@@ -94,7 +99,7 @@ def record(ctx: Context) -> list[Row]:
         lost.append((a["sent"] - a["relayed"], b["sent"] - b["relayed"], b["takes"]["frames_dropped"]))
     p, r = sorted(plain)[len(plain) // 2], sorted(rec)[len(rec) // 2]
     added = (r - p) / p * 100.0 if p else float("nan")
-    note = (f"{PERFORMERS} performers at 120 Hz, cartoony; per run (not recording / recording us per frame): "
+    note = (f"{PERFORMERS} performers at 120 Hz, {PRESET}; per run (not recording / recording us per frame): "
             + ", ".join(f"{x:.0f}/{y:.0f}" for x, y in zip(plain, rec, strict=True))
             + f"; frames lost (plain, recording, not queued): {lost}")
     return [
