@@ -267,12 +267,17 @@ class Hub:
         self._due.clear()
         pushed = 0
         while due:
-            owners = [(p, p.queue.popleft()) for p in due]
+            owners = []
             items = []
-            for p, (block, _) in owners:
-                assert p.pipeline is not None  # (a change or a reset settles or clears the queue first)
-                items.append((p.pipeline, block))
-            results = run_batch(items, checked=True)
+            for p in due:
+                if p.pipeline is not None:  # (a change settles the queue first, a reset clears it)
+                    owners.append((p, p.queue.popleft()))
+                    items.append((p.pipeline, owners[-1][1][0]))
+            try:
+                results = run_batch(items, checked=True)
+            except Exception as e:  # a bug the batch runner did not isolate: a fault boundary, not the loop's
+                self.faults.record("performer", e, "batch")
+                results = [e] * len(items)
             self.batches_run += 1
             pushed += len(items)
             for (p, (_, arrival)), got in zip(owners, results, strict=True):

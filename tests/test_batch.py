@@ -447,3 +447,41 @@ def test_a_perturbation_of_1e_15_in_one_row_is_caught(name: str, struct: dict[st
     differs = [k for k in range(size)
                if not all(np.array_equal(a, b) for a, b in zip(got[k], want[k], strict=True))]
     assert differs == [4]
+
+
+def test_a_batch_runner_bug_is_a_fault_not_an_exception_in_the_loop(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``flush_batch`` runs as an event-loop callback: whatever the batch runner raises is counted at the
+    hub's fault boundary and resets the performers involved, who warm up again; nothing escapes."""
+    from stream_filter import hub as hub_module
+    from stream_filter.hub import Hub
+
+    t = [0.0]
+    hub = Hub(load_config(preset="neutral"), lambda: t[0])
+    sink = _Collect()
+    hub.sinks.append(sink)
+    turns: list[Callable[[], None]] = []
+    hub.batch_with(turns.append)
+    streams = [SyntheticPerformer(fps=FPS, seed=60 + k).frames(0, 40) for k in range(3)]
+
+    def turn(i: int) -> None:
+        t[0] = i / FPS
+        for k, fr in enumerate(streams):
+            hub.ingest(f"p{k}", "test", fr.frame(i), t[0])
+        while turns:
+            turns.pop()()
+
+    for i in range(20):
+        turn(i)
+    assert all(hub.performers[f"p{k}"].pipeline is not None for k in range(3))
+
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("a bug in the batch runner")
+
+    monkeypatch.setattr(hub_module, "run_batch", broken)
+    turn(20)  # must not raise
+    assert hub.faults.counts.get("performer", 0) >= 1
+    assert all(hub.performers[f"p{k}"].pipeline is None for k in range(3))  # reset: they warm up again
+    monkeypatch.undo()
+    for i in range(21, 40):
+        turn(i)
+    assert all(hub.performers[f"p{k}"].pipeline is not None for k in range(3))
