@@ -13,7 +13,7 @@ import asyncio
 import ipaddress
 import socket
 import time
-from collections.abc import AsyncIterator, Callable, Mapping
+from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -290,32 +290,18 @@ class UdpSender:
         return exact or [d for d, (_, to) in self._routes.items() if _canonical(to[0]) == host]
 
     def send(self, data: Any, addr: Address) -> None:
-        route = self._routes.get(addr)
-        if route is not None:
-            transport, to = route
-        elif self._default is not None:
-            transport, to = self._default, addr
-        else:  # not a declared destination
-            self.errors += 1
-            return
-        if transport.is_closing():
-            return
-        try:
-            transport.sendto(data, to)
-            self.sent += 1
-        except OSError:
-            self.errors += 1
+        self.send_many((data,), addr)
 
-    def send_many(self, datagrams: list[Any], addr: Address) -> None:
-        """Several datagrams to one destination, in order: one route lookup for all, then one ``sendto``
-        each (UDP keeps datagram boundaries only one per call: ``sendmsg`` with several buffers would send
-        them as one datagram)."""
+    def send_many(self, datagrams: Sequence[Any], addr: Address) -> None:
+        """Datagrams to one destination, in order: one route lookup for all, then one ``sendto`` each (UDP
+        keeps datagram boundaries only one per call: ``sendmsg`` with several buffers would send them as
+        one datagram). A destination that was not declared is counted as an error, not sent to."""
         route = self._routes.get(addr)
         if route is not None:
             transport, to = route
         elif self._default is not None:
             transport, to = self._default, addr
-        else:  # not a declared destination
+        else:
             self.errors += len(datagrams)
             return
         if transport.is_closing():
