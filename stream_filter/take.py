@@ -104,11 +104,49 @@ class TakeInfo:
 
     @classmethod
     def from_json(cls, text: str) -> TakeInfo:
+        """The sidecar in ``text``; raises :class:`ValueError` naming the first field that is missing or
+        of the wrong type (a hand-edited or damaged file is a one-line error, never a traceback later)."""
         raw = json.loads(text)
         if not isinstance(raw, dict):
             raise ValueError("a take sidecar is a JSON object")
+        for name, (kinds, required) in _SIDECAR_FIELDS.items():
+            if name not in raw:
+                if required:
+                    raise ValueError(f"{name} is missing")
+                continue
+            v = raw[name]
+            if not isinstance(v, kinds) or (isinstance(v, bool) and bool not in kinds):
+                raise ValueError(f"{name} = {str(v)[:40]!r} has the wrong type")
+        if not (isinstance(raw["fps"], int | float) and 1.0 <= raw["fps"] <= 1000.0):
+            raise ValueError(f"fps = {raw['fps']!r} is not a frame rate of 1 to 1000")
+        if not (isinstance(raw["unit_m"], int | float) and raw["unit_m"] > 0 and math.isfinite(raw["unit_m"])):
+            raise ValueError(f"unit_m = {raw['unit_m']!r} is not a positive length")
+        if raw.get("up_axis", 1) not in (0, 1, 2) or raw.get("curves", 0) < 0:
+            raise ValueError("up_axis must be 0, 1 or 2 and curves a count")
+        if raw.get("joints") is not None and not all(isinstance(x, str) for x in raw["joints"]):
+            raise ValueError("joints must be a list of names")
+        if raw.get("neutral") is not None and not all(isinstance(x, int | float) and not isinstance(x, bool)
+                                                      for x in raw["neutral"]):
+            raise ValueError("neutral must be a list of numbers")
+        for c in raw.get("changes", []):
+            if not (isinstance(c, dict) and isinstance(c.get("frame"), int) and not isinstance(c["frame"], bool)
+                    and isinstance(c.get("params", {}), dict)
+                    and isinstance(c.get("recalibrate", 0), int) and isinstance(c.get("bypass", False), bool)):
+                raise ValueError(f"changes: {str(c)[:60]!r} is not a change (frame, params, bypass, recalibrate)")
         known = {k: v for k, v in raw.items() if k in cls.__dataclass_fields__}
         return cls(**known)
+
+
+_NUM = (int, float)
+#: every sidecar field: the JSON types it may have, and whether it must be there
+_SIDECAR_FIELDS: dict[str, tuple[tuple[type, ...], bool]] = {
+    "performer": ((str,), True), "started_utc": ((str,), True), "fps": (_NUM, True), "unit_m": (_NUM, True),
+    "show": ((str,), True), "raw": ((str,), True), "styled": ((str,), True), "times": ((str,), True),
+    "preset": ((str, type(None)), False), "convention": ((str,), False), "up_axis": ((int,), False),
+    "joints": ((list, type(None)), False), "neutral": ((list, type(None)), False), "curves": ((int,), False),
+    "bypass": ((bool,), False), "changes": ((list,), False), "frames": ((dict,), False),
+    "complete": ((bool, type(None)), False), "reason": ((str,), False), "dropped": ((int,), False),
+}
 
 
 # -- TOML ------------------------------------------------------------------------------------------------------

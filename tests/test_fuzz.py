@@ -15,6 +15,7 @@ Decoders and their one error (STYLE.md: "Bad input is data"):
                                                ``OscControl.handle`` never raises
 ``stream_filter.offline.bvh.parse_bvh``                BVHError
 ``stream_filter.config.load_config``           ConfigError / ConfigErrors / UsageError
+``stream_filter.take.TakeInfo.from_json``      ValueError (a take's sidecar, read by ``apply --take``)
 =============================================  =====================================================
 
 Inputs are random bytes and, more usefully, *structured mutations*: valid messages built from the
@@ -902,3 +903,39 @@ def test_finding_config_file_not_utf8(raw: bytes | None) -> None:
         load_config(path)
     except CONFIG_ERRORS:
         return
+
+
+_SIDECAR = {"performer": "alice", "started_utc": "20261216T101500Z", "fps": 120.0, "unit_m": 1.0,
+            "show": "show.toml", "raw": "a_raw.bvh", "styled": "a.bvh", "times": "a.times", "preset": "cartoony",
+            "convention": "unity", "up_axis": 1, "joints": ["Hips", "Spine"], "neutral": [0.0, 1.0],
+            "curves": 0, "bypass": False, "changes": [{"frame": 4, "params": {"exaggerate": {"amount": 2.0}}}],
+            "frames": {"raw": 9, "styled": 9}, "complete": True, "reason": "", "dropped": 0}
+
+
+def test_the_sidecar_table_names_every_field() -> None:
+    from stream_filter.take import _SIDECAR_FIELDS, TakeInfo
+
+    assert set(_SIDECAR_FIELDS) == set(TakeInfo.__dataclass_fields__)
+    assert TakeInfo.from_json(json.dumps(_SIDECAR)).changes == _SIDECAR["changes"]
+
+
+@given(st.data())
+def test_take_sidecars(data: st.DataObject) -> None:
+    """A sidecar with any field dropped or swapped for any JSON value, or random text: a TakeInfo whose
+    fields have their types, or ValueError — never anything else."""
+    from stream_filter.take import TakeInfo
+
+    doc = dict(_SIDECAR)
+    for key in data.draw(st.lists(st.sampled_from(sorted(doc)), max_size=3)):
+        if data.draw(st.booleans()):
+            doc.pop(key, None)
+        else:
+            doc[key] = data.draw(JSON_VALUES)
+    text = data.draw(st.one_of(st.just(json.dumps(doc, allow_nan=True)), st.text(max_size=200)))
+    try:
+        info = TakeInfo.from_json(text)
+    except ValueError:
+        return
+    assert isinstance(info.fps, int | float) and 1 <= info.fps <= 1000
+    assert all(isinstance(c, dict) and isinstance(c["frame"], int) for c in info.changes)
+    assert isinstance(info.performer, str) and isinstance(info.show, str)
