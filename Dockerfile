@@ -12,13 +12,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin streamfilter
 WORKDIR /app
 
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md requirements.lock ./
 COPY stream_filter ./stream_filter
 COPY protocols ./protocols
 COPY configs ./configs
 
-# the README's install without make, verbatim
-RUN python3 -m venv /app/.venv && /app/.venv/bin/pip install .
+# the README's install without make, verbatim: the locked versions, the locked build backend
+RUN python3 -m venv /app/.venv && /app/.venv/bin/pip install -c requirements.lock pip hatchling && /app/.venv/bin/pip install --no-build-isolation -c requirements.lock .
 ENV PATH="/app/.venv/bin:${PATH}" \
     STREAM_FILTER_SET="http.listen='0.0.0.0:8765';vmc.listen=['0.0.0.0:39541']"
 

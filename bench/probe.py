@@ -152,11 +152,11 @@ class Probe:
         frames arriving in bursts at 120 Hz, an idle loop shows gaps up to a frame period (8.3 ms)."""
         if len(self._reads) < 2:
             return 0.0, 0.0
-        d = np.diff(np.asarray(self._reads, dtype=np.int64)) / 1e6
+        d = np.diff(np.asarray(self._reads, dtype=np.int64)).astype(np.float64) / 1e6
         return float(np.percentile(d, 99)), float(d.max())
 
     def gap_percentiles(self, ps: tuple[float, ...]) -> list[float]:
         if len(self._reads) < 2:
             return [0.0 for _ in ps]
-        d = np.diff(np.asarray(self._reads, dtype=np.int64)) / 1e6
+        d = np.diff(np.asarray(self._reads, dtype=np.int64)).astype(np.float64) / 1e6
         return [float(v) for v in np.percentile(d, ps)]

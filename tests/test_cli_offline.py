@@ -97,11 +97,38 @@ def test_quality_table_in_the_docs_matches_the_code() -> None:
         if r.preset == "neutral":
             assert r.skate_out == r.skate_in and r.jitter_ratio == 1.0
 
-    def without_tiny(text: str) -> str:  # bone errors of ~1e-15 vary in the last digit across numpy builds
-        return re.sub(r"\d\.\de-1\d", "~0", text)
+    doc = block(ROOT / "docs" / "QUALITY.md", "quality-table").strip()
+    assert tables_agree(doc, markdown_table(rows)), "docs/QUALITY.md is out of date: run `make docs`"
 
-    assert without_tiny(block(ROOT / "docs" / "QUALITY.md", "quality-table").strip()) == without_tiny(
-        markdown_table(rows)), "docs/QUALITY.md is out of date: run `make docs`"
+
+_NUMBER = re.compile(r"-?\d+(?:\.(\d+))?(?:e[-+]?\d+)?")
+
+
+def tables_agree(a: str, b: str) -> bool:
+    """Two generated tables say the same: equal text between the numbers, and each number within one unit
+    of its last printed digit of the other (a float that lands on a rounding edge prints either way across
+    numpy builds and CPUs); numbers printed in exponent form (bone errors of ~1e-15) only need to agree on
+    being below 1e-12."""
+    if _NUMBER.sub("#", a) != _NUMBER.sub("#", b):
+        return False
+    for ma, mb in zip(_NUMBER.finditer(a), _NUMBER.finditer(b), strict=True):
+        x, y = float(ma.group()), float(mb.group())
+        if "e" in ma.group() or "e" in mb.group():
+            if not (abs(x) < 1e-12 and abs(y) < 1e-12) and x != y:
+                return False
+            continue
+        unit = 10.0 ** -len(ma.group(1) or "")
+        if abs(x - y) > unit * 1.0001:
+            return False
+    return True
+
+
+def test_tables_agree_tolerates_the_last_digit_and_nothing_more() -> None:
+    assert tables_agree("| 0.123 | ×1.50 | 2.1e-16 |", "| 0.124 | ×1.50 | 3.4e-15 |")
+    assert tables_agree("| 0.0 |", "| -0.0 |")
+    assert not tables_agree("| 0.123 |", "| 0.125 |")
+    assert not tables_agree("| pass |", "| **FAIL 1** |")
+    assert not tables_agree("| 2.1e-16 |", "| 2.1e-03 |")
 
 
 def test_parameter_reference_in_the_docs_matches_the_code() -> None:

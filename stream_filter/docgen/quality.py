@@ -103,12 +103,19 @@ def apply_report(clip: BvhClip, out: BvhClip, result: ApplyResult, chain: ChainC
 
 # ---------------------------------------------------------------------------------------------------------
 # the tables
+def _num(value: float, fmt: str) -> str:
+    """``format(value, fmt)`` without a sign on a zero: a measure that is 0 up to rounding reads ``0.0``
+    whether its last bit came out negative or not on this machine's numpy build."""
+    text = format(value, fmt)
+    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
+
+
 def _cell(p_in: float, p_out: float, fmt: str, failed: bool, scale: float = 1.0) -> str:
     if math.isnan(p_out):
         return "—"
-    text = format(p_out * scale, fmt)
-    if p_in and not math.isnan(p_in) and format(p_in * scale, fmt) != format(0.0, fmt):
-        text = f"{format(p_in * scale, fmt)}→{text}"
+    text = _num(p_out * scale, fmt)
+    if p_in and not math.isnan(p_in) and _num(p_in * scale, fmt) != format(0.0, fmt):
+        text = f"{_num(p_in * scale, fmt)}→{text}"
     return f"**{text}** ✗" if failed else text
 
 
@@ -168,9 +175,9 @@ def summary_table(rows: list[QualityRow]) -> str:
                     continue
                 v = r.report.wrist_amplitude if part == "wrist" else r.report.head_amplitude
                 short = any(x.startswith(part) for x in r.shortfalls)
-                amps.append(f"**×{v:.2f}** ✗" if short else f"×{v:.2f}")
+                amps.append(f"**×{_num(v, '.2f')}** ✗" if short else f"×{_num(v, '.2f')}")
         verdict = f"{ok} of {len(mine)}" if ok == len(mine) else f"**{ok} of {len(mine)}**"
-        head.append(f"| {p} | {mine[0].lookahead_ms:.0f} | {verdict} | {lag:.0f} | " + " | ".join(amps) + " |")
+        head.append(f"| {p} | {_num(mine[0].lookahead_ms, '.0f')} | {verdict} | {_num(lag, '.0f')} | " + " | ".join(amps) + " |")
     return "\n".join(head)
 
 
@@ -195,10 +202,10 @@ def markdown_table(rows: list[QualityRow]) -> str:
         rep = r.report
         cells = [_cell(getattr(rep, k).input, getattr(rep, k).output, fmt, k in bad, sc) for k, _, fmt, sc in _FEET]
         short = {s.split()[0] for s in r.shortfalls}
-        amp = [f"**×{v:.2f}** ✗" if part in short else f"×{v:.2f}"
+        amp = [f"**×{_num(v, '.2f')}** ✗" if part in short else f"×{_num(v, '.2f')}"
                for part, v in (("wrist", rep.wrist_amplitude), ("head", rep.head_amplitude))]
         feet.append(f"| {r.clip} | {r.preset} | " + " | ".join(cells)
-                    + f" | {rep.jitter_ratio:.2f} | {rep.lag_frames.output:.0f} | {amp[0]} | {amp[1]} |")
+                    + f" | {_num(rep.jitter_ratio, '.2f')} | {_num(rep.lag_frames.output, '.0f')} | {amp[0]} | {amp[1]} |")
     return "\n".join(["**Summary**", "", summary_table(rows), "", "**Body**", "", *body, "",
                       "**Feet, timing and amount**", "", *feet])
 
