@@ -27,23 +27,44 @@ assert chromium_path() is not None, "the page tests need Debian's chromium: run 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 
 
-async def _collect(base: str, pid: str, seconds: float) -> dict[str, dict[int, dict]]:  # type: ignore[type-arg]
-    """Raw and stylised frames of one performer for ``seconds``, by sequence number (JSON, every frame)."""
+async def _collect(base: str, pid: str, frames: int = 60, after: int = -1,
+                   timeout: float = 60.0) -> dict[str, dict[int, dict]]:  # type: ignore[type-arg]
+    """Raw and stylised frames of one performer by sequence number (JSON, every frame), those with a
+    sequence number past ``after``, until ``frames`` sequence numbers have come on both streams: the count
+    of frames is the bound, not a time, so a slow host only takes longer (``timeout`` only stops a hang)."""
     got: dict[str, dict[int, dict]] = {"raw": {}, "styled": {}}  # type: ignore[type-arg]
+    done = asyncio.Event()
 
     async def one(kind: str) -> None:
         async with connect(f"{base}/ws/subscribe?performers={pid}&format=json&stream={kind}") as ws:
-            end = time.monotonic() + seconds
-            while (left := end - time.monotonic()) > 0:
+            while not done.is_set():
                 try:
-                    msg = json.loads(await asyncio.wait_for(ws.recv(), left))
+                    msg = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
                 except TimeoutError:
-                    break
-                if msg["type"] == "frame":
+                    continue
+                if msg["type"] == "frame" and msg["seq"] > after:
                     got[kind][msg["seq"]] = msg
+                    if len(set(got["raw"]) & set(got["styled"])) >= frames:
+                        done.set()
 
-    await asyncio.gather(one("raw"), one("styled"))
+    tasks = [asyncio.create_task(one(k)) for k in ("raw", "styled")]
+    try:
+        await asyncio.wait_for(done.wait(), timeout)
+    finally:
+        done.set()
+        await asyncio.gather(*tasks, return_exceptions=True)
     return got
+
+
+async def _styled_seq(page: Page) -> int:
+    return int(await page.evaluate("window.sfStats.lastSeq.styled"))
+
+
+def _settled(page_seq: int) -> int:
+    """The first output sequence number a change made while the page showed ``page_seq`` has fully reached:
+    the look-ahead and the ramp (cartoony: 300 + 200 ms, 60 frames at 120 Hz) after it, with room to spare.
+    Frames, not seconds: a slow host takes longer to produce them, and nothing here waits on a clock."""
+    return page_seq + 120
 
 
 def _deviation_deg(got: dict[str, dict[int, dict]]) -> tuple[float, int]:  # type: ignore[type-arg]
@@ -91,14 +112,13 @@ async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: 
         assert shown == [f"{amount:g}", f"{amount:.2f}"]
         await page.wait_for("window.sfStats.messages.styled > 60 && window.sfStats.draws > 10", 10, "live views")
 
-        before, n0 = _deviation_deg(await _collect(base, "synthetic", 1.0))
-        assert n0 > 40
+        before, n0 = _deviation_deg(await _collect(base, "synthetic"))
+        assert n0 >= 60
         # a real mouse drag of the exaggeration slider to its right end (amount 1.6 -> 5)
         await page.drag("#p-exaggerate-amount", 0.3, 1.05)
         await page.wait_for("document.querySelector('#p-exaggerate-amount').value === '5'", 5, "the slider moved")
-        await asyncio.sleep(0.8)  # the ramp (200 ms) and the look-ahead (300 ms) pass
-        after, n1 = _deviation_deg(await _collect(base, "synthetic", 1.0))
-        assert n1 > 40
+        after, n1 = _deviation_deg(await _collect(base, "synthetic", after=_settled(await _styled_seq(page))))
+        assert n1 >= 60
         assert after > 1.5 * before, (before, after)
         ARTIFACTS.mkdir(exist_ok=True)
         await page.screenshot(ARTIFACTS / "operator-page.png")
@@ -106,18 +126,16 @@ async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: 
         # A/B: bypass makes the output the input, frame for frame
         await page.click("#bypass")
         await page.wait_for("document.querySelector('#bypass').textContent === 'raw (bypass)'", 5, "bypass shown")
-        await asyncio.sleep(0.2)
-        got = await _collect(base, "synthetic", 1.0)
+        got = await _collect(base, "synthetic", after=await _styled_seq(page) + 2)
         common = sorted(set(got["raw"]) & set(got["styled"]))
-        assert len(common) > 40
+        assert len(common) >= 60
         for s in common:
             assert got["styled"][s]["rot"] == got["raw"][s]["rot"] and got["styled"][s]["root"] == got["raw"][s]["root"]
         await page.screenshot(ARTIFACTS / "operator-page-bypass.png")
         # and back
         await page.press("b")
         await page.wait_for("document.querySelector('#bypass').textContent === 'stylised'", 5, "bypass off")
-        await asyncio.sleep(0.3)
-        back, _ = _deviation_deg(await _collect(base, "synthetic", 0.5))
+        back, _ = _deviation_deg(await _collect(base, "synthetic", frames=30, after=await _styled_seq(page) + 2))
         assert back > 1.0
         # a change from another surface shows on the page (it polls the service's state)
         async with connect(f"{base}/ws/control") as ctl:
@@ -129,21 +147,28 @@ async def test_page_shows_the_performer_and_its_controls_drive_the_stream(demo: 
 
 
 async def test_drawing_is_throttled_and_memory_stays_flat_at_120_hz(demo: str) -> None:
+    """Every bound is a count of the same run: draws against the display refreshes and the frames that
+    arrived, the page's frames against the frames the service produced (sequence numbers), and the heap
+    measured only once 2 × 960 frames went through, however long a slow host takes to send them."""
+    stats = "JSON.stringify(window.sfStats)"
     async with launch() as page:
         await _open(page, demo)
-        await asyncio.sleep(3.0)  # warm up: rings, history and JIT settle
+        await page.wait_for("window.sfStats.messages.styled > 360", 60, "warm-up: rings, history and JIT settle")
         heap0 = await page.heap_used()
-        s0 = await page.evaluate("JSON.stringify(window.sfStats)")
-        await asyncio.sleep(8.0)
+        a = json.loads(await page.evaluate(stats))
+        await page.wait_for(f"window.sfStats.messages.styled > {a['messages']['styled'] + 960}"
+                            f" && window.sfStats.messages.raw > {a['messages']['raw'] + 960}", 90, "960 frames each")
         heap1 = await page.heap_used()
-        s1 = await page.evaluate("JSON.stringify(window.sfStats)")
-        a, b = json.loads(s0), json.loads(s1)
+        b = json.loads(await page.evaluate(stats))
         styled = b["messages"]["styled"] - a["messages"]["styled"]
-        raw = b["messages"]["raw"] - a["messages"]["raw"]
-        draws = b["draws"] - a["draws"]
-        # ~120 frames a second on each stream, drawn at most once per display refresh (60 Hz here)
-        assert styled > 8 * 80 and raw > 8 * 80, (styled, raw)
-        assert 8 * 20 < draws <= 8 * 65, draws
+        produced = b["lastSeq"]["styled"] - a["lastSeq"]["styled"]
+        draws, ticks = b["draws"] - a["draws"], b["ticks"] - a["ticks"]
+        # the page takes most of what the service sends (a subscriber that falls behind skips frames)...$
+        assert styled >= 0.5 * produced, (styled, produced)
+        # ...and draws at most once per display refresh, only when something new arrived, and on most
+        # refreshes while frames arrive faster than the display refreshes
+        assert draws <= ticks + 1 and draws <= styled + b["messages"]["raw"] - a["messages"]["raw"], (draws, ticks)
+        assert draws >= 0.5 * min(ticks, styled), (draws, ticks, styled)
         # 2 x 960 frames went through; a page that kept them would grow by megabytes
         assert heap1 - heap0 < 1_000_000, (heap0, heap1)
         assert page.exceptions == []

@@ -34,6 +34,7 @@ plot.init();
 skeleton.init();
 
 function frame() {
+  stats.ticks++;  // display refreshes, so a test can hold draws to at most one per refresh
   if (takeDirty()) {
     plot.draw();
     skeleton.draw();

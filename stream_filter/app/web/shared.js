@@ -4,7 +4,7 @@
 export const $ = (id) => document.getElementById(id);
 
 // counts only, no data: the one global the page has, read by tests/test_page.py
-export const stats = { messages: { raw: 0, styled: 0 }, draws: 0, hellos: 0, errors: 0, lastSeq: { raw: -1, styled: -1 } };
+export const stats = { messages: { raw: 0, styled: 0 }, draws: 0, ticks: 0, hellos: 0, errors: 0, lastSeq: { raw: -1, styled: -1 } };
 window.sfStats = stats;
 
 let dirty = false;
