@@ -177,7 +177,8 @@ def summary_table(rows: list[QualityRow]) -> str:
                 short = any(x.startswith(part) for x in r.shortfalls)
                 amps.append(f"**×{_num(v, '.2f')}** ✗" if short else f"×{_num(v, '.2f')}")
         verdict = f"{ok} of {len(mine)}" if ok == len(mine) else f"**{ok} of {len(mine)}**"
-        head.append(f"| {p} | {_num(mine[0].lookahead_ms, '.0f')} | {verdict} | {_num(lag, '.0f')} | " + " | ".join(amps) + " |")
+        head.append(f"| {p} | {_num(mine[0].lookahead_ms, '.0f')} | {verdict} | {_num(lag, '.0f')} | "
+                    + " | ".join(amps) + " |")
     return "\n".join(head)
 
 
@@ -204,8 +205,8 @@ def markdown_table(rows: list[QualityRow]) -> str:
         short = {s.split()[0] for s in r.shortfalls}
         amp = [f"**×{_num(v, '.2f')}** ✗" if part in short else f"×{_num(v, '.2f')}"
                for part, v in (("wrist", rep.wrist_amplitude), ("head", rep.head_amplitude))]
-        feet.append(f"| {r.clip} | {r.preset} | " + " | ".join(cells)
-                    + f" | {_num(rep.jitter_ratio, '.2f')} | {_num(rep.lag_frames.output, '.0f')} | {amp[0]} | {amp[1]} |")
+        feet.append(f"| {r.clip} | {r.preset} | " + " | ".join(cells) + f" | {_num(rep.jitter_ratio, '.2f')}"
+                    + f" | {_num(rep.lag_frames.output, '.0f')} | {amp[0]} | {amp[1]} |")
     return "\n".join(["**Summary**", "", summary_table(rows), "", "**Body**", "", *body, "",
                       "**Feet, timing and amount**", "", *feet])
 
