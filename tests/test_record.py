@@ -171,7 +171,7 @@ def test_sigkill_mid_take_leaves_readable_files(tmp_path: Path) -> None:
     import signal
     import time
 
-    from stream_filter.app.recorder import repair_takes
+    from stream_filter.app.take_repair import repair_takes
 
     rec = tmp_path / "takes"
     proc, port = _start_demo("--set", f"record.dir={json.dumps(str(rec))}", "--set", "record.flush_s=0.5")

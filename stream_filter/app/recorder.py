@@ -20,17 +20,15 @@ sidecar lists the live changes with their frame; :mod:`stream_filter.take`). Sta
 therefore restarts the filters' short memory (look-ahead and history); the neutral pose the old pipeline
 latched carries over (:meth:`Performer.new_epoch`), so pressing record does not change the look.
 
-Crash safety: the writer flushes every ``[record] flush_s`` and then rewrites the fixed-width ``Frames:``
-count in place, so a file is a valid BVH of everything flushed whatever happens next; the writer notices
-when the service is gone (even SIGKILLed), writes what it still has and closes the takes; a take left open
-by a writer that died too is repaired (count fixed, partial line cut) when the writer next starts.
+This module is the service side (the tap, the bounded queue, each take's status, the ``record`` and
+``save`` ops); the writer process is :mod:`stream_filter.app.take_writer`, the repair of takes left open by
+a writer that died :mod:`stream_filter.app.take_repair`. Crash safety is theirs (see there).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import errno
 import logging
 import multiprocessing as mp
 import os
@@ -46,30 +44,17 @@ from stream_filter.control import Command, CommandError, Controller, live_part
 from stream_filter.hub import Hub
 from stream_filter.logs import RateLimitedLog, get_logger
 from stream_filter.performer import Performer, State
-from stream_filter.pose import Frame, Skeleton
+from stream_filter.pose import Frame
 from stream_filter.take import TakeInfo, file_stem, show_name, show_toml, take_files, take_show_toml, utc_stamp
 
-__all__ = ["Recorder", "TICK_S", "repair_takes"]
+from .take_writer import writer_main
+
+__all__ = ["Recorder", "TICK_S"]
 
 log = get_logger("recorder")
 TICK_S = 0.05
 #: how long a stopped take waits for the pipeline's drained frames before it closes without them
 STOP_GRACE_S = 3.0
-_KINDS = {errno.ENOSPC: "disk_full", errno.EDQUOT: "disk_full", errno.EFBIG: "file_too_large",
-          errno.EACCES: "permission", errno.EPERM: "permission", errno.EROFS: "read_only",
-          errno.ENOENT: "missing_folder", errno.ENOTDIR: "missing_folder"}
-
-
-def error_kind(e: OSError) -> str:
-    return _KINDS.get(e.errno or 0, "io")
-
-
-def describe_error(e: OSError, what: str) -> str:
-    name = errno.errorcode.get(e.errno or 0, "")
-    text = {"disk_full": "the disk is full", "file_too_large": "the file is too large for this file system or "
-            "limit", "permission": "no permission", "read_only": "the file system is read-only",
-            "missing_folder": "the folder does not exist and cannot be made"}.get(error_kind(e), e.strerror or str(e))
-    return f"{text} ({name}) writing {what}" if name else f"{text} writing {what}"
 
 
 @dataclass
@@ -520,241 +505,3 @@ class Recorder:
         if self._proc.is_alive():
             self._proc.terminate()
 
-
-# -- the writer process -----------------------------------------------------------------------------------------
-class _File:
-    def __init__(self, path: Path, header: str = "", count_at: int = -1) -> None:
-        self.path = path
-        self.f = open(path, "w", newline="", buffering=1 << 16)  # noqa: SIM115 - held for the take's life
-        self.count_at = count_at
-        self.n = 0
-        if header:
-            self.f.write(header)
-
-    def flush(self) -> None:
-        from stream_filter.offline.bvh import frames_field
-
-        self.f.flush()
-        if self.count_at >= 0:
-            os.pwrite(self.f.fileno(), frames_field(self.n).encode(), self.count_at)
-
-    def close(self) -> None:
-        try:
-            self.flush()
-        finally:
-            self.f.close()
-
-
-class _WTake:
-    def __init__(self, tid: int, folder: Path, files: dict[str, str], skeleton: Skeleton, aux: int, fps: float,
-                 show: str, info: dict[str, Any], precision: int) -> None:
-        from stream_filter.offline.bvh import file_order, skeleton_clip, stream_header
-        from stream_filter.pose import Layout
-
-        self.tid = tid
-        self.folder = folder
-        self.names = files
-        self.info = info
-        self.precision = precision
-        self.clip = skeleton_clip(skeleton, fps)
-        self.layout = Layout(skeleton, aux)
-        self.skeleton = skeleton
-        self.order = file_order(skeleton)
-        self.ref: list[Any] = []  # raw channel rows not yet matched by a styled row (the Euler references)
-        self.dirty = True
-        self.files: dict[str, _File] = {}
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / files["show"]).write_text(show)
-        self.write_info()
-        header, at, _ = stream_header(self.clip)
-        for k in ("raw", "styled"):
-            self.files[k] = _File(folder / files[k], header, at)
-        self.files["times"] = _File(folder / files["times"])
-
-    def write_info(self) -> None:
-        tmp = self.folder / (self.names["take"] + ".tmp")
-        tmp.write_text(TakeInfo(**self.info).to_json())
-        os.replace(tmp, self.folder / self.names["take"])
-        self.dirty = False
-
-    def block(self, rows: Any) -> Any:
-        from stream_filter.offline.bvh import reorder
-        from stream_filter.pose import FrameBlock
-
-        _, out = reorder(self.skeleton, FrameBlock(self.layout, np.zeros((len(rows), self.layout.meta_width)), rows),
-                         self.order)
-        return out
-
-    def rows(self, raw: Any, times: Any, styled: Any) -> None:
-        from stream_filter.offline.bvh import motion_text
-
-        if raw is not None and len(raw):
-            text, motion = motion_text(self.clip, self.block(raw))
-            self.files["raw"].f.write(text)
-            self.files["raw"].n += len(raw)
-            self.files["times"].f.write("".join(f"{t!r}\n" for t in times.tolist()))
-            self.ref.extend(motion)
-        if styled is not None and len(styled):
-            k = min(len(styled), len(self.ref))
-            styled = styled[:k]
-            ref = np.stack(self.ref[:k]) if k else None
-            del self.ref[:k]
-            if k:
-                text, _ = motion_text(self.clip, self.block(styled), ref, self.precision)
-                self.files["styled"].f.write(text)
-                self.files["styled"].n += k
-        self.info["frames"] = {"raw": self.files["raw"].n, "styled": self.files["styled"].n}
-
-    def flush(self) -> None:
-        for f in self.files.values():
-            f.flush()
-        if self.dirty:
-            self.write_info()
-
-    def close(self, complete: bool | None, reason: str, dropped: int) -> None:
-        self.info["frames"] = {"raw": self.files["raw"].n, "styled": self.files["styled"].n}
-        self.info["complete"] = complete
-        self.info["reason"] = reason
-        self.info["dropped"] = dropped
-        for f in self.files.values():
-            f.close()
-        self.write_info()
-
-
-def _report(status: Any, *msg: Any) -> None:
-    with contextlib.suppress(Exception):
-        status.put_nowait(msg)
-
-
-def writer_main(q: Any, status: Any, parent: int, folder: str, flush_s: float, precision: int) -> None:
-    """The writer process: batches in, files out (see the module docstring). Never raises."""
-    import signal
-    import time
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service stops it (Ctrl-C reaches the whole group)
-    takes: dict[int, _WTake] = {}
-    dead: set[int] = set()
-    for path, n in repair_takes(Path(folder)):
-        _report(status, "repaired", str(path), n)
-    next_flush = time.monotonic() + flush_s
-
-    def fail(tid: int, e: OSError, what: str) -> None:
-        t = takes.pop(tid, None)
-        dead.add(tid)
-        _report(status, "error", tid, describe_error(e, what), error_kind(e))
-        if t is not None:
-            for f in t.files.values():
-                with contextlib.suppress(Exception):
-                    f.f.close()
-
-    def handle(op: tuple[Any, ...]) -> bool:
-        kind = op[0]
-        if kind == "quit":
-            return False
-        if kind == "batch":
-            for sub in op[1]:
-                handle(sub)
-            return True
-        if kind == "save":
-            path = Path(op[1])
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_name(path.name + ".tmp")
-                tmp.write_text(op[2])
-                os.replace(tmp, path)
-                _report(status, "saved", str(path))
-            except OSError as e:
-                _report(status, "save_error", str(path), describe_error(e, str(path)), error_kind(e))
-            return True
-        tid = op[1]
-        if tid in dead:
-            return True
-        try:
-            if kind == "open":
-                _, _, fold, files, sk, aux, fps, show, info = op
-                takes[tid] = _WTake(tid, Path(fold), files, sk, aux, fps, show, dict(info), precision)
-            elif kind == "rows" and tid in takes:
-                takes[tid].rows(op[2], op[3], op[4])
-            elif kind == "events" and tid in takes:
-                takes[tid].info["changes"].extend(op[2])
-                takes[tid].dirty = True
-            elif kind == "close" and tid in takes:
-                takes.pop(tid).close(op[2], op[3], op[4])
-                _report(status, "closed", tid)
-        except OSError as e:
-            fail(tid, e, str(op[2]) if kind == "open" else str(takes[tid].folder) if tid in takes else "the take")
-        return True
-
-    running = True
-    while running:
-        try:
-            op = q.get(timeout=min(flush_s, 0.25))
-        except queue.Empty:
-            op = None
-        except (EOFError, OSError):
-            break
-        if op is not None:
-            running = handle(op)
-        if os.getppid() != parent:  # the service is gone (killed): write what is queued, close, leave
-            while True:
-                try:
-                    op = q.get(timeout=0.2)
-                except Exception:
-                    break
-                if not handle(op):
-                    break
-            break
-        if time.monotonic() >= next_flush or not running:
-            next_flush = time.monotonic() + flush_s
-            for tid, t in list(takes.items()):
-                try:
-                    t.flush()
-                except OSError as e:
-                    fail(tid, e, str(t.folder))
-    for tid, t in list(takes.items()):
-        try:
-            t.close(False, "the service stopped without closing the take", 0)
-        except OSError as e:
-            fail(tid, e, str(t.folder))
-
-
-def repair_takes(folder: Path) -> list[tuple[Path, int]]:
-    """Takes left open (sidecar ``complete`` still null: the service and its writer died during the take):
-    cut a partial last line, set ``Frames:`` to the rows there are, mark the take incomplete."""
-    from stream_filter.offline.bvh import frames_field
-
-    out: list[tuple[Path, int]] = []
-    try:
-        sidecars = sorted(folder.glob("*/*.take.json"))
-    except OSError:
-        return out
-    for side in sidecars:
-        try:
-            info = TakeInfo.from_json(side.read_text())
-            if info.complete is not None:
-                continue
-            counts = {}
-            for key in ("raw", "styled"):
-                path = side.parent / getattr(info, key)
-                data = path.read_bytes()
-                head = data.find(b"Frame Time:")
-                body_at = data.find(b"\n", head) + 1
-                at = data.find(b"Frames:")
-                if head < 0 or body_at <= 0 or at < 0:
-                    continue
-                end = data.rfind(b"\n") + 1
-                body = data[body_at:end]
-                n = body.count(b"\n")
-                with open(path, "r+b") as f:
-                    f.truncate(end)
-                    f.seek(at + len(b"Frames: "))
-                    f.write(frames_field(n).encode())
-                counts[key] = n
-                out.append((path, n))
-            info.frames = {"raw": counts.get("raw", 0), "styled": counts.get("styled", 0)}
-            info.complete = False
-            info.reason = "the service stopped during the take (repaired when the recorder next started)"
-            side.write_text(info.to_json())
-        except (OSError, ValueError, TypeError):
-            continue
-    return out
