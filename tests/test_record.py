@@ -208,12 +208,17 @@ def test_sigkill_mid_take_leaves_readable_files(tmp_path: Path) -> None:
         counts[key] = n
         assert n >= expect, f"{key}: {n} frames after {elapsed:.1f} s, expected at least {expect:.0f}"
     repaired = repair_takes(rec)
-    assert {p.name for p, _ in repaired} == {info["raw"], info["styled"]}
+    assert [r.sidecar for r in repaired] == [side] and repaired[0].usable
+    got = {}
     for key in ("raw", "styled"):
-        n, _, _, _ = read_motion(side.parent / info[key], strict=True)
-        assert n >= counts[key]
+        got[key], _, _, _ = read_motion(side.parent / info[key], strict=True)
+        assert got[key] >= counts[key]
+    # the raw parts agree: as many capture times and exact rows as raw frames, the styled file no more
+    assert len((side.parent / info["times"]).read_text().split()) == got["raw"] >= got["styled"]
+    assert (side.parent / info["rows"]).stat().st_size == got["raw"] * info["row_width"] * 8
     after = json.loads(side.read_text())
     assert after["complete"] is False and "stopped during the take" in after["reason"]
+    assert after["frames"] == {"raw": got["raw"], "styled": got["styled"]}
 
 
 def _mount(where: Path, *opts: str) -> bool:

@@ -112,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="take this frame (or auto: the one closest to the take's mean pose) as the neutral pose, "
                          "as recalibrate does live; default: the first frame filtered")
     ap.add_argument("--performer", metavar="ID", help="use this performer's overrides from the config")
-    ap.add_argument("--precision", type=int, default=6, help="decimals written per channel (default 6)")
+    ap.add_argument("--precision", type=int, default=None,
+                    help="decimals written per channel (default 6; with --take, the styled take's)")
     ap.add_argument("--take", metavar="TAKE.json",
                     help="replay a recorded take exactly: its rate, neutral pose, frame times and the live changes "
                          "at their frames (the sidecar beside the raw file); --config defaults to the take's show file")
@@ -208,12 +209,13 @@ def _cmd_apply(args: argparse.Namespace) -> int:
     from stream_filter.offline.apply import apply_clip
     from stream_filter.offline.bvh import MAX_PRECISION, read_bvh, write_bvh
 
-    if not 0 <= args.precision <= MAX_PRECISION:
+    if args.precision is not None and not 0 <= args.precision <= MAX_PRECISION:
         raise UsageError(f"--precision {args.precision} is not valid: a whole number of decimals from 0 to "
                          f"{MAX_PRECISION}")
     _check_output(args.output)
     if args.take:
         return _apply_take(args)
+    args.precision = 6 if args.precision is None else args.precision
     _check_config_args(args.config, args.preset)
     cfg = load_config(args.config, args.preset, args.sets)
     chain = cfg.chain_for(args.performer) if args.performer else cfg.chain
@@ -256,41 +258,42 @@ def _cmd_apply(args: argparse.Namespace) -> int:
 
 
 def _apply_take(args: argparse.Namespace) -> int:
+    """``apply RAW --take SIDECAR``: the take replayed as it went live, written byte for byte as its styled
+    file (the same ``Frames:`` padding and decimals): :mod:`stream_filter.offline.recorded` reads and checks
+    the parts, refusing a take whose parts disagree."""
     from stream_filter.offline.apply import apply_take
-    from stream_filter.offline.bvh import read_bvh, write_bvh
-    from stream_filter.take import TakeInfo
+    from stream_filter.offline.bvh import FRAMES_WIDTH, read_bvh, write_bvh
+    from stream_filter.offline.recorded import MAX_SHOW_BYTES, check_regular, load_take, read_sidecar
 
     side = Path(args.take)
-    try:
-        info = TakeInfo.from_json(side.read_text())
-    except OSError as e:
-        raise InputError(f"cannot read the take {_shown(args.take)}: {e.strerror or e}") from None
-    except (ValueError, TypeError) as e:
-        raise InputError(f"{_shown(args.take)} is not a take sidecar: {e}") from None
+    info = read_sidecar(side)
     config = args.config or str(side.parent / info.show)
     _check_config_args(config, args.preset)
+    if not args.config:
+        check_regular(Path(config), MAX_SHOW_BYTES, "the take's show file")
     cfg = load_config(config, args.preset, args.sets)
     t0 = time.perf_counter()
+    check_regular(Path(args.input), 1 << 62, "the raw take")
     clip = read_bvh(args.input, unit_m=info.unit_m)
-    times = None
-    times_path = side.parent / info.times
-    if times_path.is_file():
-        try:
-            times = [float(x) for x in times_path.read_text().split()]
-        except ValueError:
-            raise InputError(f"{_shown(str(times_path))} holds a value that is not a time") from None
+    take = load_take(side, info, clip)
+    times = None if take.times is None else take.times.tolist()
     out = apply_take(clip, cfg.chain, info.fps, changes=info.changes, neutral=info.neutral, curves=info.curves,
                      bypass=info.bypass, times=times, convention=info.convention, up_axis=info.up_axis,
-                     joints=info.joints)
+                     joints=info.joints, live=take.frames)
+    precision = args.precision if args.precision is not None else info.precision if info.precision is not None else 6
     try:
-        write_bvh(args.output, out, precision=args.precision)
+        write_bvh(args.output, out, precision=precision, frames_width=FRAMES_WIDTH)
+    except ValueError as e:
+        raise InputError(f"the replay of {_shown(args.take)} cannot be written: {e}") from None
     except OSError as e:
         if Path(args.output).is_file():
             with contextlib.suppress(OSError):
                 os.unlink(args.output)
         raise OutputError(f"cannot write {_shown(args.output)}: {e.strerror or e}") from None
     print(f"{args.input} -> {args.output}: {out.n_frames} frames, take {info.started_utc} of {info.performer} "
-          f"replayed with {len(info.changes)} live change(s), {time.perf_counter() - t0:.2f} s")
+          f"replayed with {len(info.changes)} live change(s)" + (" from its exact rows" if take.frames is not None
+                                                                 else " from the raw BVH (no .rows file)")
+          + f", {time.perf_counter() - t0:.2f} s")
     return 0
 
 

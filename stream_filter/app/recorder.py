@@ -45,8 +45,18 @@ from stream_filter.hub import Hub
 from stream_filter.logs import RateLimitedLog, get_logger
 from stream_filter.performer import Performer, State
 from stream_filter.pose import Frame
-from stream_filter.take import TakeInfo, file_stem, show_name, show_toml, take_files, take_show_toml, utc_stamp
+from stream_filter.take import (
+    TakeInfo,
+    file_stem,
+    show_name,
+    show_toml,
+    sidecar_convention,
+    take_files,
+    take_show_toml,
+    utc_stamp,
+)
 
+from .take_repair import Repaired, repair_take, repair_takes
 from .take_writer import writer_main
 
 __all__ = ["Recorder", "TICK_S"]
@@ -55,6 +65,8 @@ log = get_logger("recorder")
 TICK_S = 0.05
 #: how long a stopped take waits for the pipeline's drained frames before it closes without them
 STOP_GRACE_S = 3.0
+#: closed takes kept by id, so that an error the writer reports after a take ended still reaches it
+RECENT_TAKES = 256
 
 
 @dataclass
@@ -76,16 +88,20 @@ class _Take:
     styled_rows: list[Any] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
     opened: bool = False
+    confirmed: bool = False  # the writer closed it (or reported its error)
     open_op: tuple[Any, ...] | None = None
     deadline: float = 0.0
     reason: str = ""
     complete: bool | None = None
     failed: bool = False
+    ended: float | None = None
 
     def status(self, now: float) -> dict[str, Any]:
-        return {"performer": self.pid, "folder": str(self.folder), "files": [self.files["raw"], self.files["styled"]],
-                "state": self.state, "seconds": round(now - self.started, 1), "raw": self.n_raw,
-                "styled": self.n_styled, "dropped": self.dropped, "complete": self.complete, "reason": self.reason}
+        until = now if self.ended is None else self.ended
+        return {"performer": self.pid, "started_utc": self.stamp, "folder": str(self.folder),
+                "files": [self.files["raw"], self.files["styled"]], "state": self.state,
+                "seconds": round(until - self.started, 1), "raw": self.n_raw, "styled": self.n_styled,
+                "dropped": self.dropped, "complete": self.complete, "reason": self.reason}
 
 
 class Recorder:
@@ -106,7 +122,11 @@ class Recorder:
         self.log = RateLimitedLog(log, clock)
         self.active: dict[str, _Take] = {}
         self.finished: dict[str, dict[str, Any]] = {}
+        self._last: dict[str, _Take] = {}  # the take each ``finished`` status is of
+        self.recent: dict[int, _Take] = {}  # closed takes by id (at most RECENT_TAKES)
         self.closing: list[_Take] = []
+        self.started_utc = utc_stamp()  # takes stamped earlier than this are a previous run's (repair)
+        self._to_repair: list[Path] = []
         self.all_on = False
         self._next_id = 1
         self._proc: Any = None
@@ -145,8 +165,15 @@ class Recorder:
         return True
 
     def _writer_died(self) -> None:
-        for t in list(self.active.values()) + self.closing:
-            self._fail(t, "the writer process exited", "writer")
+        with contextlib.suppress(Exception):
+            self._read_status()  # what it said before it went (a take it closed is not lost)
+        for t in list(self.active.values()) + self.closing + list(self.recent.values()):
+            if t.opened and not t.confirmed:  # its files are as the writer left them: repaired by run()
+                self._to_repair.append(t.folder / t.files["take"])
+                t.confirmed = True
+                self._fail(t, "the writer process exited", "writer")
+            elif t.state != "closed":
+                self._fail(t, "the writer process exited", "writer")
         self.closing = []
         self._proc = None
         self._retry = []
@@ -233,24 +260,43 @@ class Recorder:
         if self.active.get(t.pid) is t:
             del self.active[t.pid]
         t.complete = (not t.failed and t.dropped == 0 and t.n_styled == t.n_raw and t.n_raw > 0)
+        t.ended = self.clock()
         self.counts["takes_complete" if t.complete else "takes_incomplete"] += 1
         if t.opened or t.raw_rows or t.styled_rows:
             self.closing.append(t)
-        self.finished[t.pid] = t.status(self.clock())
+        self.recent[t.tid] = t
+        while len(self.recent) > RECENT_TAKES:
+            del self.recent[next(iter(self.recent))]
+        self._show(t)
         lvl = logging.INFO if t.complete else logging.WARNING
         log.log(lvl, "take %s of %s: %s, %d raw and %d styled frames%s (%s)", t.stamp, t.pid,
                 "complete" if t.complete else "INCOMPLETE", t.n_raw, t.n_styled,
                 f", {t.dropped} dropped" if t.dropped else "", t.reason or "stopped")
 
+    def _show(self, t: _Take) -> None:
+        """``t``'s status is its performer's last take in ``list``, unless a later take of it is there."""
+        last = self._last.get(t.pid)
+        if last is None or last is t or last.tid < t.tid:
+            self._last[t.pid] = t
+            self.finished[t.pid] = t.status(self.clock())
+
     def _fail(self, t: _Take, reason: str, kind: str) -> None:
+        """``t`` failed, while it ran or after it ended (an error the writer met closing it): the reason
+        goes to its status in ``list`` (and so to the page) either way."""
+        was_closed = t.state == "closed"
         t.failed = True
         self.errors[kind] = self.errors.get(kind, 0) + 1
-        self.log.warn(f"take {t.stamp}", kind, f"recording of {t.pid} stopped: {reason}")
-        t.reason = reason
+        self.log.warn(f"take {t.stamp}", kind, f"recording of {t.pid} " + ("failed after it ended" if was_closed
+                      else "stopped") + f": {reason}")
+        t.reason = reason if not was_closed or not t.reason or t.complete else f"{t.reason}; then {reason}"
         t.raw_rows, t.raw_times, t.styled_rows = [], [], []
-        if t.state != "closed":
+        if not was_closed:
             self._finish(t)
-        self.finished[t.pid] = t.status(self.clock())
+        elif t.complete:
+            t.complete = False
+            self.counts["takes_complete"] -= 1
+            self.counts["takes_incomplete"] += 1
+        self._show(t)
 
     def save(self, cmd: Command) -> dict[str, Any]:
         stamp = utc_stamp()
@@ -323,10 +369,11 @@ class Recorder:
         t.state = "recording"
         sk = p.layout.skeleton
         info = TakeInfo(p.pid, t.stamp, float(p.pipeline.fps), float(sk.unit_m), t.files["show"], t.files["raw"],
-                        t.files["styled"], t.files["times"], preset=p.preset, convention=sk.convention,
-                        up_axis=int(sk.up_axis), joints=list(sk.names),
+                        t.files["styled"], t.files["times"], rows=t.files["rows"], row_width=p.layout.width,
+                        preset=p.preset, convention=sidecar_convention(sk.convention), up_axis=int(sk.up_axis),
+                        joints=list(sk.names),
                         neutral=None if p.neutral_row is None else [float(x) for x in p.neutral_row],
-                        curves=p.layout.n_curves, bypass=bool(p.bypass))
+                        curves=p.layout.n_curves, curve_names=list(sk.curve_names), bypass=bool(p.bypass))
         if p.live.changes:
             info.changes.append({"frame": 0, "params": {f: dict(v) for f, v in p.live.changes.items()}})
         show = take_show_toml(p.live, p.preset, t.stamp)
@@ -359,12 +406,37 @@ class Recorder:
 
     # -- the task ---------------------------------------------------------------------------------------------
     async def run(self) -> None:
+        """Repair the takes a previous run left open (at start, not at the first ``record``), then tick."""
+        await self._repair(None)
         while True:
             await asyncio.sleep(TICK_S)
             try:
                 self.tick()
+                if self._to_repair:
+                    sides, self._to_repair = self._to_repair, []
+                    await self._repair(sides)
             except Exception as e:
                 self.hub.faults.record("recorder", e, "tick")
+
+    async def _repair(self, sides: list[Path] | None) -> None:
+        """Repair in a thread: every take under ``[record] dir`` older than this run (``None``), or these."""
+        try:
+            if sides is None:
+                done = await asyncio.to_thread(repair_takes, self.dir, self.started_utc)
+            else:
+                reason = "the writer process exited during the take"
+                found = [await asyncio.to_thread(repair_take, s, reason) for s in sides]
+                done = [r for r in found if r is not None]
+        except Exception as e:  # never into the service
+            self.hub.faults.record("recorder", e, "repairing takes")
+            return
+        for r in done:
+            self._repaired(r)
+
+    def _repaired(self, r: Repaired) -> None:
+        self.counts["takes_repaired"] = self.counts.get("takes_repaired", 0) + 1
+        log.warning("take %s was left open: repaired, %d raw and %d styled frames%s (%s)", r.sidecar, r.raw,
+                    r.styled, "" if r.usable else ", UNUSABLE", r.reason)
 
     def tick(self) -> None:
         now = self.clock()
@@ -433,10 +505,10 @@ class Recorder:
         self.closing = []
 
     def _by_tid(self, tid: int) -> _Take | None:
-        for t in self.active.values():
+        for t in [*self.active.values(), *self.closing]:
             if t.tid == tid:
                 return t
-        return None
+        return self.recent.get(tid)
 
     def _read_status(self) -> None:
         for _ in range(1000):
@@ -451,13 +523,18 @@ class Recorder:
                 _, tid, reason, what = msg
                 t = self._by_tid(tid)
                 if t is not None:
+                    t.confirmed = True
                     self._fail(t, reason, what)
-                else:
+                else:  # a take older than the RECENT_TAKES kept: the sidecar has the reason
                     self.errors[what] = self.errors.get(what, 0) + 1
                     self.log.warn("recorder", what, reason)
-                    for pid, st in self.finished.items():
-                        if st.get("tid") == tid:
-                            self.finished[pid] = {**st, "complete": False, "reason": reason}
+            elif kind == "opened":
+                t = self._by_tid(msg[1])
+                if t is not None and str(t.folder) != msg[2]:
+                    log.info("take %s of %s: %s exists, recording into %s", t.stamp, t.pid, t.folder, msg[2])
+                    t.folder = Path(msg[2])
+                    if t.state == "closed":
+                        self._show(t)
             elif kind == "saved":
                 self.counts["shows_saved"] += 1
                 self.shows[msg[1]] = {"file": msg[1], "state": "saved"}
@@ -466,11 +543,10 @@ class Recorder:
                 self.errors[msg[3]] = self.errors.get(msg[3], 0) + 1
                 self.shows[msg[1]] = {"file": msg[1], "state": "failed", "reason": msg[2]}
                 self.log.warn("recorder", "save", msg[2])
-            elif kind == "repaired":
-                log.warning("take file %s was left open (the service stopped during a take): repaired, %d frames",
-                            msg[1], msg[2])
             elif kind == "closed":
-                pass
+                t = self._by_tid(msg[1])
+                if t is not None:
+                    t.confirmed = True
 
     def status(self) -> dict[str, Any]:
         now = self.clock()

@@ -161,7 +161,8 @@ def apply_clip(
 def apply_take(clip: BvhClip, chain: ChainConfig, fps: float, *, changes: Sequence[Mapping[str, Any]] = (),
                neutral: Sequence[float] | None = None, curves: int = 0, bypass: bool = False,
                times: Sequence[float] | None = None, convention: str | None = None,
-               up_axis: int | None = None, joints: Sequence[str] | None = None) -> BvhClip:
+               up_axis: int | None = None, joints: Sequence[str] | None = None,
+               live: FrameBlock | None = None) -> BvhClip:
     """Replay a recorded take exactly as it went live (``apply --take``): the pipeline at the take's own
     rate, started calibrated to its ``neutral`` pose (a live data row; its last ``curves`` blend-shape
     columns, which a BVH does not hold, are left out), bypassed or not, with each live change applied
@@ -169,8 +170,15 @@ def apply_take(clip: BvhClip, chain: ChainConfig, fps: float, *, changes: Sequen
     b}``, ``{"frame": i, "recalibrate": k}``), the capture ``times`` of the raw frames when recorded, and
     flushed at the end as the take's end flushed it. No T-pose handling and no offline-only retiming: a
     live take had neither. ``convention``, ``up_axis`` and the order of the ``joints``: the live skeleton's
-    (a BVH says neither and lists joints depth first): the pipeline runs on the joints as they were live."""
+    (a BVH says neither and lists joints depth first): the pipeline runs on the joints as they were live.
+
+    ``live``: the raw frames exactly as the pipeline got them live (the take's ``.rows`` and ``.times``, in
+    the live skeleton and layout, blend shapes included: :func:`stream_filter.offline.recorded.load_take`),
+    which the raw BVH's Euler angles cannot give back bit for bit; ``neutral`` is then a whole live row, and
+    ``times``, ``convention``, ``up_axis`` and ``joints`` are the ones ``live`` has."""
     file_clip = clip
+    if live is not None:
+        return _replay(file_clip, live, chain, fps, changes, neutral, bypass)
     if joints is not None and tuple(joints) != clip.skeleton.names:
         sk0, fr0 = reorder(clip.skeleton, clip.frames, joints)
         assert fr0 is not None
@@ -184,10 +192,20 @@ def apply_take(clip: BvhClip, chain: ChainConfig, fps: float, *, changes: Sequen
     if times is not None and len(times) >= n:
         frames = FrameBlock(frames.layout, frames.meta.copy(), frames.data)
         frames.meta[:, 0] = np.asarray(times[:n], dtype=np.float64)
-    pipe = Pipeline(frames.layout.skeleton, chain, fps, frames.layout.aux_size)
+    row = None
     if neutral is not None:
         row = np.asarray(neutral, dtype=np.float64)
         row = row[: len(row) - curves] if curves else row
+    return _replay(file_clip, frames, chain, fps, changes, row, bypass)
+
+
+def _replay(file_clip: BvhClip, frames: FrameBlock, chain: ChainConfig, fps: float,
+            changes: Sequence[Mapping[str, Any]], neutral: Sequence[float] | F64 | None, bypass: bool) -> BvhClip:
+    """``frames`` (the live skeleton's) through the pipeline as live went, back into ``file_clip``'s layout."""
+    n = len(frames)
+    pipe = Pipeline(frames.layout.skeleton, chain, fps, frames.layout.aux_size)
+    if neutral is not None:
+        row = np.asarray(neutral, dtype=np.float64)
         if len(row) != frames.layout.width:
             raise UsageError(f"the take's neutral pose has {len(row)} values, the skeleton {frames.layout.width}")
         pipe.calibrate(row)
@@ -212,5 +230,6 @@ def apply_take(clip: BvhClip, chain: ChainConfig, fps: float, *, changes: Sequen
     out.meta[:, 0] = file_clip.frames.meta[: len(out), 0]
     _, back = reorder(out.layout.skeleton, out, file_clip.skeleton.names)
     assert back is not None
-    back = FrameBlock(file_clip.frames.layout, back.meta, back.data)
+    width = file_clip.frames.layout.width  # blend shapes (last) have no place in a BVH
+    back = FrameBlock(file_clip.frames.layout, back.meta[:, :1], np.ascontiguousarray(back.data[:, :width]))
     return file_clip.with_frames(back, ref_motion=file_clip.motion)

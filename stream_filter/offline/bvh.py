@@ -19,7 +19,14 @@ holds it to that):
   a float can say;
 * at most :data:`MAX_JOINTS` (1024) joints — the WebSocket schema's limit, so any take can be replayed
   live — nested at most :data:`MAX_DEPTH` (256) deep (a human skeleton is under 30);
-* at least one channel, each channel named once per joint, and at least one frame.
+* at least one channel, each channel named once per joint, and at least one frame;
+* every number (offsets and motion) finite and at most :data:`MAX_VALUE` (1e9) in size: a billion degrees
+  is millions of turns and a billion units is further than any stage, while 1e308 overflows the first sum
+  (numpy's ``RuntimeWarning`` lines, then a confusing error) and squares of anything above 1e154 do too.
+
+The writer never writes a non-finite number: :func:`write_bvh` and :func:`motion_text` raise
+:class:`ValueError` instead (a NaN in a take is a bug upstream, and a file holding one is no BVH any
+reader takes).
 
 Nothing here recurses over the hierarchy: the reader keeps an explicit stack and the writer emits joints
 from one too, so the limits are policy, not a guard against the interpreter's stack.
@@ -42,7 +49,8 @@ from stream_filter.pose import FrameBlock, Layout, Skeleton
 
 __all__ = ["file_order", "reorder", "BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose",
            "MIN_FRAME_TIME", "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION", "FRAMES_WIDTH",
-           "skeleton_clip", "stream_header", "frames_field", "motion_text"]
+           "skeleton_clip", "stream_header", "frames_field", "motion_text", "MAX_VALUE",
+           "channel_motion"]
 
 F64 = NDArray[np.float64]
 
@@ -58,6 +66,8 @@ MAX_DEPTH = 256
 #: the most decimals :func:`write_bvh` writes: a float64 holds about 16 significant digits, so more decimals
 #: than 17 only spell out binary rounding
 MAX_PRECISION = 17
+#: the largest magnitude of a number in a BVH file the reader accepts (see the module docstring)
+MAX_VALUE = 1e9
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
@@ -123,6 +133,8 @@ def _floats(parts: Sequence[str], n: int, line: int, what: str) -> tuple[float, 
         raise BVHError(f"{what} has a value that is not a number: {' '.join(parts)}", line) from None
     if not all(np.isfinite(vals)):
         raise BVHError(f"{what} has a non-finite value", line)
+    if max(abs(v) for v in vals) > MAX_VALUE:
+        raise BVHError(f"{what} has a value beyond {MAX_VALUE:g}", line)
     return vals
 
 
@@ -265,6 +277,9 @@ def _parse_motion(lines: _Lines, joints: list[_Joint]) -> tuple[float, str, F64]
     if not np.isfinite(values).all():
         raise BVHError("MOTION holds a non-finite value", lines.at + 1)
     motion = values.reshape(n_frames, n_channels)
+    big = np.flatnonzero(np.abs(motion).max(axis=1) > MAX_VALUE)
+    if len(big):
+        raise BVHError(f"MOTION frame {int(big[0])} holds a value beyond {MAX_VALUE:g}", lines.at + 1)
     return frame_time, parts[2], motion
 
 
@@ -464,15 +479,19 @@ def _hierarchy_text(clip: BvhClip) -> list[str]:
     return out
 
 
-def write_bvh(dest: str | os.PathLike[str] | io.TextIOBase, clip: BvhClip, precision: int = 6) -> None:
+def write_bvh(dest: str | os.PathLike[str] | io.TextIOBase, clip: BvhClip, precision: int = 6, *,
+              frames_width: int = 0) -> None:
     """Write ``clip`` (hierarchy as read, motion with ``precision`` decimals, the clip's line endings).
-    Raises :class:`ValueError` for a ``precision`` outside 0 to :data:`MAX_PRECISION`, and what the file
-    system raises (:class:`OSError`) for ``dest``."""
+    ``frames_width`` pads the count on the ``Frames:`` line as a streamed file has it (:data:`FRAMES_WIDTH`:
+    ``apply --take`` writes the styled take byte for byte). Raises :class:`ValueError` for a ``precision``
+    outside 0 to :data:`MAX_PRECISION` or a non-finite value in the motion (before anything is written),
+    and what the file system raises (:class:`OSError`) for ``dest``."""
     if isinstance(precision, bool) or not isinstance(precision, int) or not 0 <= precision <= MAX_PRECISION:
         raise ValueError(f"precision must be a whole number of decimals from 0 to {MAX_PRECISION}, got {precision!r}")
+    _check_finite(clip.motion)
     nl = clip.newline
     header = _hierarchy_text(clip)
-    header += ["MOTION", f"Frames: {clip.n_frames}", f"Frame Time: {clip.frame_time_text}"]
+    header += ["MOTION", f"Frames: {str(clip.n_frames).ljust(frames_width)}", f"Frame Time: {clip.frame_time_text}"]
     buf = io.StringIO()
     buf.write(nl.join(header) + nl)
     if clip.n_frames:
@@ -485,6 +504,13 @@ def write_bvh(dest: str | os.PathLike[str] | io.TextIOBase, clip: BvhClip, preci
     else:
         with open(dest, "w", newline="") as f:
             f.write(text)
+
+
+def _check_finite(motion: F64) -> None:
+    if not np.isfinite(motion).all():
+        bad = np.argwhere(~np.isfinite(motion))[0]
+        raise ValueError(f"the motion holds a non-finite value (frame {int(bad[0])}, channel {int(bad[1])}): "
+                         "no BVH reader takes one, so nothing is written")
 
 
 def drop_tpose(clip: BvhClip) -> BvhClip:
@@ -574,14 +600,27 @@ def frames_field(n: int) -> str:
     return str(int(n)).ljust(FRAMES_WIDTH)
 
 
+def channel_motion(clip: BvhClip, frames: FrameBlock, ref_motion: F64 | None = None) -> F64:
+    """The channel values of ``frames`` in ``clip``'s layout (what :func:`motion_text` writes, -0.0 as 0.0)."""
+    return _motion_from_frames(clip, frames, ref_motion) + 0.0
+
+
 def motion_text(clip: BvhClip, frames: FrameBlock, ref_motion: F64 | None = None,
                 precision: int | None = None) -> tuple[str, F64]:
     """Motion rows for ``frames`` (in ``clip``'s channel layout) as text, and the channel values. ``precision``
-    decimals, or ``None`` for round-trip values (17 significant digits: reading them back gives the same
-    floats). ``ref_motion`` picks each angle's Euler solution (see :meth:`BvhClip.with_frames`)."""
-    motion = _motion_from_frames(clip, frames, ref_motion) + 0.0
+    decimals, or ``None`` for round-trip values. ``ref_motion`` picks each angle's Euler solution (see
+    :meth:`BvhClip.with_frames`). Raises :class:`ValueError` for a non-finite value.
+
+    Why round-trip is 17 significant digits (``%.17g``) and not 9: a value that arrived as a float32 (VMC
+    sends float32) comes back from 9 digits only if the reader rounds to float32 again, and no BVH reader
+    does (ours, Blender's, MotionBuilder's parse float64). More to the point, the raw file does not hold
+    the float32s that arrived: it holds Euler angles computed from them in float64, which need the 17
+    digits a float64 needs (DBL_DECIMAL_DIG) to read back as the same number. (The exact rows that
+    arrived are a take's ``.rows`` file; see :mod:`stream_filter.take`.)"""
+    motion = channel_motion(clip, frames, ref_motion)
     if not len(motion):
         return "", motion
+    _check_finite(motion)
     fmt = "%.17g" if precision is None else f"%.{precision}f"
     row = " ".join([fmt] * motion.shape[1]) + clip.newline
     return (row * len(motion)) % tuple(motion.ravel().tolist()), motion
