@@ -347,7 +347,9 @@ def show_toml(hub: Hub, saved_utc: str) -> str:
     top = chain_table(glob)
     doc.update(top)
     per = _Table()
-    people: dict[str, LiveParams] = {pid: hub.pending[pid] for pid in hub.pending}
+    # configured performers not here yet keep their tables too (or a show saved before they came loses them)
+    people: dict[str, LiveParams] = {pid: LiveParams(chain) for pid, chain in hub.config.performers.items()}
+    people.update({pid: hub.pending[pid] for pid in hub.pending})
     people.update({pid: p.live for pid, p in hub.performers.items()})
     for pid in sorted(people):
         t = chain_table(people[pid])

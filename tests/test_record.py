@@ -271,6 +271,14 @@ def test_full_disk_take_incomplete_relay_unharmed(tmp_path: Path) -> None:
         pytest.skip("cannot mount a tmpfs here (not root); see test_file_size_limit_take_incomplete")
     try:
         status, counters, errors = asyncio.run(_record_into(where, 3.0))
+        sides = [json.loads(s.read_text()) for s in where.glob("*/*.take.json")]
+        # the outcome is in the sidecar too (the writer cut the take back, which freed the space to say so),
+        # and the files are consistent: the repair's default reason never replaces the real one
+        assert len(sides) == 1 and sides[0]["complete"] is False, sides
+        assert "disk is full" in sides[0]["reason"], sides[0]
+        side = next(where.glob("*/*.take.json"))
+        n, _, _, _ = read_motion(side.parent / sides[0]["raw"])
+        assert n == sides[0]["frames"]["raw"] == len((side.parent / sides[0]["times"]).read_text().split())
     finally:
         _umount(where)
     assert status["complete"] is False, status

@@ -1,0 +1,143 @@
+"""Take sidecars and show files, the pure part (issue 16, items 6, 7 and 9):
+
+* a show saved with any performer id, an emoji included, is a TOML file the loader reads back with the same
+  id and settings (a hypothesis round trip through :func:`show_toml` and :func:`load_config`), and
+  ``check-config`` accepts it;
+* a sidecar holding NaN, Infinity or 1e308, a file name outside its folder, an unknown convention, or JSON
+  nested 100,000 deep is a ValueError naming the problem, never another exception;
+* the BVH writer refuses a non-finite value, the reader a value beyond 1e9 (with no numpy warning).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import subprocess
+import tomllib
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from stream_filter.config import load_config
+from stream_filter.errors import BVHError
+from stream_filter.hub import Hub
+from stream_filter.live import LiveParams
+from stream_filter.offline.bvh import parse_bvh, write_bvh
+from stream_filter.pose import performer_id_ok
+from stream_filter.take import TakeInfo, show_toml
+from tests.netutil import EXE
+
+SIDECAR: dict[str, Any] = {
+    "performer": "alice", "started_utc": "20261216T101500.000Z", "fps": 60.0, "unit_m": 1.0,
+    "show": "alice.show.toml", "raw": "alice_raw.bvh", "styled": "alice_styled.bvh", "times": "alice.times",
+    "rows": "alice.rows", "row_width": 7, "convention": "unity", "joints": ["Hips"],
+    "neutral": [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0], "changes": [], "frames": {"raw": 3, "styled": 3},
+    "complete": True}
+
+
+def _show_for(pid: str, amount: float, waiting: bool = False) -> str:
+    """The show file of a service configured with ``pid``'s own amount (``waiting``: settings sent for it
+    before it connected, which the hub keeps as pending)."""
+    cfg = load_config(preset="cartoony", extra={"performers": {pid: {"exaggerate": {"amount": amount}}}})
+    hub = Hub(cfg, lambda: 0.0)
+    if waiting:
+        hub.pending[pid] = LiveParams(cfg.chain_for(pid))
+    return show_toml(hub, "20261216T101500.000Z")
+
+
+@given(st.text(min_size=1, max_size=40).filter(performer_id_ok))
+def test_a_show_saved_with_any_performer_id_loads_back(pid: str) -> None:
+    """What ``save`` writes, the loader reads: the id comes back, with its settings. Before the fix an id
+    outside the Basic Multilingual Plane was written as a surrogate pair, which TOML refuses (and a
+    configured performer not connected yet was left out)."""
+    text = _show_for(pid, 2.25)
+    doc = tomllib.loads(text)  # the TOML parser of the standard library agrees it is TOML
+    assert pid in doc["performers"]
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "show.toml"
+        path.write_text(text, encoding="utf-8")
+        cfg = load_config(path)
+    assert cfg.chain_for(pid).filters["exaggerate"]["amount"] == 2.25
+
+
+def test_check_config_accepts_a_show_with_an_emoji_performer(tmp_path: Path) -> None:
+    path = tmp_path / "show.toml"
+    path.write_text(_show_for("\U0001f3ad stage", 1.75, waiting=True), encoding="utf-8")
+    assert "\\ud83c" not in path.read_text()
+    res = subprocess.run([EXE, "check-config", str(path)], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and "OK" in res.stdout, res.stdout + res.stderr
+
+
+def _sidecar(**over: Any) -> str:
+    return json.dumps({**SIDECAR, **over}, allow_nan=True)
+
+
+@pytest.mark.parametrize(("text", "named"), [
+    (_sidecar(neutral=[0.0, 1.0, 0.0, 0.0, 0.0, 0.0, math.nan]), "NaN"),
+    (_sidecar(neutral=[0.0, 1.0, 0.0, 0.0, 0.0, 0.0, math.inf]), "Infinity"),
+    (_sidecar(neutral=[0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1e308]), "neutral"),
+    (_sidecar(unit_m=1e308), "unit_m"),
+    (_sidecar(raw="../../../x.bvh"), "raw"),
+    (_sidecar(show="/dev/zero"), "show"),
+    (_sidecar(rows="sub/alice.rows"), "rows"),
+    (_sidecar(convention="weird"), "convention"),
+    (_sidecar(joints=["Hips", "Hips"]), "joints"),
+    (_sidecar(changes=[{"frame": -1, "bypass": True}]), "changes"),
+    ("[" * 100_000 + "]" * 100_000, "nested"),
+    ('{"a": ' * 100_000 + "1" + "}" * 100_000, "nested"),
+])
+def test_a_damaged_sidecar_is_one_value_error_naming_it(text: str, named: str) -> None:
+    with pytest.raises(ValueError, match=named):
+        TakeInfo.from_json(text)
+
+
+def test_a_good_sidecar_still_loads() -> None:
+    info = TakeInfo.from_json(_sidecar())
+    assert info.rows == "alice.rows" and info.row_width == 7 and info.usable is True
+
+
+_BVH = """HIERARCHY
+ROOT Hips
+{
+\tOFFSET 0 0 0
+\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+\tEnd Site
+\t{
+\t\tOFFSET 0 1 0
+\t}
+}
+MOTION
+Frames: 2
+Frame Time: 0.0166666667
+"""
+
+
+def test_the_bvh_reader_refuses_huge_values_without_numpy_warnings() -> None:
+    text = _BVH + "0 0 0 0 0 0\n-1e308 0 0 0 0 0\n"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a RuntimeWarning would be an exception here
+        with pytest.raises(BVHError, match="beyond"):
+            parse_bvh(text)
+    assert parse_bvh(_BVH + "0 0 0 0 0 0\n1e8 0 0 3600000 0 0\n").n_frames == 2  # large but sane values are fine
+
+
+def test_the_bvh_writer_never_writes_a_non_finite_number() -> None:
+    clip = parse_bvh(_BVH + "0 0 0 0 0 0\n1 2 3 4 5 6\n")
+    for bad in (math.nan, math.inf, -math.inf):
+        motion = clip.motion.copy()
+        motion[1, 2] = bad
+        from dataclasses import replace
+
+        out = io.StringIO()
+        with pytest.raises(ValueError, match="non-finite"):
+            write_bvh(out, replace(clip, motion=motion))  # type: ignore[arg-type]
+        assert out.getvalue() == ""
+    assert np.isfinite(clip.motion).all()
