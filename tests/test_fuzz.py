@@ -937,5 +937,11 @@ def test_take_sidecars(data: st.DataObject) -> None:
     except ValueError:
         return
     assert isinstance(info.fps, int | float) and 1 <= info.fps <= 1000
-    assert all(isinstance(c, dict) and isinstance(c["frame"], int) for c in info.changes)
+    assert all(isinstance(c, dict) and isinstance(c["frame"], int) and c["frame"] >= 0 for c in info.changes)
     assert isinstance(info.performer, str) and isinstance(info.show, str)
+    # what the replay and the repair rely on: finite numbers in range, files in the sidecar's own folder
+    from stream_filter.take import CONVENTIONS, MAX_NUMBER, plain_file_name
+
+    assert all(math.isfinite(x) and abs(x) <= MAX_NUMBER for x in info.neutral or [])
+    assert all(plain_file_name(n) for n in (info.show, info.raw, info.styled, info.times, info.rows or "x"))
+    assert info.convention in CONVENTIONS

@@ -301,7 +301,10 @@ class Recorder:
     def save(self, cmd: Command) -> dict[str, Any]:
         stamp = utc_stamp()
         name = show_name(cmd.name, stamp)
-        text = show_toml(self.hub, stamp)
+        try:
+            text = show_toml(self.hub, stamp)
+        except ValueError as e:  # a string no TOML file can hold (a lone surrogate)
+            raise CommandError(f"the show cannot be written as TOML: {e}") from None
         path = self.show_dir / name
         if not self._writer() or not self._send(("save", str(path), text)):
             raise CommandError("the recorder's writer is not available (or its queue is full); nothing saved")
