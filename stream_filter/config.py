@@ -28,6 +28,7 @@ from typing import Any
 from .errors import ConfigError, ConfigErrors, UsageError
 from .filters import DEFAULT_ORDER, FILTERS
 from .pose import MAX_PERFORMER_ID_BYTES, performer_id_ok
+from .regular_file import MAX_CONFIG_BYTES, NotRegularFile, read_regular
 from .service_config import CHECKS as SERVICE_CHECKS
 from .service_config import VALIDATORS as SERVICE_TABLES
 
@@ -141,8 +142,9 @@ def _shown(text: str, limit: int = 80) -> str:
 
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
-        with path.open("rb") as f:
-            return tomllib.load(f)
+        return tomllib.loads(read_regular(path, MAX_CONFIG_BYTES).decode("utf-8"))
+    except NotRegularFile as e:  # /dev/zero would be read until memory ran out, a FIFO waited on forever
+        raise UsageError(f"cannot read config file {_shown(str(path))}: {e}") from None
     except FileNotFoundError:
         raise UsageError(f"config file not found: {_shown(str(path))}") from None
     except IsADirectoryError:

@@ -13,6 +13,7 @@ from typing import Any
 
 from .errors import ConfigError, ConfigErrors
 from .pose import MAX_PERFORMER_ID_BYTES, performer_id_ok
+from .regular_file import MAX_CONFIG_BYTES, NotRegularFile, read_regular
 
 __all__ = ["parse_endpoint", "SECTIONS", "is_loopback", "host_name", "check_access", "MIN_TOKEN", "MQTT_PASSWORD_ENV"]
 
@@ -227,7 +228,9 @@ def _pem_file(v: Any, key: str) -> Any:
         raise ConfigError(key, v, "the path of a PEM file, or \"\" for none")
     path = Path(v).expanduser()
     try:
-        head = path.read_bytes()[:1 << 20]
+        head = read_regular(path, MAX_CONFIG_BYTES)[:1 << 20]
+    except NotRegularFile as e:  # a device would be read until memory ran out, a FIFO waited on forever
+        raise ConfigError(key, v, f"a PEM file ({e})") from None
     except FileNotFoundError:
         raise ConfigError(key, v, "an existing PEM file (there is no such file)") from None
     except IsADirectoryError:

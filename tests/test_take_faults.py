@@ -122,6 +122,23 @@ def test_the_repair_touches_nothing_outside_the_take_folder(a_take: Path, tmp_pa
     assert outside.read_bytes() == before
 
 
+def test_the_repair_does_not_cut_a_hard_link_to_a_file_outside(a_take: Path, tmp_path: Path) -> None:
+    """A hard link is a regular file in the folder and no link to ``O_NOFOLLOW``, yet it is also the file
+    outside: before the fix the repair cut that file's partial last line."""
+    side, _raw, info = _copy(a_take, tmp_path)
+    outside = tmp_path / "elsewhere.bvh"
+    shutil.copy(side.parent / info["styled"], outside)
+    with open(outside, "ab") as f:
+        f.write(b"0 0 0 partial")
+    before = outside.read_bytes()
+    (side.parent / info["styled"]).unlink()
+    os.link(outside, side.parent / info["styled"])
+    info["complete"] = None
+    side.write_text(json.dumps(info))
+    repair_takes(tmp_path / "takes")
+    assert outside.read_bytes() == before
+
+
 # -- 21.6 ------------------------------------------------------------------------------------------------------
 def test_a_take_whose_folder_is_deleted_ends_incomplete_in_list(tmp_path: Path) -> None:
     rec = tmp_path / "takes"

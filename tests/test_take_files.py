@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import subprocess
 import tomllib
 import warnings
@@ -141,3 +142,73 @@ def test_the_bvh_writer_never_writes_a_non_finite_number() -> None:
             write_bvh(out, replace(clip, motion=motion))  # type: ignore[arg-type]
         assert out.getvalue() == ""
     assert np.isfinite(clip.motion).all()
+
+
+# -- 16.6: what no show file can hold is refused where it comes in ------------------------------------------------
+def test_a_joint_pattern_with_a_lone_surrogate_is_refused_and_the_show_still_saves() -> None:
+    """JSON lets a peer send ``"\\ud800"``, a lone surrogate, which no UTF-8 file holds. Before the fix a
+    ``set`` took it as a joints pattern, and the next ``save`` raised out of the control surface."""
+    from test_control import _hub
+
+    from stream_filter.control import Controller
+
+    hub, _ = _hub()
+    ctl = Controller(hub)
+    r = ctl.handle("test", "t", {"op": "set", "params": {"exaggerate": {"joints": {"\ud800": 0.5}}}})
+    assert not r["ok"] and "exaggerate.joints" in r["error"] and "surrogate" in r["error"], r
+    r = ctl.handle("test", "t", {"op": "set", "params": {"exaggerate": {"joints": {"\U0001f3ad*": 0.5}}}})
+    assert r["ok"], r  # an emoji is a character like any other
+    doc = tomllib.loads(show_toml(hub, "20261216T101500.000Z"))
+    assert doc["exaggerate"]["joints"] == {"\U0001f3ad*": 0.5}
+
+
+# -- 16.9: a file read whole is a regular file of a bounded size, wherever it is named ----------------------------
+def _special(tmp_path: Path, kind: str) -> Path:
+    if kind == "device":
+        return Path("/dev/zero")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    return fifo
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """The command under a 1 GiB address-space limit: reading /dev/zero whole ends in a MemoryError fast."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))
+
+    return subprocess.run([EXE, *args], capture_output=True, text=True, timeout=60, preexec_fn=limit)
+
+
+def _refused_in_one_line(res: subprocess.CompletedProcess[str]) -> None:
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode in (1, 2) and len(lines) == 1, (res.returncode, res.stderr[-2000:])
+    assert lines[0].startswith("stream-filter: ") and "not a regular file" in lines[0], lines
+
+
+@pytest.mark.parametrize("kind", ["device", "fifo"])
+def test_check_config_and_apply_read_only_regular_files(tmp_path: Path, kind: str) -> None:
+    """Before the fix ``check-config /dev/zero`` and ``apply /dev/zero`` read until memory ran out (a
+    MemoryError traceback), and a FIFO hung them for good (the timeout here)."""
+    bad = str(_special(tmp_path, kind))
+    good = tmp_path / "good.bvh"
+    good.write_text(_BVH + "0 0 0 0 0 0\n1 2 3 4 5 6\n")
+    out = str(tmp_path / "out.bvh")
+    _refused_in_one_line(_cli("check-config", bad))
+    _refused_in_one_line(_cli("apply", bad, "-o", out))
+    _refused_in_one_line(_cli("apply", str(good), "-o", out, "--config", bad))
+    assert not Path(out).exists()
+
+
+def test_a_take_show_file_linked_to_a_device_is_refused(tmp_path: Path) -> None:
+    """The sidecar names a plain file in its folder, but that file is a link to /dev/zero."""
+    folder = tmp_path / "take"
+    folder.mkdir()
+    (folder / "alice.show.toml").symlink_to("/dev/zero")
+    (folder / "alice_raw.bvh").write_text(_BVH + "0 0 0 0 0 0\n1 2 3 4 5 6\n")
+    side = folder / "alice.take.json"
+    side.write_text(json.dumps({**SIDECAR, "rows": None, "joints": None, "neutral": None, "frames": {"raw": 2}}))
+    res = _cli("apply", str(folder / "alice_raw.bvh"), "-o", str(tmp_path / "out.bvh"), "--take", str(side))
+    _refused_in_one_line(res)
+    assert "show" in res.stderr

@@ -13,10 +13,11 @@ Repairing one take (:func:`repair_take`) makes it consistent or marks it unusabl
 * the sidecar gets ``complete: false``, the frame counts, and a reason: the one already there (the writer
   writes the real one, a full disk say, when it happens) or "the service stopped during the take".
 
-Only regular files inside the take's own folder are opened, never through a link (``O_NOFOLLOW``), the
-folder itself a real folder directly under ``[record] dir``: a sidecar naming ``../../x.bvh`` (refused by
-:meth:`TakeInfo.from_json` already) or a link planted in the folder cannot have the repair cut a file
-elsewhere.
+Only regular files inside the take's own folder are opened, never through a link (``O_NOFOLLOW``) and
+never one with a second name (a hard link: the writer's files have one), the folder itself a real folder
+directly under ``[record] dir``: a sidecar naming ``../../x.bvh`` (refused by :meth:`TakeInfo.from_json`
+already) or a link planted in the folder cannot have the repair cut a file elsewhere. A sidecar that does
+not parse names nothing the repair may trust: it is logged and left alone (``apply --take`` refuses it).
 """
 
 from __future__ import annotations
@@ -29,11 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
+from stream_filter.logs import get_logger
+from stream_filter.regular_file import read_regular
 from stream_filter.take import MAX_SIDECAR_BYTES, TakeInfo
 
-__all__ = ["repair_takes", "repair_take", "Repaired", "read_regular", "DEFAULT_REASON"]
+__all__ = ["repair_takes", "repair_take", "Repaired", "DEFAULT_REASON"]
 #: where a BVH's header must end (1,024 joints take about 150 kB)
 _HEADER_MAX = 4 << 20
+log = get_logger("recorder")
 _CHUNK = 8 << 20
 DEFAULT_REASON = "the service stopped during the take (repaired when the recorder next started)"
 
@@ -50,34 +54,19 @@ class Repaired:
 
 
 def _open_regular(path: Path, flags: int) -> int:
-    """A descriptor on ``path`` if it is a regular file reached without a link; raises :class:`OSError`."""
-    fd = os.open(path, flags | os.O_NOFOLLOW | os.O_CLOEXEC)
+    """A descriptor on ``path`` if it is a regular file reached without a link, and with no other name (a
+    hard link); raises :class:`OSError`."""
+    fd = os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
     try:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
             raise OSError(f"{path} is not a regular file")
+        if st.st_nlink != 1:  # a hard link: the same file is outside the folder too (the writer's have one)
+            raise OSError(f"{path} has another name (a hard link) outside the take")
     except BaseException:
         os.close(fd)
         raise
     return fd
-
-
-def read_regular(path: Path, limit: int) -> bytes:
-    """The bytes of ``path``, a regular file of at most ``limit`` bytes (never a device, a pipe or a
-    file that would not fit in memory). Raises :class:`OSError` (``ValueError`` when it is too large)."""
-    fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise ValueError(f"{path.name} is not a regular file")
-        if st.st_size > limit:
-            raise ValueError(f"{path.name} is {st.st_size} bytes, more than the {limit} a take's file may be")
-        with os.fdopen(os.dup(fd), "rb") as f:
-            data = f.read(limit + 1)
-        if len(data) > limit:
-            raise ValueError(f"{path.name} is more than the {limit} bytes a take's file may be")
-        return data
-    finally:
-        os.close(fd)
 
 
 def _line_ends(fd: int, start: int) -> np.ndarray:
@@ -131,7 +120,10 @@ def repair_take(side: Path, reason: str = DEFAULT_REASON) -> Repaired | None:
         if not stat.S_ISDIR(os.lstat(folder).st_mode) or not stat.S_ISREG(os.lstat(side).st_mode):
             return None
         info = TakeInfo.from_json(read_regular(side, MAX_SIDECAR_BYTES).decode("utf-8"))
-    except (OSError, ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError) as e:  # nothing in it can be trusted to name the files to cut
+        log.warning("take %s: its sidecar is damaged (%s): not repaired, and apply --take refuses it", side, e)
+        return None
+    except OSError:
         return None
     if info.complete is not None:
         return None

@@ -105,6 +105,10 @@ class Param:
                 if not isinstance(pattern, str) or not pattern or len(pattern) > MAX_PATTERN:
                     raise ConfigError(f"{key}", str(pattern)[:MAX_PATTERN],
                                       f"joint patterns are non-empty strings of at most {MAX_PATTERN} characters")
+                if not _utf8(pattern):  # a lone surrogate (JSON's "\\ud800"): no config file or show can hold it
+                    raise ConfigError(f"{key}", pattern,
+                                      "a joint pattern of Unicode characters (this one holds a lone surrogate, "
+                                      "which no UTF-8 text, so no show file, can hold)")
                 if pattern.startswith("@") and pattern[1:].lower() not in REGIONS:
                     raise ConfigError(f"{key}", pattern, "a glob or one of " + ", ".join("@" + r for r in REGIONS))
                 if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= float(w) <= 1.0:
@@ -207,3 +211,12 @@ def per_frame(x: Any, n: int) -> Any:
 def column(x: Any) -> Any:
     """A per-frame value ready to broadcast against ``(n, J)``: floats stay, ``(n,)`` becomes ``(n, 1)``."""
     return x if isinstance(x, float) else x[:, None]
+
+
+def _utf8(text: str) -> bool:
+    """Has ``text`` a UTF-8 form (no lone surrogate)?"""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True

@@ -38,7 +38,6 @@ import io
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,10 +45,11 @@ from numpy.typing import NDArray
 from stream_filter import quat as Q
 from stream_filter.errors import BVHError, FrameError
 from stream_filter.pose import FrameBlock, Layout, Skeleton
+from stream_filter.regular_file import NotRegularFile, read_regular
 
 __all__ = ["file_order", "reorder", "BvhClip", "read_bvh", "parse_bvh", "write_bvh", "CMU_UNIT_M", "drop_tpose",
            "MIN_FRAME_TIME", "MAX_FRAME_TIME", "MAX_JOINTS", "MAX_DEPTH", "MAX_PRECISION", "FRAMES_WIDTH",
-           "skeleton_clip", "stream_header", "frames_field", "motion_text", "MAX_VALUE",
+           "skeleton_clip", "stream_header", "frames_field", "motion_text", "MAX_VALUE", "MAX_BVH_BYTES",
            "channel_motion"]
 
 F64 = NDArray[np.float64]
@@ -68,6 +68,9 @@ MAX_DEPTH = 256
 MAX_PRECISION = 17
 #: the largest magnitude of a number in a BVH file the reader accepts (see the module docstring)
 MAX_VALUE = 1e9
+#: the largest BVH file read (an hour of a 60-joint take at 120 fps is well under 1 GiB): a BVH is read whole,
+#: and only a regular file (:mod:`stream_filter.regular_file`)
+MAX_BVH_BYTES = 2 << 30
 
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
@@ -309,7 +312,9 @@ def parse_bvh(text: str, unit_m: float | None = None) -> BvhClip:
 def read_bvh(path: str | os.PathLike[str], unit_m: float | None = None) -> BvhClip:
     """Read a BVH file (see :func:`parse_bvh`)."""
     try:
-        raw = Path(path).read_bytes()
+        raw = read_regular(path, MAX_BVH_BYTES)
+    except NotRegularFile as e:  # /dev/zero would be read until memory ran out, a FIFO waited on forever
+        raise BVHError(f"cannot read {_shown(path)}: {e}") from None
     except OSError as e:
         raise BVHError(f"cannot read {_shown(path)}: {e.strerror}") from None
     except ValueError:  # a NUL in the path

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from stream_filter.errors import InputError
 from stream_filter.pose import FrameBlock, Layout, Skeleton
+from stream_filter.regular_file import NotRegularFile, read_regular
 from stream_filter.take import MAX_NUMBER, MAX_SIDECAR_BYTES, TakeInfo
 
 from .bvh import BvhClip, channel_motion, reorder
@@ -72,13 +73,11 @@ def check_regular(path: Path, limit: int, what: str) -> int:
 def _read(path: Path, limit: int, what: str) -> bytes:
     check_regular(path, limit, what)
     try:
-        with open(path, "rb") as f:
-            data = f.read(limit + 1)
+        return read_regular(path, limit)  # checked again on what was opened: a file swapped in meanwhile
     except OSError as e:
         raise InputError(f"cannot read {what} {_shown(path)}: {e.strerror or e}") from None
-    if len(data) > limit:
-        raise InputError(f"{what} {_shown(path)} is more than the {limit} bytes it may be")
-    return data
+    except NotRegularFile as e:
+        raise InputError(f"cannot read {what} {_shown(path)}: {e}") from None
 
 
 def read_sidecar(path: Path) -> TakeInfo:

@@ -23,6 +23,7 @@ from stream_filter.config import preset_dir
 from stream_filter.errors import ConfigError
 from stream_filter.humanoid import HUMAN_BONES
 from stream_filter.pose import FrameBlock, Layout, Skeleton
+from stream_filter.regular_file import MAX_CONFIG_BYTES, NotRegularFile, read_regular
 
 from .bvh import BvhClip
 
@@ -41,10 +42,11 @@ class Retarget:
 def load_map(name: str = CMU_MAP) -> Retarget:
     path = Path(name) if name.endswith(".toml") else preset_dir() / "maps" / f"{name}.toml"
     try:
-        with path.open("rb") as f:
-            raw = tomllib.load(f)
+        raw = tomllib.loads(read_regular(path, MAX_CONFIG_BYTES).decode("utf-8"))
     except FileNotFoundError:
         raise ConfigError("map", name, "a name map in configs/maps/ (e.g. cmu-humanoid) or a .toml path") from None
+    except (OSError, NotRegularFile, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError("map", name, f"a readable name map in TOML ({e})") from None
     mapping = raw.get("map", {})
     for src, dst in mapping.items():
         if dst and dst not in HUMAN_BONES:
