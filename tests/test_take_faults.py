@@ -169,6 +169,42 @@ def test_a_take_whose_folder_is_deleted_ends_incomplete_in_list(tmp_path: Path) 
     assert sum(recording["errors"].values()) >= 1
 
 
+def test_an_error_the_writer_reports_after_the_take_ended_reaches_that_take_in_list(tmp_path: Path) -> None:
+    """The writer's error for a take that has ended already (its files lost while it closed): before the
+    fix the recorder looked the take up by a ``tid`` key its status did not have, and ``list`` (and so the
+    page) kept saying complete. The error is put on the writer's status queue as the writer puts it."""
+    rec = tmp_path / "takes"
+
+    async def main() -> tuple[dict[str, Any], dict[str, Any]]:
+        async with running_service("cartoony", extra={"record": {"dir": str(rec), "flush_s": 0.1}}) as svc:
+            src = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, svc.clock))
+            try:
+                port = svc.endpoints["http"][1]
+                await eventually(lambda: "synthetic" in svc.hub.performers
+                                 and svc.hub.performers["synthetic"].pipeline is not None, 10, "the performer")
+                [r] = await control(port, {"op": "record", "performer": "synthetic", "on": True})
+                assert r["ok"], r
+                take = svc.recorder.active["synthetic"]
+                await eventually(lambda: take.n_raw >= 30, 15, "frames")
+                [r] = await control(port, {"op": "record", "performer": "synthetic", "on": False})
+                assert r["ok"], r
+                await eventually(lambda: any(json.loads(s.read_text())["complete"] for s in rec.glob("*/*.take.json")),
+                                 15, "the take closed")
+                [before] = await control(port, {"op": "list"})
+                svc.recorder._status.put(("error", take.tid, "no permission (EACCES) writing the take", "permission"))
+                await eventually(lambda: svc.recorder.finished["synthetic"]["complete"] is False, 15, "the error")
+                [after] = await control(port, {"op": "list"})
+                return before["result"]["recording"], after["result"]["recording"]
+            finally:
+                src.cancel()
+
+    before, after = asyncio.run(main())
+    assert before["last"]["synthetic"]["complete"] is True, before
+    last = after["last"]["synthetic"]
+    assert last["complete"] is False and "EACCES" in last["reason"], last
+    assert after["errors"].get("permission", 0) >= 1, after
+
+
 # -- 21.7 ------------------------------------------------------------------------------------------------------
 def test_the_repair_keeps_a_reason_already_in_the_sidecar(a_take: Path, tmp_path: Path) -> None:
     side, _raw, info = _copy(a_take, tmp_path)

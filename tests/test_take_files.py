@@ -212,3 +212,31 @@ def test_a_take_show_file_linked_to_a_device_is_refused(tmp_path: Path) -> None:
     res = _cli("apply", str(folder / "alice_raw.bvh"), "-o", str(tmp_path / "out.bvh"), "--take", str(side))
     _refused_in_one_line(res)
     assert "show" in res.stderr
+
+
+_SAVE_IN_ASCII_LOCALE = r"""
+import os, queue, sys
+from stream_filter.app.take_writer import writer_main
+q, status = queue.Queue(), queue.Queue()
+q.put(("save", sys.argv[1], open(sys.argv[2], encoding="utf-8").read()))
+q.put(("quit",))
+writer_main(q, status, os.getppid(), sys.argv[1], 0.05, 6)
+print(status.get_nowait()[0])
+"""
+
+
+def test_the_writer_saves_a_show_as_utf8_whatever_the_locale(tmp_path: Path) -> None:
+    """The loader reads a show as UTF-8 (TOML is UTF-8), so the writer must write it so: before the fix it
+    wrote in the locale's encoding, and under an ASCII locale a show with an emoji killed the writer."""
+    import sys
+
+    path = tmp_path / "show.toml"
+    text = _show_for("\U0001f3ad stage", 1.75)
+    given = tmp_path / "given.txt"
+    given.write_text(text, encoding="utf-8")
+    env = {**os.environ, "LC_ALL": "C", "LANG": "C", "PYTHONCOERCECLOCALE": "0", "PYTHONUTF8": "0"}
+    res = subprocess.run([sys.executable, "-c", _SAVE_IN_ASCII_LOCALE, str(path), str(given)],
+                         capture_output=True, text=True, timeout=60, env=env)
+    assert res.returncode == 0 and res.stdout.strip() == "saved", res.stderr[-2000:]
+    assert path.read_text(encoding="utf-8") == text
+    assert load_config(path).chain_for("\U0001f3ad stage").filters["exaggerate"]["amount"] == 1.75

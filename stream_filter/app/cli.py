@@ -240,6 +240,8 @@ def _cmd_apply(args: argparse.Namespace) -> int:
             bar.close()
     try:
         write_bvh(args.output, out, precision=args.precision)
+    except ValueError as e:  # a non-finite value: the writer writes nothing rather than a file of NaN
+        raise InputError(f"the result for {_shown(args.input)} cannot be written: {e}") from None
     except OSError as e:
         if Path(args.output).is_file():  # a partial take is worse than none (never unlink a device)
             with contextlib.suppress(OSError):

@@ -173,7 +173,7 @@ class _WTake:
     def write_info(self) -> None:
         tmp = self.folder / (self.names["take"] + ".tmp")
         try:
-            tmp.write_text(TakeInfo(**self.info).to_json())
+            tmp.write_text(TakeInfo(**self.info).to_json(), encoding="utf-8")
             os.replace(tmp, self.folder / self.names["take"])
         except OSError:
             self.side_ok = False
@@ -309,11 +309,13 @@ def writer_main(q: Any, status: Any, parent: int, folder: str, flush_s: float, p
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_name(path.name + ".tmp")
-                tmp.write_text(op[2])
+                tmp.write_text(op[2], encoding="utf-8")  # TOML is UTF-8, whatever the locale says
                 os.replace(tmp, path)
                 _report(status, "saved", str(path))
             except OSError as e:
                 _report(status, "save_error", str(path), describe_error(e, str(path)), error_kind(e))
+            except ValueError as e:  # text no UTF-8 file holds (show_toml refuses it first): never the writer's end
+                _report(status, "save_error", str(path), f"the show cannot be written as UTF-8: {e}", "bad_value")
             return True
         tid = op[1]
         if tid in dead:
