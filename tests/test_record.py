@@ -171,7 +171,7 @@ def test_sigkill_mid_take_leaves_readable_files(tmp_path: Path) -> None:
     import signal
     import time
 
-    from stream_filter.app.recorder import repair_takes
+    from stream_filter.app.take_repair import repair_takes
 
     rec = tmp_path / "takes"
     proc, port = _start_demo("--set", f"record.dir={json.dumps(str(rec))}", "--set", "record.flush_s=0.5")
@@ -208,12 +208,17 @@ def test_sigkill_mid_take_leaves_readable_files(tmp_path: Path) -> None:
         counts[key] = n
         assert n >= expect, f"{key}: {n} frames after {elapsed:.1f} s, expected at least {expect:.0f}"
     repaired = repair_takes(rec)
-    assert {p.name for p, _ in repaired} == {info["raw"], info["styled"]}
+    assert [r.sidecar for r in repaired] == [side] and repaired[0].usable
+    got = {}
     for key in ("raw", "styled"):
-        n, _, _, _ = read_motion(side.parent / info[key], strict=True)
-        assert n >= counts[key]
+        got[key], _, _, _ = read_motion(side.parent / info[key], strict=True)
+        assert got[key] >= counts[key]
+    # the raw parts agree: as many capture times and exact rows as raw frames, the styled file no more
+    assert len((side.parent / info["times"]).read_text().split()) == got["raw"] >= got["styled"]
+    assert (side.parent / info["rows"]).stat().st_size == got["raw"] * info["row_width"] * 8
     after = json.loads(side.read_text())
     assert after["complete"] is False and "stopped during the take" in after["reason"]
+    assert after["frames"] == {"raw": got["raw"], "styled": got["styled"]}
 
 
 def _mount(where: Path, *opts: str) -> bool:
@@ -266,6 +271,14 @@ def test_full_disk_take_incomplete_relay_unharmed(tmp_path: Path) -> None:
         pytest.skip("cannot mount a tmpfs here (not root); see test_file_size_limit_take_incomplete")
     try:
         status, counters, errors = asyncio.run(_record_into(where, 3.0))
+        sides = [json.loads(s.read_text()) for s in where.glob("*/*.take.json")]
+        # the outcome is in the sidecar too (the writer cut the take back, which freed the space to say so),
+        # and the files are consistent: the repair's default reason never replaces the real one
+        assert len(sides) == 1 and sides[0]["complete"] is False, sides
+        assert "disk is full" in sides[0]["reason"], sides[0]
+        side = next(where.glob("*/*.take.json"))
+        n, _, _, _ = read_motion(side.parent / sides[0]["raw"])
+        assert n == sides[0]["frames"]["raw"] == len((side.parent / sides[0]["times"]).read_text().split())
     finally:
         _umount(where)
     assert status["complete"] is False, status
