@@ -15,7 +15,9 @@ and never half-applied. Commands (JSON objects; ``performer`` omitted or ``"*"``
 * ``{"op": "save", "name": "rehearsal"}`` — write the current live settings as a show file (``name``
   optional: a plain file name, no folders);
 * ``{"op": "list"}`` — performers, their state, chain, parameters, look-ahead, latency and counters;
-* ``{"op": "describe"}`` — every filter's parameter specs (range, unit, live or structural) and the presets.
+* ``{"op": "describe"}`` — every filter's parameter specs (range, unit, live or structural), the presets,
+  and per performer what its body-safety pass does on its body (``safety``: the parts on, the parts off
+  and why — a rig without knees, a sender whose bones all have zero length).
 
 ``{"exaggerate": {"amount": 1.4}}`` alone (an MQTT config message) is short for ``set``. A command for
 every performer also holds for performers that connect later. :class:`Controller` is what the surfaces
@@ -129,7 +131,7 @@ def execute(hub: Hub, cmd: Command) -> dict[str, Any]:
     if cmd.op == "describe":
         chain = hub.global_chain or hub.config.chain
         return {"filters": describe_params(), "presets": preset_names(), "chain": list(chain.order),
-                "ramp_ms": chain.ramp_ms}
+                "ramp_ms": chain.ramp_ms, "safety": {p.pid: p.safety() for p in hub.performers.values()}}
     if cmd.op == "bypass":
         assert cmd.on is not None
         if cmd.performer is None:

@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from .config import ChainConfig
 from .errors import FrameError, StreamFilterError
+from .filters.safety import Safety
 from .live import LiveParams
 from .pipeline import Pipeline, check_block
 from .pose import Frame, FrameBlock, Layout
@@ -400,6 +401,16 @@ class Performer:
             return {k: round(v * 1000.0 / fps, 1) for k, v in self.pipeline.lookahead_by_filter().items()}
         return {k: float(v) for k, v in self.chain.needs_ms().items()}
 
+    def safety(self) -> dict[str, Any] | None:
+        """What the body-safety pass of the current pipeline does on this performer's body: the parts on,
+        the parts off and why (:meth:`Safety.describe <stream_filter.filters.safety.Safety.describe>`);
+        ``None`` without a pipeline or a safety stage."""
+        pipe = self.pipeline
+        if pipe is None:
+            return None
+        stage = next((f for f in pipe.filters if isinstance(f, Safety)), None)
+        return None if stage is None else stage.describe()
+
     def describe(self) -> dict[str, Any]:
         return {
             "id": self.pid,
@@ -409,5 +420,6 @@ class Performer:
             "lookahead_ms": round(self.lookahead_ms, 1),
             "bypass": self.bypass,
             "joints": 0 if self.layout is None else self.layout.n_joints,
+            "safety": self.safety(),
             **self.counters.as_dict(),
         }

@@ -60,6 +60,7 @@ __all__ = [
     "rig_of",
     "heading_chain",
     "rest_positions",
+    "MIN_BONE_M",
 ]
 
 F64 = NDArray[np.float64]
@@ -73,6 +74,9 @@ CENTRE_ROLES: Final = ("pelvis", "neck", "head", "head_end")
 OPTIONAL_ROLES: Final = frozenset(f"{s}_{r}" for s in SIDES for r in ("clavicle", "toe", "toe_end"))
 
 LEG_LENGTH_M: Final = 0.85  # QUALITY-MEASURES.md: s = (hip→ankle length) / 0.85 m
+#: a bone shorter than this (0.1 mm) cannot be measured: its direction is noise, a length of it divides by
+#: nothing (no body has one; the arithmetic's own guards are at 1e-9 m and below)
+MIN_BONE_M: Final = 1e-4
 
 
 def _both(*roles: str) -> tuple[str, ...]:
@@ -147,6 +151,22 @@ class Rig:
         """Which of ``roles`` this rig does not have (empty when it has them all)."""
         return tuple(r for r in roles if r not in self)
 
+    def short_bones(self, bones: Sequence[tuple[str, str]], offsets: F64 | None = None,
+                    min_m: float = MIN_BONE_M) -> tuple[str, ...]:
+        """Which of ``bones`` — pairs of roles (end points included) this rig has — are shorter than
+        ``min_m`` metres in the rest pose of ``offsets`` (local offsets ``(J, 3)`` in skeleton units: the
+        skeleton's own by default, or the local positions a sender sends), as ``"a-b"``. What is made of
+        such a bone cannot be measured: a leg of length 0 has no knee to bend."""
+        p = rest_positions(self.skeleton, offsets)
+
+        def at(role: str) -> F64:
+            e = self.point(role)
+            return p[e.joint] + e.offset
+
+        unit = self.skeleton.unit_m
+        return tuple(f"{a}-{b}" for a, b in bones if a in self and b in self
+                     and not float(np.linalg.norm(at(a) - at(b))) * unit >= min_m)
+
     def lacks_for(self, feature: str) -> tuple[str, ...]:
         """Roles the measure ``feature`` (a key of :data:`FEATURES`) needs and this rig lacks."""
         return self.lacks(*FEATURES[feature])
@@ -187,11 +207,13 @@ class Rig:
         return "\n".join(lines)
 
 
-def rest_positions(sk: Skeleton) -> F64:
-    """World positions ``(J, 3)`` of the rest pose (identity rotations, rest offsets), skeleton units."""
+def rest_positions(sk: Skeleton, offsets: F64 | None = None) -> F64:
+    """World positions ``(J, 3)`` of the rest pose (identity rotations, the rest offsets or the local
+    ``offsets`` given), skeleton units."""
+    off = sk.offsets if offsets is None else np.asarray(offsets, dtype=np.float64).reshape(sk.n_joints, 3)
     world = np.zeros((sk.n_joints, 3))
     for i, p in enumerate(sk.parents):
-        world[i] = sk.offsets[i] + (world[p] if p >= 0 else 0.0)
+        world[i] = off[i] + (world[p] if p >= 0 else 0.0)
     return world
 
 

@@ -11,6 +11,7 @@ from stream_filter import quat as Q
 from stream_filter.config import ChainConfig, load_config
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock, Layout, Skeleton
+from stream_filter.synthetic import SyntheticPerformer
 
 
 def chain(*sets: str, preset: str = "neutral") -> ChainConfig:
@@ -67,3 +68,15 @@ BROKEN_LOOK = (
     "cartoon.strength=0.8", "cartoon.sigma_ms=40", "cartoon.anticipation_ms=100", "cartoon.joints={'@legs'=0.3}",
     "overlap.delay_ms=10", "overlap.falloff=0.8", "overlap.joints={'@legs'=0.0}",
 )
+
+
+def rotation_only(n: int, fps: float = 60.0) -> FrameBlock:
+    """What a rotation-only VMC sender gives: the humanoid with local positions (VMC carries them), every
+    bone's position and the root translation (0, 0, 0), rotations that walk."""
+    perf = SyntheticPerformer(fps, has_positions=True, with_curves=False)
+    frames = perf.frames(0, n)
+    pos = frames.layout.pos_view(frames.data)
+    assert pos is not None
+    pos[:] = 0.0
+    frames.data[:, 0:3] = 0.0
+    return frames

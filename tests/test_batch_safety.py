@@ -15,12 +15,14 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import CLIP_FILES, clip
+from helpers import rotation_only
 
 from stream_filter.batch import run_batch
 from stream_filter.config import load_config
 from stream_filter.filters.safety import Safety
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock
+from stream_filter.synthetic import SyntheticPerformer
 
 CLIPS = [p.name for p in CLIP_FILES if "walk" in p.name or "run" in p.name or "jump" in p.name
          or "punch" in p.name or "dance" in p.name] or [p.name for p in CLIP_FILES]
@@ -208,3 +210,31 @@ def test_the_harness_sees_a_row_off_by_1e_15(monkeypatch: pytest.MonkeyPatch) ->
     outs = _batched(perfs, n)
     differ = [k for k in range(5) if not _same(outs[k], solo[k])]
     assert len(differ) == 1
+
+
+def test_rows_whose_measured_parts_differ_each_match_their_solo_run() -> None:
+    """Issue 16: one skeleton (the humanoid with local positions), some performers sending their bone
+    positions and some only rotations (every position 0, so the pass turns the parts it cannot measure
+    off). One batch key, different parts on — and some senders of positions with those parts switched off
+    live, so that their switches are the rotation-only rows': each row is still its solo run, bit for bit."""
+    n = 90
+    moving = SyntheticPerformer(60.0, has_positions=True, with_curves=False).frames(0, n)
+    flat = rotation_only(n)
+    cfg = load_config(preset="cartoony").chain
+    perfs = []
+    for k in range(8):
+        frames = flat if k % 2 else moving
+
+        def make(k: int = k) -> Pipeline:
+            pipe = Pipeline(moving.layout.skeleton, cfg, 60.0, performer=f"p{k}")  # (one skeleton for all)
+            pipe.update({"exaggerate": {"amount": 1.3 + 0.1 * k}})
+            if k % 4 == 2:
+                pipe.update({"safety": {"hinges": False, "feet": False, "self_contact": False}})
+            return pipe
+
+        perfs.append((make, frames, {}))
+    solo = [_solo(*p) for p in perfs]
+    outs = _batched(perfs, n)  # type: ignore[arg-type]
+    for k in range(8):
+        assert all(np.isfinite(b.data).all() for b in outs[k]), k
+        assert _same(outs[k], solo[k]), f"row {k} differs from its solo run"

@@ -14,6 +14,7 @@ from conftest import CLIP_FILES, MOCAP, PRESETS, clip
 from stream_filter import quat as Q
 from stream_filter.app.cli import main
 from stream_filter.offline.bvh import read_bvh
+from stream_filter.pose import FrameBlock
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -46,6 +47,33 @@ def test_apply_report_prints_the_quality_table(tmp_path: Path, capsys: pytest.Ca
         assert measure in out
     m = re.search(r"bone-length error.*?(\S+)\s+(\S+)\s*$", out, re.M)
     assert m and float(m.group(2)) < 1e-12
+
+
+def test_apply_report_lists_the_safety_parts_it_could_not_measure(tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 16: a take recorded from a rotation-only VMC sender (every bone's position 0, as the recorder
+    writes a live humanoid: positions on every joint). The report says which parts of the safety pass
+    were off and why; the output is finite."""
+    from helpers import rotation_only
+
+    from stream_filter.offline.bvh import reorder, skeleton_clip, write_bvh
+
+    frames = rotation_only(200, 60.0)
+    empty = skeleton_clip(frames.layout.skeleton, 60.0)
+    _, ordered = reorder(frames.layout.skeleton, frames, empty.skeleton.names)
+    assert ordered is not None
+    src = tmp_path / "rotation-only.bvh"
+    write_bvh(src, empty.with_frames(FrameBlock(empty.frames.layout, ordered.meta, ordered.data)))
+    assert main(["apply", str(src), "-o", str(tmp_path / "o.bvh"), "--preset", "cartoony", "--report",
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "safety pass: heading on" in out
+    for part in ("hinges", "feet", "self_contact"):
+        assert re.search(rf"^  {part} off: bones of zero length in the first frame's local positions: ", out, re.M), out
+    assert np.isfinite(read_bvh(tmp_path / "o.bvh").motion).all()
+    assert main(["apply", str(MOCAP / "cmu_07_01_walk.bvh"), "-o", str(tmp_path / "w.bvh"), "--preset", "cartoony",
+                 "--report", "--no-progress"]) == 0
+    assert "safety pass: heading, hinges, feet, self_contact on" in capsys.readouterr().out.splitlines()
 
 
 def test_apply_set_and_config_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -180,6 +180,30 @@ def test_list_and_describe_carry_what_the_page_needs() -> None:
     amount = next(s for s in desc["filters"]["exaggerate"] if s["name"] == "amount")
     assert amount["min"] == 0.0 and amount["max"] == 5.0 and amount["live"] is True
     assert "cartoony" in desc["presets"]
+    # what the safety pass does on each performer's body (the synthetic humanoid: every part on)
+    assert desc["safety"] == {"a": p["safety"]} and p["safety"]["enabled"]
+    assert p["safety"]["on"] == ["heading", "hinges", "feet", "self_contact"] and p["safety"]["off"] == {}
+
+
+def test_describe_lists_the_safety_parts_a_sender_cannot_be_measured_for() -> None:
+    """Issue 16: a rotation-only sender (every bone at (0, 0, 0)) next to one that sends positions."""
+    from helpers import rotation_only
+
+    from stream_filter.synthetic import SyntheticPerformer
+
+    clock = Clock()
+    hub = Hub(load_config(preset="cartoony"), clock)
+    flat = rotation_only(20)
+    full = SyntheticPerformer(60.0, has_positions=True, with_curves=False).frames(0, 20)
+    for i in range(20):
+        clock.t += 1 / 60
+        hub.ingest("flat", "test", flat.frame(i), clock.t, fps=60.0)
+        hub.ingest("full", "test", full.frame(i), clock.t, fps=60.0)
+    desc = execute(hub, parse_command({"op": "describe"}))["safety"]
+    assert desc["full"]["off"] == {} and desc["flat"]["on"] == ["heading"]
+    assert set(desc["flat"]["off"]) == {"hinges", "feet", "self_contact"}
+    assert all("zero length" in why for why in desc["flat"]["off"].values())
+    assert execute(hub, parse_command({"op": "list"}))["performers"][0]["safety"] == desc["flat"]
 
 
 @pytest.mark.parametrize("msg, reason", [

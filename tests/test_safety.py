@@ -8,14 +8,16 @@ import logging
 import numpy as np
 import pytest
 from conftest import clip
-from helpers import chain, chain_skeleton, frames_from_angles, run
+from helpers import chain, chain_skeleton, frames_from_angles, rotation_only, run
 from scipy.spatial.transform import Rotation
 
 from stream_filter import quat as Q
 from stream_filter.filters.safety import FkPlan, cross, fk_transforms, quat_of, rotmats, two_bone_ik
 from stream_filter.offline.measures import body_reference, bone_length_error, forward_kinematics
+from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock, Layout
 from stream_filter.rig import map_rig
+from stream_filter.synthetic import SyntheticPerformer
 
 FPS = 120.0
 
@@ -154,8 +156,6 @@ def test_a_rig_it_cannot_map_turns_the_pass_off_and_says_so(caplog: pytest.LogCa
     t = np.arange(100) / FPS
     frames = frames_from_angles(np.stack([0.3 * np.sin(t)] * 4, 1), FPS, skeleton=chain_skeleton(4))
     cfg = chain("safety.enabled=true", "exaggerate.amount=1.5", "exaggerate.base='rest'")
-    from stream_filter.pipeline import Pipeline
-
     with caplog.at_level(logging.INFO, logger="stream_filter.safety"):
         pipe = Pipeline(frames.layout.skeleton, cfg, FPS)
     desc = pipe.filter("safety").describe()  # type: ignore[attr-defined]
@@ -170,3 +170,34 @@ def test_disabled_the_pass_is_the_identity() -> None:
     c = clip("cmu_07_01_walk.bvh")
     out = run(c.frames, chain("safety.enabled=false"), c.fps)
     assert np.array_equal(out.data, c.frames.data)
+
+
+# -- parts it cannot measure ----------------------------------------------------------------------------------
+def test_parts_it_cannot_measure_are_off_said_once_and_listed(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 16: every bone of zero length, so no leg, arm or torso to measure. Those parts are off (the
+    pass does not divide by a leg of length 0), the heading — rotations alone — stays on, and the output is
+    a pose without the end guard's help."""
+    frames = rotation_only(240)
+    for preset in ("cartoony", "subtle", "live"):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="stream_filter.safety"):
+            pipe = Pipeline(frames.layout.skeleton, chain(preset=preset), 60.0)
+            out = FrameBlock.concat(frames.layout, [pipe.push_block(frames), pipe.flush()])
+        assert len(out) == len(frames) and np.isfinite(out.data).all(), preset
+        assert getattr(pipe, "nonfinite", 0) == 0  # (the end guard, where there is one, had nothing to do)
+        desc = pipe.filter("safety").describe()  # type: ignore[attr-defined]
+        assert desc["on"] == ["heading"] and set(desc["off"]) == {"hinges", "feet", "self_contact"}, desc
+        for part in ("hinges", "feet"):
+            assert "zero length" in desc["off"][part] and "left_thigh" in desc["off"][part], desc["off"][part]
+        lines = [r.getMessage() for r in caplog.records if "off on this skeleton" in r.getMessage()]
+        assert len(lines) == 3 and all("zero length" in m for m in lines), lines  # once each
+
+
+def test_a_sender_with_bone_positions_keeps_every_part() -> None:
+    """The same humanoid with its bone positions sent (the rest offsets): nothing to turn off."""
+    perf = SyntheticPerformer(60.0, has_positions=True, with_curves=False)
+    frames = perf.frames(0, 60)
+    pipe = Pipeline(frames.layout.skeleton, chain(preset="cartoony"), 60.0)
+    out = pipe.push_block(frames)
+    assert np.isfinite(out.data).all()
+    assert pipe.filter("safety").describe()["off"] == {}  # type: ignore[attr-defined]

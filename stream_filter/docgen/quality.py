@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Final
+from typing import Any, Final
 
 from stream_filter.config import ChainConfig, load_config
 from stream_filter.offline.apply import ApplyResult, apply_clip
@@ -23,7 +23,7 @@ from stream_filter.offline.measures import BodyReport, body_reference, criteria_
 from .blocks import replace_block
 
 __all__ = ["QualityRow", "quality_rows", "markdown_table", "summary_table", "PRESETS", "UNEVEN_TERRAIN",
-           "STYLISING", "longest_hold", "apply_report", "AMPLITUDE_CLIPS"]
+           "STYLISING", "longest_hold", "apply_report", "safety_lines", "AMPLITUDE_CLIPS"]
 
 PRESETS = ("neutral", "subtle", "cartoony", "anime-on-twos", "live")
 #: presets that must also stylise (QUALITY-MEASURES.md: wrist amplitude >= x1.3, head >= x1.5)
@@ -90,15 +90,26 @@ def quality_rows(paths: Iterable[Path], presets: Iterable[str] = PRESETS) -> lis
 
 
 def apply_report(clip: BvhClip, out: BvhClip, result: ApplyResult, chain: ChainConfig) -> str:
-    """What ``apply --report`` prints: the run, the bone-length error, and every measure of
-    QUALITY-MEASURES.md with input against output, flagging what fails the pass rule."""
+    """What ``apply --report`` prints: the run, the bone-length error, every measure of QUALITY-MEASURES.md
+    with input against output, flagging what fails the pass rule, and what the safety pass did on this
+    body (the parts it turned off, and why)."""
     start = 1 if result.passed_first else 0
     old = quality_report(clip.frames[start:], out.frames[start:], clip.fps, result.lookahead_ms)
     rep = body_reference(clip.frames, clip.fps).report(out.frames, result.lookahead_ms)
     head = old.format().splitlines()[:2]  # frames, fps, look-ahead; rotation change
     bone = f"{'bone-length error (max, relative)':<44} {rep.bone_error.input:>10.2e} {rep.bone_error.output:>10.2e}"
     body = rep.format(longest_hold(chain, clip.fps)).splitlines()
-    return "\n".join([*head, body[0], bone, *body[1:]])
+    return "\n".join([*head, body[0], bone, *body[1:], *safety_lines(result.safety)])
+
+
+def safety_lines(desc: Mapping[str, Any] | None) -> list[str]:
+    """The safety pass in a report: the parts on, then each part off with its reason."""
+    if desc is None:
+        return []
+    if not desc["enabled"]:
+        return ["safety pass: not enabled"]
+    lines = ["safety pass: " + (", ".join(desc["on"]) + " on" if desc["on"] else "no part on")]
+    return lines + [f"  {part} off: {why}" for part, why in desc["off"].items()]
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -177,7 +188,8 @@ def summary_table(rows: list[QualityRow]) -> str:
                 short = any(x.startswith(part) for x in r.shortfalls)
                 amps.append(f"**×{_num(v, '.2f')}** ✗" if short else f"×{_num(v, '.2f')}")
         verdict = f"{ok} of {len(mine)}" if ok == len(mine) else f"**{ok} of {len(mine)}**"
-        head.append(f"| {p} | {_num(mine[0].lookahead_ms, '.0f')} | {verdict} | {_num(lag, '.0f')} | " + " | ".join(amps) + " |")
+        head.append(f"| {p} | {_num(mine[0].lookahead_ms, '.0f')} | {verdict} | {_num(lag, '.0f')} | "
+                    + " | ".join(amps) + " |")
     return "\n".join(head)
 
 
@@ -205,7 +217,8 @@ def markdown_table(rows: list[QualityRow]) -> str:
         amp = [f"**×{_num(v, '.2f')}** ✗" if part in short else f"×{_num(v, '.2f')}"
                for part, v in (("wrist", rep.wrist_amplitude), ("head", rep.head_amplitude))]
         feet.append(f"| {r.clip} | {r.preset} | " + " | ".join(cells)
-                    + f" | {_num(rep.jitter_ratio, '.2f')} | {_num(rep.lag_frames.output, '.0f')} | {amp[0]} | {amp[1]} |")
+                    + f" | {_num(rep.jitter_ratio, '.2f')} | {_num(rep.lag_frames.output, '.0f')}"
+                    + f" | {amp[0]} | {amp[1]} |")
     return "\n".join(["**Summary**", "", summary_table(rows), "", "**Body**", "", *body, "",
                       "**Feet, timing and amount**", "", *feet])
 

@@ -48,7 +48,12 @@ body, a hip out of reach) cost more, on the frames that need them.
 
 Rigs: the roles come from :func:`~stream_filter.rig.map_rig`. A part whose roles the rig lacks is turned
 off, logged once when the stage is built and listed by :meth:`Safety.describe` (``off``), never guessed.
-Lengths scale with the leg length (``s`` of the measures).
+So is a part the pass cannot measure: one whose bones (:data:`_PART_BONES`) are of zero length — shorter
+than :data:`~stream_filter.rig.MIN_BONE_M` — in the body the pass sees, which is the rest offsets, or, for a
+skeleton that carries local positions (VMC), the positions of the first frame: a rotation-only sender
+sends every bone at (0, 0, 0), and a leg of length 0 has no knee to bend nor an ankle to reach. That is
+decided once, before the pass runs (on the first frame for a skeleton with positions); the arithmetic
+has no guards for it. Lengths scale with the leg length (``s`` of the measures).
 """
 
 from __future__ import annotations
@@ -91,6 +96,19 @@ _HAND: Final = np.array([1 / 3, 2 / 3, 1.0])
 _ARM_POINTS: Final = np.array([[1 - f, f, 0.0] for f in _FORE] + [[0.0, 1 - f, f] for f in _HAND])
 _HINGES: Final = (("left", ("thigh", "shin", "foot")), ("right", ("thigh", "shin", "foot")),
                   ("left", ("upper_arm", "forearm", "hand")), ("right", ("upper_arm", "forearm", "hand")))
+
+
+def _sided(*pairs: tuple[str, str]) -> tuple[tuple[str, str], ...]:
+    return tuple((f"{s}_{a}", f"{s}_{b}") for s in ("left", "right") for a, b in pairs)
+
+
+#: the bones each part measures, as pairs of rig points: a part with one of zero length is off (the heading
+#: reads rotations only)
+_PART_BONES: Final[dict[str, tuple[tuple[str, str], ...]]] = {
+    "hinges": _sided(("thigh", "shin"), ("shin", "foot"), ("upper_arm", "forearm"), ("forearm", "hand")),
+    "feet": _sided(("thigh", "shin"), ("shin", "foot")),
+    "self_contact": (("pelvis", "neck"), *_sided(("forearm", "hand"), ("hand", "hand_end"), ("thigh", "shin"))),
+}
 
 # a × b = vec(a bᵀ) @ _EPS (the Levi-Civita symbol as a matrix)
 _EPS: Final = np.zeros((9, 3))
@@ -458,12 +476,14 @@ class Safety(Filter):
         self.rig: Rig = rig_of(sk)
         self.off: dict[str, str] = {}
         self._plan = FkPlan(sk.parents, sk.offsets, sk.unit_m)
-        self._cache: RowCache | None = None
-        if self.enabled:
-            self._setup()
+        self._cache: RowCache | None = None  # set up (the parts decided) once this is not None
+        if self.enabled and not sk.has_positions:
+            self._setup(None)
 
     # -- mapping -------------------------------------------------------------------------------------------
-    def _setup(self) -> None:
+    def _setup(self, positions: F64 | None) -> None:
+        """Decide the parts and build their tables, once: from the rest offsets, or for a skeleton that
+        carries local positions from ``positions`` ``(J, 3)``, the first frame's (see the module docstring)."""
         rig = self.rig
         sk = self.ctx.skeleton
         self.s = rig.scale
@@ -484,6 +504,12 @@ class Safety(Filter):
             lacks = rig.lacks(*roles)
             if lacks:
                 self.off[part] = "the rig has no " + ", ".join(lacks)
+        where = "the rest offsets" if positions is None else "the first frame's local positions"
+        for part, bones in _PART_BONES.items():
+            short = () if part in self.off else rig.short_bones(bones, positions)
+            if short:
+                more = f" and {len(short) - 3} more" if len(short) > 3 else ""
+                self.off[part] = f"bones of zero length in {where}: " + ", ".join(short[:3]) + more
         if "self_contact" not in self.off and len(rig.spine) < 2:
             self.off["self_contact"] = "the rig has no torso polyline (pelvis to neck)"
         if "feet" not in self.off and "hinges" in self.off:
@@ -708,15 +734,20 @@ class Safety(Filter):
     def describe(self) -> dict[str, Any]:
         """What is on, and what is off on this rig and why (the flag the operator sees)."""
         parts = ("heading", "hinges", "feet", "self_contact")
+        pending = self.enabled and self._cache is None  # a skeleton with positions, before its first frame
         return {"enabled": self.enabled,
-                "on": [p for p in parts if self.enabled and self.params[p] and p not in self.off],
-                "off": dict(self.off)}
+                "on": [p for p in parts if self.enabled and not pending and self.params[p] and p not in self.off],
+                "off": dict(self.off), "pending": pending}
 
     # -- the pass ------------------------------------------------------------------------------------------
     def process(self, data: F64, start: int, n: int) -> F64:
         x = self.center(data, n)
         if not self.enabled:
             return x
+        if self._cache is None:  # the first frame of a skeleton with positions: what it sends is the body
+            first = self.source(start, start + 1) if self.source is not None else x[:1]
+            pos = self.ctx.layout.pos_view(first)
+            self._setup(None if pos is None else pos[0])
         p = self.params
         has = self._has
         do_head = p["heading"] and has["heading"]
@@ -1181,7 +1212,8 @@ class Safety(Filter):
         source), or ``None`` when it runs alone: switched off, no source, the first frames (the cache and
         the running ranges not started, several input frames arriving at once), or a rig whose hinges need
         the kinematics."""
-        if not self.enabled or self.source is None:
+        rc = self._cache
+        if not self.enabled or self.source is None or rc is None:  # (None: not set up yet)
             return None
         p = self.params
         has = self._has
@@ -1189,15 +1221,16 @@ class Safety(Filter):
                bool(p["feet"] and has["feet"]), bool(p["self_contact"] and has["self_contact"]))
         if not any(key):
             return None
-        rc = self._cache
         ahead = self.source_ahead
-        if rc is None or rc._rows is None or rc.end != start + ahead:  # not exactly one new input frame
+        if rc._rows is None or rc.end != start + ahead:  # not exactly one new input frame
             return None
         if has["hinges"] and (not self.hinge_local or self._flex_lo is None or self._flex_hi is None):
             return None
         if has["feet"] and self._floor is None:
             return None
-        return key
+        # the parts the rows have (the cache's columns, what their input is read for), as well as the ones on:
+        # one skeleton may have parts that one sender's positions measure and another's do not
+        return (*key, *has.values())
 
     @classmethod
     def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
@@ -1236,7 +1269,7 @@ class Safety(Filter):
     @staticmethod
     def _pass_rows(fs: list[Safety], windows: list[F64], starts: list[int], key: tuple[bool, ...]) -> F64:
         """The pass over ``P`` rows of one frame each (all :meth:`_row_key` ``key``): ``(P, D)``."""
-        do_head, do_hinge, do_feet, do_guard = key
+        do_head, do_hinge, do_feet, do_guard = key[:4]
         f0 = fs[0]
         n = len(fs)
         lay = f0.ctx.layout

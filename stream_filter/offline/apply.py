@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from stream_filter import quat as Q
 from stream_filter.config import ChainConfig
 from stream_filter.errors import UsageError
+from stream_filter.filters.safety import Safety
 from stream_filter.filters.segments import sample_rows
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock, Layout
@@ -69,6 +70,9 @@ class ApplyResult:
     lookahead_ms: float
     passed_first: bool
     neutral: int | None = None  # the frame taken as the neutral pose, when one was given
+    #: what the body-safety pass did on this take's body (:meth:`Safety.describe`: the parts on and off, and
+    #: why), ``None`` without a safety stage
+    safety: Mapping[str, Any] | None = None
 
 
 def apply_frames(
@@ -106,7 +110,8 @@ def apply_frames(
     timing = chain.filters["timing"]
     if "timing" in chain.order and (timing["scale"] != 1.0 or timing["range"]):
         out = retime_offline(out, fps, float(timing["scale"]), timing["range"] or None)
-    return ApplyResult(out, pipe.lookahead_ms, pass_first, neutral)
+    safety = next((f.describe() for f in pipe.filters if isinstance(f, Safety)), None)
+    return ApplyResult(out, pipe.lookahead_ms, pass_first, neutral, safety)
 
 
 def source_times(n_in: int, fps: float, scale: float, span: tuple[float, float] | None) -> F64:
