@@ -38,6 +38,7 @@ from .config import ChainConfig
 from .errors import FrameError, StreamFilterError
 from .filters.safety import Safety
 from .live import LiveParams
+from .logs import get_logger
 from .pipeline import Pipeline, check_block
 from .pose import Frame, FrameBlock, Layout
 
@@ -50,6 +51,7 @@ MAX_HELD: Final = 64
 #: the range a measured rate is clamped to: filters are sized in milliseconds, so a rate is a size
 MIN_FPS: Final = 10.0
 MAX_FPS: Final = 480.0
+log = get_logger("performer")
 COMMON_RATES: Final = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 72.0, 90.0, 100.0, 120.0, 144.0, 240.0)
 
 
@@ -103,6 +105,7 @@ class Counters:
     late: int = 0  # out-of-order or duplicate frames
     rebuilds: int = 0
     restarts: int = 0  # new stream epochs: the sender restarted, or came back after a silence
+    nonfinite: int = 0  # output joint values that were not a pose and left as the input's (Pipeline._repair)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -249,12 +252,23 @@ class Performer:
         assert self.layout is not None
         self.pipeline = Pipeline(self.layout.skeleton, self.chain, fps, self.layout.aux_size, performer=self.pid)
         self.pipeline.bypass = self.bypass
+        self.pipeline.on_repair = self._repaired
         if self.live.changes:
             self.pipeline.apply(self.live.changes)  # validated against this chain when they were made
         if self.neutral_row is not None and len(self.neutral_row) == self.layout.width:
             self.pipeline.calibrate(self.neutral_row)
         if self.on_rebuild is not None:
             self.on_rebuild(self)
+
+    def _repaired(self, pipe: Pipeline, n: int, names: list[str]) -> None:
+        """The pipeline put the input's values out for ``n`` joint values that were not a pose: counted,
+        and said once per performer (not once per pipeline: a rebuild does not say it again)."""
+        first = self.counters.nonfinite == 0
+        self.counters.nonfinite += n
+        if first:
+            log.warning("performer %s: the chain gave what is not a pose (a value not finite, or a quaternion not "
+                        "of unit length) for %s: the input's values went out instead (counted as nonfinite; "
+                        "said once)", self.pid, ", ".join(names))
 
     def _settle(self) -> None:
         if self.settle is not None:

@@ -17,14 +17,22 @@ On ingest, quaternions are made hemisphere-continuous (filters assume neighbouri
 output each rotation is put back in the sender's own hemisphere, so a chain of neutral filters returns
 the input bit for bit. ``bypass`` swaps the filtered output for the raw input of the same frame (the
 stages keep running, so switching back is seamless).
+
+**What leaves is a pose.** Ingest admits only poses (:func:`check_block`: finite values, unit
+quaternions); the last step of a push holds the output to the same contract (:func:`is_pose`: the same
+two reductions over the rows that leave, whatever the batch). Where a stage gave something else — a NaN
+from arithmetic on a body it could not measure, a quaternion grown off unit length — each joint that is
+not a pose (its rotation, its position, and for joint 0 the root translation; each blend-shape value) is
+replaced by the input's value of that frame, counted (:attr:`Pipeline.nonfinite`, the performer's
+``nonfinite`` counter) and said once. Only that rare path looks at joints one by one.
 """
 
 from __future__ import annotations
 
 import math
 import weakref
-from collections.abc import Mapping, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Final
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,12 +44,16 @@ from .config import ChainConfig
 from .errors import FrameError
 from .filters import FILTERS, Filter, FilterContext
 from .live import validate_changes
+from .logs import get_logger
 from .pose import Frame, FrameBlock, Layout, Skeleton
 from .ring import RollingArray
 
-__all__ = ["Pipeline", "StageRunner", "batch_key", "check_block"]
+__all__ = ["Pipeline", "StageRunner", "batch_key", "check_block", "is_pose", "UNIT_NORM2"]
 
 F64 = NDArray[np.float64]
+log = get_logger("pipeline")
+#: the squared norms a quaternion may have to count as a rotation, in and out: |q| in [0.95, 1.05]
+UNIT_NORM2: Final = (0.9025, 1.1025)
 
 
 class StageRunner:
@@ -104,8 +116,19 @@ def check_block(block: FrameBlock, layout: Layout) -> None:
         raise FrameError("frame holds NaN or infinite values")
     rot = lay.rot_view(block.data)
     norms = np.vecdot(rot, rot)
-    if norms.min() < 0.9025 or norms.max() > 1.1025:  # |q| outside [0.95, 1.05]
+    if norms.min() < UNIT_NORM2[0] or norms.max() > UNIT_NORM2[1]:  # |q| outside [0.95, 1.05]
         raise FrameError("rotation is not a unit quaternion")
+
+
+def is_pose(data: F64, layout: Layout) -> bool:
+    """Are the rows ``data`` ``(n, D)`` poses — every value finite, every quaternion of unit length (as
+    :func:`check_block` admits them)? Two reductions whatever ``n``: a sum (finite only if every term is),
+    and the range of the quaternions' squared norms (a NaN among them fails both comparisons)."""
+    if not math.isfinite(float(data.sum())):
+        return False
+    rot = layout.rot_view(data)
+    norms = np.vecdot(rot, rot)
+    return bool(norms.min() >= UNIT_NORM2[0] and norms.max() <= UNIT_NORM2[1])
 
 
 def _live_names(cls: type[Filter]) -> frozenset[str]:
@@ -197,6 +220,10 @@ class Pipeline:
         self.closed = False
         self._prev_rot: F64 | None = None
         self._last: FrameBlock | None = None
+        #: joint values that were not a pose and left as the input's (see the module docstring)
+        self.nonfinite = 0
+        #: told of each repair (how many, and which joints and curves); ``None``: this pipeline says it once
+        self.on_repair: Callable[[Pipeline, int, list[str]], None] | None = None
 
     # -- introspection ---------------------------------------------------------------------------------------
     @property
@@ -349,6 +376,10 @@ class Pipeline:
             metas.append(row[:, :m].copy())
             pipe._held.trim(a + 1)
             pipe.n_out = a + 1
+        if not is_pose(out, lay):  # (rare) the rows that are not, joint by joint
+            for r, pipe in enumerate(pipes):
+                if not pipe.bypass:
+                    pipe._repair(out[r : r + 1], raw[r : r + 1])
         rot = lay.rot_view(out)
         rot *= np.copysign(1.0, np.vecdot(rot, lay.rot_view(raw)))[..., None]
         res = []
@@ -371,6 +402,8 @@ class Pipeline:
             out = raw.copy()
         else:
             out = data.copy()
+            if not is_pose(out, self.layout):  # (rare) joint by joint, from the input of the same frames
+                self._repair(out, raw)
             rot = self.layout.rot_view(out)
             # back into the sender's hemisphere: multiplying by ±1 is exact, and cheaper than finding the
             # flipped joints first (on most frames some are)
@@ -379,6 +412,42 @@ class Pipeline:
         self._held.trim(a + k)
         self.n_out = a + k
         return FrameBlock(self.layout, meta, out)
+
+    def _repair(self, out: F64, raw: F64) -> None:
+        """Put the input's values (``raw``, the same frames) where the output rows ``out`` are not a pose:
+        per joint its rotation and position together (joint 0 with the root translation), per curve its
+        value. Counts them and says so (:attr:`on_repair`, else once for this pipeline)."""
+        lay = self.layout
+        rot, raw_rot = lay.rot_view(out), lay.rot_view(raw)
+        norms = np.vecdot(rot, rot)
+        joints = ~((norms >= UNIT_NORM2[0]) & (norms <= UNIT_NORM2[1]))  # (n, J); a NaN norm is outside too
+        joints |= ~np.isfinite(rot).all(axis=-1)
+        pos, raw_pos = lay.pos_view(out), lay.pos_view(raw)
+        if pos is not None:
+            joints |= ~np.isfinite(pos).all(axis=-1)
+        joints[:, 0] |= ~np.isfinite(out[:, 0:3]).all(axis=-1)
+        curves = ~np.isfinite(out[:, lay.curves])
+        rot[joints] = raw_rot[joints]
+        out[:, lay.rot] = rot.reshape(len(out), -1)  # (the views are views: this only makes sure of it)
+        if pos is not None and raw_pos is not None and lay.pos is not None:
+            pos[joints] = raw_pos[joints]
+            out[:, lay.pos] = pos.reshape(len(out), -1)
+        root = joints[:, 0]
+        out[root, 0:3] = raw[root, 0:3]
+        np.copyto(out[:, lay.curves], raw[:, lay.curves], where=curves)
+        k = int(np.count_nonzero(joints)) + int(np.count_nonzero(curves))
+        if not k:
+            return
+        self.nonfinite += k
+        sk = lay.skeleton
+        names = [sk.names[j] for j in np.flatnonzero(joints.any(axis=0))]
+        names += [sk.curve_names[c] for c in np.flatnonzero(curves.any(axis=0))]
+        if self.on_repair is not None:
+            self.on_repair(self, k, names)
+        elif self.nonfinite == k:  # the first: said once
+            log.warning("performer %s: the chain gave what is not a pose (a value not finite, or a quaternion "
+                        "not of unit length) for %s: the input's values went out instead (counted; said once)",
+                        self.performer or "-", ", ".join(names))
 
     def pushed(self, block: FrameBlock) -> None:
         """Book a block whose push went through (:meth:`push_block`'s own bookkeeping)."""

@@ -38,6 +38,8 @@ _PERFORMER_COUNTERS = (
     ("late", "Out-of-order or duplicate frames dropped"),
     ("rebuilds", "Pipeline rebuilds (new skeleton, structural preset change)"),
     ("restarts", "New stream epochs (the sender restarted its clock)"),
+    ("nonfinite", "Output joint values that were not a pose (not finite, not a unit quaternion) and went out "
+                  "as the input's"),
 )
 
 
