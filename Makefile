@@ -65,10 +65,11 @@ test: lint deps
 soak: $(TEST_STAMP)
 	$(BIN)/python tests/soak.py --minutes 10
 
-# every decoder under hypothesis for many more examples than `make test` runs (tests/conftest.py's `fuzz`
-# profile); --hypothesis-show-statistics prints examples and run time per property
+# every decoder, and the control surface against live chains, under hypothesis for many more examples than
+# `make test` runs (tests/conftest.py's `fuzz` profile); --hypothesis-show-statistics prints examples and
+# run time per property
 fuzz: $(TEST_STAMP)
-	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest tests/test_fuzz.py --timeout=1800 -q \
+	HYPOTHESIS_PROFILE=fuzz $(BIN)/pytest tests/test_fuzz.py tests/test_control_fuzz.py --timeout=1800 -q \
 	    --hypothesis-show-statistics
 
 bench: $(TEST_STAMP)

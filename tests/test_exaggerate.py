@@ -275,3 +275,36 @@ def test_quaternion_scaling_is_not_per_component() -> None:
     out = run(frames_from_angles(ang, FPS, axis=axis), chain("exaggerate.amount=2.0", "exaggerate.base='rest'"), FPS)
     v = out.rot[:, 0, :3]
     assert np.allclose(v / np.linalg.norm(v, axis=1, keepdims=True), axis, atol=1e-12)
+
+
+@pytest.mark.parametrize("base", ["rest", "neutral", "mean"])
+def test_a_root_gain_ramping_over_a_block_of_frames(base: str) -> None:
+    """Issue 16: a ramp in flight when several frames come at once (a rebuild's flush, a new pipeline's held
+    frames) made ``root`` an array per frame, and ``if root_gain == 1.0`` raised. The ramp is the same
+    whatever the chunking: ``root`` steps by ``(2 − 1)/R`` per frame for ``R = ramp_ms`` frames (params.Ramp),
+    so frame ``k`` after the change has the gain ``1 + min(k, R)/R`` about its base."""
+    frames, fps = _walk()
+    frames = frames[:160]
+    cfg = chain(f"exaggerate.base='{base}'", "exaggerate.amount=1.0", "ramp_ms=200")
+    ramp = round(0.2 * fps)
+
+    def run_in(chunks: list[int]) -> FrameBlock:
+        pipe = Pipeline(frames.layout.skeleton, cfg, fps)
+        outs, at = [], 0
+        for size in chunks:
+            if at == 50:
+                pipe.update({"exaggerate": {"root": 2.0, "amount": 1.3}})
+            outs.append(pipe.push_block(frames[at : at + size]))
+            at += size
+        outs.append(pipe.flush())
+        return FrameBlock.concat(frames.layout, outs)
+
+    one = run_in([1] * len(frames))
+    blocks = run_in([50, 37, 1, 72])  # the change lands on a block of 37 frames, the ramp runs into the next
+    assert len(one) == len(blocks) == len(frames)
+    assert np.allclose(blocks.data, one.data, rtol=0, atol=1e-12)
+    if base == "rest":  # the base of the root is the first frame's root: the gain is visible exactly
+        k = np.arange(len(frames)) - 49
+        gain = 1.0 + np.clip(k, 0, ramp) / ramp
+        dev = frames.root - frames.root[0]
+        assert np.allclose(blocks.root - frames.root[0], gain[:, None] * dev, atol=1e-9)

@@ -265,7 +265,7 @@ class Exaggerate(Filter):
             out[:, lay.rot] = self._rotations(start, n, rot, g, ext, neutral).reshape(n, 4 * j)
         if self.base == "mean":
             self._inc.trim(start + n - self.half)
-        if root_gain == 1.0 and not self.n_curves and not self.touch_pos:
+        if _unity(root_gain) and not self.n_curves and not self.touch_pos:
             return out  # root gain 1 about any base is the identity on the root
         self._linear(out, x, self._linear_base(data, start, n, ext, neutral), g)
         return out
@@ -427,7 +427,7 @@ class Exaggerate(Filter):
         about their base ``b``."""
         lay = self.ctx.layout
         n, j = len(x), lay.n_joints
-        if g.root != 1.0:
+        if not _unity(g.root):
             br = b[..., :3]
             out[:, 0:3] = br + column(g.root) * (x[:, 0:3] - br)
         if self.n_curves and curves:
@@ -483,6 +483,13 @@ class Exaggerate(Filter):
                         b[3 + self.n_curves :] = self.ctx.skeleton.offsets[1:].ravel()
             self._lin_base = b
         return self._lin_base
+
+
+def _unity(gain: Any) -> bool:
+    """Whether a gain is 1 on every frame: a float while it holds, a per-frame ``(n,)`` array while it
+    ramps (a block of several frames with a ramp in flight: a flush, a rebuild, a measured rate's held
+    frames), whose truth value numpy refuses (issue 16 item 2)."""
+    return gain == 1.0 if isinstance(gain, float) else bool(np.all(gain == 1.0))
 
 
 def _split(q: F64, up: int) -> tuple[F64, F64]:
