@@ -3,9 +3,9 @@
 * only ``stream_filter/app/**`` and the adapters ``protocols/*/{adapter,udp}.py`` may import I/O
   (asyncio, sockets, websockets, aiomqtt, paho, …) or read the clock;
 * only ``stream_filter/app/**`` imports the adapters;
-* a codec, ``protocols/*/codec.py``, imports only the standard library's pure parts, numpy and orjson, the
-  pose model (``stream_filter.pose``, ``.humanoid``, the stream ordering ``.epoch``), the errors, and
-  other codecs;
+* a codec, ``protocols/*/codec.py`` and the pure modules beside it (all but the adapters), imports only
+  the standard library's pure parts, numpy and orjson, the pose model (``stream_filter.pose``,
+  ``.humanoid``, the stream ordering ``.epoch``), the errors, and other codecs;
 * the core (everything in ``stream_filter`` outside ``app/``) imports nothing from ``app/``;
 * and the import graph of the packages has no cycle.
 
@@ -93,7 +93,7 @@ def test_codecs_import_only_the_pose_model_errors_and_pure_libraries() -> None:
         ok = any(m == a or m.startswith(a + ".") for a in CODEC_ALLOWED) and not is_adapter(m)
         return None if ok else "not allowed in a codec"
 
-    codecs = files("protocols/*/codec.py")
+    codecs = [p for p in files("protocols/*/*.py") if not is_edge(p)]  # a codec split into modules too
     assert len(codecs) >= 4
     assert offenders(codecs, rule) == []
 
@@ -149,6 +149,8 @@ def test_there_are_no_import_cycles() -> None:
     ("stream_filter/filters/smooth.py", "import time", test_only_the_edge_does_io_or_reads_the_clock),
     ("stream_filter/control.py", "from protocols.osc.udp import UdpSender", test_only_the_app_imports_the_adapters),
     ("protocols/vmc/codec.py", "import socket", test_codecs_import_only_the_pose_model_errors_and_pure_libraries),
+    ("protocols/vmc/decode.py", "import stream_filter.hub",
+     test_codecs_import_only_the_pose_model_errors_and_pure_libraries),
     ("protocols/pose/codec.py", "from stream_filter.config import load_config",
      test_codecs_import_only_the_pose_model_errors_and_pure_libraries),
     ("stream_filter/offline/apply.py", "from stream_filter.app.service import Service",
