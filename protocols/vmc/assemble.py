@@ -172,15 +172,23 @@ class FrameAssembler:
             if len(self._name_cache) >= 256:  # a sender that keeps renaming bones: bounded memory
                 self._name_cache.clear()
             idx, keep = [], []
+            renamed: list[str] | None = None
             for k, n in enumerate(names):
                 c = canonical_bone(n)
                 if c is None:
                     self.unknown_bones += 1
                     continue
                 i = BONE_INDEX[c]
-                self.wire_names[i] = n
+                if self.wire_names[i] != n:
+                    if renamed is None:
+                        renamed = list(self.wire_names)
+                    renamed[i] = n
                 idx.append(i)
                 keep.append(k)
+            if renamed is not None:
+                # a new list, never one changed in place: frames still in the look-ahead keep the names they
+                # were assembled with (the source hands the list on by identity)
+                self.wire_names = renamed
             hips = idx.index(0) if 0 in idx else -1
             at = np.asarray(idx, dtype=np.intp)
             # consecutive table rows (what an ordered sender gives) are written through a slice

@@ -9,6 +9,7 @@ bundles."""
 
 from __future__ import annotations
 
+import bisect
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,7 +34,7 @@ from stream_filter.logs import RateLimitedLog
 from stream_filter.performer import Performer
 from stream_filter.pose import Frame
 
-__all__ = ["VmcSource", "VmcSink"]
+__all__ = ["VmcSource", "VmcSink", "SenderFacts"]
 
 Address = tuple[str, int]
 
@@ -173,16 +174,19 @@ class VmcSource:
                           f"more than {asm.max_curves} names (vmc.max_blendshapes); the new ones are ignored")
 
     def _ingest(self, pid: str, asm: FrameAssembler, af: Any, now: float) -> None:
-        # the facts the sink needs go to the performer only when one changed (or the performer is new):
-        # the assembler hands out the same ``sent`` array while the set of bones sent stays the same
+        # the facts the sink needs to write a frame back out go with the frame's sequence number, noted only
+        # when one changed: frames still in the look-ahead (or draining after their epoch ended) are written
+        # with the bones and names of their own time, not those of a stream that came after them
         p = self.hub.performers.get(pid)
-        ex = p.extras if p is not None else None
+        facts = p.extras.get("facts") if p is not None else None
+        seq = p.last_seq + 1 if p is not None else 0
         extras = None
-        if (ex is None or ex.get("sent") is not af.sent or ex.get("status") is not asm.status
-                or ex.get("wire_names") is not asm.wire_names or ex.get("curve_names") is not asm.curve_names):
-            extras = {"sent": af.sent, "wire_names": asm.wire_names, "curve_names": asm.curve_names,
-                      "status": asm.status}
-        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout, restart=af.restart, extras=extras)
+        if not isinstance(facts, SenderFacts):
+            facts = SenderFacts()
+            extras = {"facts": facts}
+        facts.note(seq, af.sent, asm.wire_names, asm.status)
+        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout, restart=af.restart, extras=extras,
+                        seq=seq)
 
     def tick(self, now: float) -> None:
         for pid, asm in list(self._assemblers.items()):
@@ -205,6 +209,57 @@ class VmcSource:
             for k in ("received", "overflow", "oversize", "flood"):
                 out[k] = out.get(k, 0) + int(getattr(lst.stats, k))
         return out
+
+
+#: the /VMC/Ext/OK arguments sent for a source that never sent one (loaded, calibrated, no error, tracking)
+DEFAULT_STATUS = (1, 3, 0, 1)
+
+
+class SenderFacts:
+    """What the sink needs to write a performer's frames back out as their sender sent them — the bones it
+    had sent (the mask), their names as it spelt them, its last ``/VMC/Ext/OK`` — by the sequence number of
+    the first frame each set applies to.
+
+    A frame leaves the relay a look-ahead after it came in, and the frames of an epoch that ended drain
+    after the next epoch has begun: written with the facts current when they go out, a stream that resumed
+    with more bones gave its predecessor's last frames those bones at the rest pose (issue 16). So the facts
+    are kept per frame, as changes: one entry while they stay the same (the usual case: :meth:`at` is one
+    compare), a new one when the sender sends a new bone, a bad value takes one out, or a new epoch starts.
+    At most :attr:`MAX` changes are kept (a frame older than all of them gets the oldest)."""
+
+    MAX = 256
+    __slots__ = ("_entries", "_firsts", "_last", "_last_first")
+
+    def __init__(self) -> None:
+        self._firsts: list[int] = []
+        self._entries: list[tuple[Any, Any, tuple[Any, ...]]] = []
+        self._last: tuple[Any, Any, tuple[Any, ...]] = (None, None, ())
+        self._last_first = -1
+
+    def note(self, seq: int, sent: Any, names: Any, status: tuple[Any, ...]) -> None:
+        """The facts of frame ``seq`` (and of the frames after it, until the next change). Compared by
+        identity: the assembler hands out new objects when they change, never changes one in place."""
+        last = self._last
+        if last[0] is sent and last[1] is names and last[2] is status:
+            return
+        entry = (sent, names, status)
+        if self._firsts and self._firsts[-1] >= seq:  # the same frame again (it was refused): replace
+            while self._firsts and self._firsts[-1] >= seq:
+                self._firsts.pop()
+                self._entries.pop()
+        self._firsts.append(seq)
+        self._entries.append(entry)
+        if len(self._firsts) > self.MAX:
+            del self._firsts[: len(self._firsts) - self.MAX]
+            del self._entries[: len(self._entries) - self.MAX]
+        self._last, self._last_first = entry, seq
+
+    def at(self, seq: int) -> tuple[Any, Any, tuple[Any, ...]]:
+        """The facts frame ``seq`` was assembled with: ``(sent mask, wire names, status)``."""
+        if seq >= self._last_first:
+            return self._last
+        i = bisect.bisect_right(self._firsts, seq) - 1
+        return self._entries[max(i, 0)]
 
 
 @dataclass
@@ -266,23 +321,18 @@ class VmcSink:
         targets = self.targets_for(performer.pid)
         if not targets:
             return
-        ex = performer.extras
-        sent0 = ex.get("sent")
-        names0 = ex.get("wire_names")
-        status = ex.get("status") or (1, 3, 0, 1)
-        if not isinstance(status, tuple):
-            status = tuple(status)
-        for f in frames:
+        facts = performer.extras.get("facts")
+        for f, seq in zip(frames, seqs, strict=True):
+            sent, names, status = facts.at(seq) if isinstance(facts, SenderFacts) else (None, None, ())
             j = f.layout.n_joints
-            sent = sent0
             if sent is None or len(sent) != j:
                 sent = np.ones(j, dtype=bool)  # a source that does not say: every joint
-            names = names0
             if names is None or len(names) != j:
                 names = f.layout.skeleton.names  # the wire names describe another layout (or none were given)
             t_rel = f.time - (performer.started or 0.0)
             for addr in targets:
-                self._send(self._target(addr), addr, performer, f, sent, names, t_rel, status, False)
+                self._send(self._target(addr), addr, performer, f, sent, names, t_rel, status or DEFAULT_STATUS,
+                           False)
 
     def _send(self, tg: _Target, addr: Address, performer: Performer, f: Frame, sent: Any, names: Any,
               t_rel: float, status: tuple[int, ...], force: bool) -> None:
