@@ -217,7 +217,9 @@ async def test_bad_input_is_counted_and_never_stops_the_relay() -> None:
             perf = svc.hub.performers[good_pid]
         assert perf.counters.frames_in == 120 and perf.counters.dropped == 0
         assert stats["flood"] > 1000  # most of the flood never reached the decoder
-        assert stats["malformed"] > 0 and stats["rejected"] > 0
+        # the junk is counted: what was decoded as malformed or rejected, and — once the source had shown what
+        # it sends — what fair decoding dropped before decoding (issue 16 #10); junk never became a frame
+        assert stats["malformed"] > 0 and stats["rejected"] + stats["share"] > 0
         assert max(gaps) < 0.5
         strict = StrictReceiver()
         for d, _src in rx.datagrams:

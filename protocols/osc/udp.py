@@ -12,6 +12,8 @@ from __future__ import annotations
 import asyncio
 import ipaddress
 import socket
+import struct
+import sys
 import time
 from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +28,8 @@ Received = tuple[Address, bytes, float]
 
 
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+#: Linux: the socket's memory counters (struct of u32; the first is what the receive queue holds, in bytes)
+SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55) if sys.platform.startswith("linux") else None
 
 
 def set_rcvbuf(sock: socket.socket, size: int) -> None:
@@ -98,6 +102,7 @@ class UdpListener:
         self._event = asyncio.Event()
         self._buckets: dict[Address, TokenBucket] = {}
         self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
         self._closed = False
         self.effective_rcvbuf = 0
 
@@ -113,7 +118,20 @@ class UdpListener:
         self.port = sock.getsockname()[1]
         transport, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         self._transport = transport
+        self._sock = sock
         return self
+
+    def backlog(self) -> int | None:
+        """Bytes waiting in the kernel's receive queue, not read yet (what datagrams take there, with the
+        kernel's own overhead): how far the reader is behind. ``None`` where the system does not say (one
+        ``getsockopt``; Linux's ``SO_MEMINFO``)."""
+        sock = self._sock
+        if SO_MEMINFO is None or sock is None or self._closed:
+            return None
+        try:
+            return int(struct.unpack_from("I", sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 36))[0])
+        except OSError:
+            return None
 
     def _received(self, data: bytes, addr: Address) -> None:
         st = self.stats

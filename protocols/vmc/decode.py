@@ -258,18 +258,31 @@ class VmcDecoder:
         self._count = 0
         self._cache_size = cache_size
         self.fast_hits = 0
-        self.general = 0
+        self.general = 0  # datagrams the general decoder took (decoded or not)
+        self.learned = 0  # layouts learnt from them
 
     def decode(self, data: bytes) -> Datagram:
         """Raises :class:`DecodeError` for malformed datagrams."""
+        got = self.fast(data)
+        return got if got is not None else self.slow(data)
+
+    def fast(self, data: bytes) -> Datagram | None:
+        """The datagram's ops when it has a layout learnt before (the fast path: one masked compare and one
+        gather), else ``None`` — cheap either way, so a caller can try it first and decide what the general
+        decoder may spend on the rest."""
         for layout in self._by_size.get(len(data), ()):
             got = layout.match(data)
             if got is not None:
                 self.fast_hits += 1
                 return got
+        return None
+
+    def slow(self, data: bytes) -> Datagram:
+        """The general decoder (and learning the layout, when it is one the fast path handles). Raises
+        :class:`DecodeError` for malformed datagrams."""
+        self.general += 1
         packet = osc.decode(data)
         out = decode_general(data, packet)
-        self.general += 1
         try:
             learned = LayoutCache.learn(data, out, packet)
         except (ValueError, DecodeError):  # pragma: no cover - decode_general already validated it
@@ -281,5 +294,5 @@ class VmcDecoder:
             same = self._by_size.setdefault(len(data), [])
             same.insert(0, learned)
             self._count += 1
+            self.learned += 1
         return out
-

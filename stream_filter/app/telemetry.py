@@ -68,7 +68,7 @@ def _all(s: Mapping[str, int]) -> Iterable[tuple[Sequence[str], float]]:
 FAMILIES: tuple[tuple[str, str, str, str, tuple[str, ...], Samples], ...] = (
     ("vmc_in", "stream_filter_vmc_datagrams", "counter", "VMC/OSC datagrams received", (), _one("received")),
     ("vmc_in", "stream_filter_vmc_dropped", "counter", "VMC/OSC datagrams dropped before decoding", ("reason",),
-     _each(("overflow", "oversize", "flood", "refused"))),
+     _each(("overflow", "oversize", "flood", "refused", "share", "costly"))),
     ("vmc_out", "stream_filter_vmc_dropped", "counter", "", ("reason",),
      lambda s: [(("reply_refused",), s.get("reply_refused", 0))]),  # Set/Period, Set/Req from non-targets
     ("vmc_out", "stream_filter_vmc_sent", "counter", "VMC/OSC datagrams sent", (), _one("sent")),

@@ -10,6 +10,8 @@ bundles."""
 from __future__ import annotations
 
 import bisect
+import heapq
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,11 +24,13 @@ from protocols.vmc.codec import (
     PASS,
     SET_PERIOD,
     SET_REQ,
+    Datagram,
     EncoderOptions,
     FrameAssembler,
     VmcDecoder,
     VmcEncoder,
 )
+from protocols.vmc.fairness import Admission, DecodeShares, Outcome, Standing
 from stream_filter.errors import DecodeError
 from stream_filter.faults import Faults
 from stream_filter.hub import Hub
@@ -59,6 +63,11 @@ class VmcSource:
         self.timeout_s = float(settings["frame_timeout_ms"]) / 1000.0
         self.max_curves = int(settings.get("max_blendshapes", 128))
         self._pids: dict[tuple[int, Address], str] = {}
+        #: fair decoding (the default; off only to measure what it is worth: bench/fairness.py)
+        self.fair = True
+        self.shares = DecodeShares()
+        self.over_share = 0  # datagrams dropped before decoding: their source had had its share
+        self.costly = 0  # ... or one would cost more than the general decoder's whole burst
         hub.on_gone.append(self.forget)
 
     async def start(self) -> None:
@@ -91,12 +100,140 @@ class VmcSource:
     async def run(self, listener: UdpListener) -> None:
         port = listener.port
         async for batch in listener:
+            if self.fair:
+                self.handle_batch(port, batch, listener.backlog())
+                continue
             for addr, data, t in batch:
                 try:
                     self.handle(port, addr, data, t)
                 except Exception as e:  # the fault boundary: this source starts over, the rest goes on
-                    self.faults.record("vmc-source", e, f"from {addr[0]}:{addr[1]}")
-                    self._reset(port, addr)
+                    self._fault(port, addr, e)
+
+    def _fault(self, port: int, addr: Address, e: Exception) -> None:
+        self.faults.record("vmc-source", e, f"from {addr[0]}:{addr[1]}")
+        self._reset(port, addr)
+
+    def handle_batch(self, port: int, batch: list[tuple[Address, bytes, float]], backlog: int | None = None) -> None:
+        """One loop turn's datagrams, fairly (:mod:`protocols.vmc.fairness`): those that take the fast path
+        first, in order; then the rest, in the order and as far as the sources' standing allows. A source
+        with a datagram waiting for the general decoder keeps its order: its later ones wait behind it.
+        ``backlog``: what the listener's kernel queue still holds (how far behind the relay is)."""
+        slow: dict[Address, list[tuple[bytes, float, bool]]] = {}  # by source: (data, arrival, missed the fast path)
+        decoders = self._decoders
+        allow = self.allow
+        for addr, data, t in batch:
+            if allow and addr[0] not in allow:
+                self._refuse(addr)
+                continue
+            if slow:
+                waiting = slow.get(addr)
+                if waiting is not None:
+                    waiting.append((data, t, False))
+                    continue
+            try:
+                dec = decoders.get(addr)
+                dg = dec.fast(data) if dec is not None else None
+                if dg is not None:
+                    self._decoded(port, addr, data, dg, t)
+                    continue
+            except Exception as e:  # the fault boundary: this source starts over, the rest goes on
+                self._fault(port, addr, e)
+                continue
+            slow[addr] = [(data, t, True)]
+        if slow:
+            self._slow_lane(port, slow, backlog)
+
+    def _slow_lane(self, port: int, slow: dict[Address, list[tuple[bytes, float, bool]]], backlog: int | None) -> None:
+        """The datagrams of a turn that need the general decoder (and those held behind them), by source,
+        served by weighted fair queueing over the sources' standing: each source's next datagram in turn,
+        the source that spent least for its share first."""
+        now = self.hub.clock()
+        shares = self.shares
+        shares.pressure(backlog, now)
+        spent = shares.refill(now) <= 0.0  # nothing left for sources not in good standing: drop theirs at once
+        lanes = []
+        for addr, items in slow.items():
+            dec = self._decoder(addr)
+            st = shares.standing(addr, now, dec.fast_hits)
+            if spent and not st.good(now):
+                self._drop_lane(port, addr, items, dec, st)
+                continue
+            lanes.append((addr, items, dec, st, dec.learned))
+        if not lanes:
+            return
+        if len(lanes) == 1:
+            addr, items, dec, st, learned = lanes[0]
+            for data, t, missed in items:
+                self._general(port, addr, data, t, missed and dec.learned == learned, dec, st, now)
+            return
+        heap = [(lane[3].key(now), order, 0) for order, lane in enumerate(lanes)]
+        heapq.heapify(heap)
+        while heap:
+            _, order, at = heapq.heappop(heap)
+            addr, items, dec, st, learned = lanes[order]
+            data, t, missed = items[at]
+            self._general(port, addr, data, t, missed and dec.learned == learned, dec, st, now)
+            if at + 1 < len(items):
+                heapq.heappush(heap, (st.key(now), order, at + 1))
+
+    def _drop_lane(self, port: int, addr: Address, items: list[tuple[bytes, float, bool]], dec: VmcDecoder,
+                   st: Standing) -> None:
+        """A source's slow datagrams when the budget is gone and the source is not in good standing: those
+        that take the fast path after all (held only for their order) go on, the rest are dropped."""
+        dropped = 0
+        for data, t, missed in items:
+            try:
+                dg = None if missed else dec.fast(data)
+                if dg is None:
+                    dropped += 1
+                else:
+                    self._decoded(port, addr, data, dg, t)
+            except Exception as e:  # the fault boundary
+                self._fault(port, addr, e)
+        if dropped:
+            first = st.dropped == 0
+            st.dropped += dropped
+            self.over_share += dropped
+            if first:
+                self._log_share(addr)
+
+    def _general(self, port: int, addr: Address, data: bytes, t: float, missed: bool, dec: VmcDecoder,
+                 st: Standing, now: float) -> None:
+        """One datagram of the slow lane (``missed``: it missed the fast path, and nothing was learnt since)."""
+        try:
+            dg = None if missed else dec.fast(data)  # held only for its order, or a layout learnt this turn
+            if dg is None:
+                verdict, cost = self.shares.admit(st, data, now)
+                if verdict is not Admission.DECODE:
+                    self._over_share(addr, st, verdict)
+                    return
+                learned = dec.learned
+                t0 = time.perf_counter()
+                try:
+                    dg = dec.decode(data)
+                except DecodeError as e:
+                    self.shares.spent(st, cost, time.perf_counter() - t0, Outcome.FAILED, now)
+                    self._malformed(self.pid_for(port, addr), addr, e)
+                    return
+                self.shares.spent(st, cost, time.perf_counter() - t0, Outcome.FAILED if dg.rejected else
+                                  Outcome.LEARNED if dec.learned != learned else Outcome.GENERAL, now)
+            self._decoded(port, addr, data, dg, t)
+        except Exception as e:  # the fault boundary: this source starts over, the rest goes on
+            self._fault(port, addr, e)
+
+    def _over_share(self, addr: Address, st: Standing, verdict: Admission) -> None:
+        if verdict is Admission.COSTLY:
+            self.costly += 1
+        else:
+            self.over_share += 1
+        if st.dropped == 1:
+            self._log_share(addr)
+
+    def _log_share(self, addr: Address) -> None:
+        """Once per source (while its standing is remembered), and at most every 5 s per host."""
+        self.log.warn(f"vmc {addr[0]}:{addr[1]}", "decode share",
+                      "its datagrams fail or need the general decoder, and it has had its share of it: "
+                      "dropped before decoding (stream_filter_vmc_dropped_total, reason share)")
 
     def _reset(self, port: int, addr: Address) -> None:
         self._decoders.pop(addr, None)
@@ -123,19 +260,30 @@ class VmcSource:
                 self._decoders.popitem(last=False)
         return dec
 
+    def _refuse(self, addr: Address) -> None:
+        self.refused += 1
+        self.log.warn(f"vmc {addr[0]}:{addr[1]}", "refused", "source not in vmc.allow; dropped")
+
+    def _malformed(self, pid: str, addr: Address, e: DecodeError) -> None:
+        self.malformed += 1
+        self.hub.count(pid, "malformed")
+        self.log.warn(f"vmc {addr[0]}:{addr[1]}", "malformed datagram", str(e))
+
     def handle(self, port: int, addr: Address, data: bytes, now: float) -> None:
+        """One datagram, decoded whatever it costs (the path without fair decoding, and tools)."""
         if self.allow and addr[0] not in self.allow:
-            self.refused += 1
-            self.log.warn(f"vmc {addr[0]}:{addr[1]}", "refused", "source not in vmc.allow; dropped")
+            self._refuse(addr)
             return
-        pid = self.pid_for(port, addr)
         try:
             dg = self._decoder(addr).decode(data)
         except DecodeError as e:
-            self.malformed += 1
-            self.hub.count(pid, "malformed")
-            self.log.warn(f"vmc {addr[0]}:{addr[1]}", "malformed datagram", str(e))
+            self._malformed(self.pid_for(port, addr), addr, e)
             return
+        self._decoded(port, addr, data, dg, now)
+
+    def _decoded(self, port: int, addr: Address, data: bytes, dg: Datagram, now: float) -> None:
+        """A decoded datagram into its performer's frame assembly (and what it passes through, out)."""
+        pid = self.pid_for(port, addr)
         if dg.rejected:
             self.rejected += len(dg.rejected)
             self.hub.count(pid, "malformed", len(dg.rejected))
@@ -204,7 +352,8 @@ class VmcSource:
             lst.close()
 
     def stats(self) -> dict[str, int]:
-        out = {"malformed": self.malformed, "rejected": self.rejected, "refused": self.refused}
+        out = {"malformed": self.malformed, "rejected": self.rejected, "refused": self.refused,
+               "share": self.over_share, "costly": self.costly}
         for lst in self.listeners:
             for k in ("received", "overflow", "oversize", "flood"):
                 out[k] = out.get(k, 0) + int(getattr(lst.stats, k))
