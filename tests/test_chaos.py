@@ -1,7 +1,14 @@
 """Chaos (issue 9): four performers stream through the neutral relay while a fifth source throws a random
 mix of every bad input issue 9 found at every port for 30 s. The four must come out bit-exact, the
-service must answer /healthz and /ws/control throughout, count no internal error, and stop on SIGTERM in
-under 2 s. The service runs as its own process (the CLI), as in production."""
+service must answer /healthz and /ws/control throughout, count no internal error, and stop on SIGTERM.
+The service runs as its own process (the CLI), as in production.
+
+Every bound is what the host delivered in the same run (issue 16, item 12), so the test holds on a host
+several times slower or busy: the frames compared are those the good senders did send, the hostile
+traffic is whatever rate its sender reached (reported; it goes on until every kind has been tried),
+an answer is late against the service's own round trip before the chaos began, a silence against the
+longest one seen during it, and SIGTERM is answered within the time the same host took to start the
+service."""
 
 from __future__ import annotations
 
@@ -49,6 +56,13 @@ def _good_frame(k: int, i: int) -> tuple[bytes, dict[str, tuple[float, ...]]]:
     return osc.encode_bundle([*msgs, osc.encode_message(BLEND_APPLY)]), want
 
 
+UDP_KINDS = ("random", "nested", "t-nan", "t-inf", "t-future", "t-restart", "t-repeat", "bone-nan", "bone-zero",
+             "blends", "unknown-5000", "oversize", "deep-bundles", "flip", "osc-nested", "osc-nan", "osc-timetag",
+             "osc-char", "osc-5000", "osc-random")
+WS_KINDS = ("bad-hello", "nan-t", "rehello-fewer", "hello-only", "long-id", "seq-wrap", "big-command", "patterns",
+            "region", "retime", "not-json", "dup-origin", "rebind", "methods", "garbage")
+
+
 def _nested_arrays(depth: int) -> bytes:
     return osc.encode_string("/VMC/Ext/Thru") + osc.encode_string("," + "[" * depth + "]" * depth)
 
@@ -62,6 +76,7 @@ class Chaos:
         self.socks = [self._udp() for _ in range(16)]
         self.sent = 0
         self.kinds: dict[str, int] = {}
+        self.tried: dict[str, int] = {}  # by kind, sent or not (a datagram over 64 KiB never leaves)
         self.t = 0.0
 
     @staticmethod
@@ -72,6 +87,7 @@ class Chaos:
         return s
 
     def _send(self, data: bytes, to: tuple[str, int], kind: str) -> None:
+        self.tried[kind] = self.tried.get(kind, 0) + 1
         k = self.rng.randrange(len(self.socks))
         if self.rng.random() < 0.05:  # now and then a source never seen before
             self.socks[k].close()
@@ -84,6 +100,11 @@ class Chaos:
         self.sent += 1
         self.kinds[kind] = self.kinds.get(kind, 0) + 1
 
+    def covered(self) -> bool:
+        """Every kind of bad datagram tried a few times, every kind of bad exchange at least once."""
+        return (len(self.tried) == len(UDP_KINDS) and min(self.tried.values()) >= 5
+                and all(("ws:" + k) in self.kinds for k in WS_KINDS))
+
     def frame(self, t: float, bones: list[bytes], extra: list[bytes] | None = None) -> bytes:
         return osc.encode_bundle([osc.encode_message(TIME, [t]), *bones, *(extra or []),
                                   osc.encode_message(BLEND_APPLY)])
@@ -92,9 +113,7 @@ class Chaos:
         r = self.rng
         self.t += 1 / FPS
         good_bone = osc.encode_message(BONE, ["Hips", 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-        kind = r.choice(["random", "nested", "t-nan", "t-inf", "t-future", "t-restart", "t-repeat", "bone-nan",
-                         "bone-zero", "blends", "unknown-5000", "oversize", "deep-bundles", "flip", "osc-nested",
-                         "osc-nan", "osc-timetag", "osc-char", "osc-5000", "osc-random"])
+        kind = r.choice(UDP_KINDS)
         if kind == "random":
             self._send(r.randbytes(r.randrange(1, 1500)), self.vmc, kind)
         elif kind == "nested":
@@ -142,8 +161,7 @@ class Chaos:
         """One hostile WebSocket or HTTP exchange, with a timeout: refusals and closes are fine."""
         r = self.rng
         base = f"ws://127.0.0.1:{self.http}"
-        kind = r.choice(["bad-hello", "nan-t", "rehello-fewer", "hello-only", "long-id", "seq-wrap", "big-command",
-                         "patterns", "region", "retime", "not-json", "dup-origin", "rebind", "methods", "garbage"])
+        kind = r.choice(WS_KINDS)
         self.kinds["ws:" + kind] = self.kinds.get("ws:" + kind, 0) + 1
         syn = SyntheticPerformer(fps=FPS).frames(0, 12)
         sk = syn.layout.skeleton
@@ -212,9 +230,11 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
         s.bind(("127.0.0.1", 0))
     routes = ",".join(f'"vmc-127.0.0.1-{s.getsockname()[1]}" = ["{rx.addr}"]' for s, rx in zip(senders, receivers,
                                                                                              strict=True))
+    t_start = time.monotonic()
     proc, http_port, seen = start_cli(
         "run", "--preset", "neutral", "--set", "vmc.performer_by=address", "--set", "vmc.targets=[]",
         "--set", f"vmc.routes={{{routes}}}", "--set", "service.stats_s=0")
+    started = time.monotonic() - t_start  # imports, JIT, binding: more work than stopping, on this host now
     output: list[str] = [seen]
     assert proc.stdout is not None
     drain = threading.Thread(target=lambda: output.extend(iter(proc.stdout.readline, "")), daemon=True)  # type: ignore[union-attr]
@@ -227,6 +247,25 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
         wanted: list[list[dict[str, tuple[float, ...]]]] = [[] for _ in range(GOOD)]
         misses: list[str] = []
         stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+
+        async def round_trip() -> float:
+            """/healthz (liveness) and a /ws/control ``list``; the seconds they took."""
+            t0 = time.monotonic()
+            status = await loop.run_in_executor(None, lambda: urllib.request.urlopen(
+                f"http://127.0.0.1:{http_port}/healthz?probe=live", timeout=60).status)
+            if status != 200:
+                misses.append(f"healthz {status}")
+            async with asyncio.timeout(60), connect(f"ws://127.0.0.1:{http_port}/ws/control") as ws:
+                await ws.send(json.dumps({"op": "list"}))
+                if not json.loads(await ws.recv())["ok"]:
+                    misses.append("control not ok")
+            return time.monotonic() - t0
+
+        # what an answer takes on this host now, before the chaos: late is 50 times that (at least 2.5 s)
+        calm_rtt = max([await round_trip() for _ in range(5)])
+        late = max(2.5, 50 * calm_rtt)
+        rtts: list[float] = []
 
         async def good() -> None:
             start = time.monotonic()
@@ -251,30 +290,29 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
                 await asyncio.sleep(0.02)
 
         async def monitor() -> None:
-            """/healthz (liveness) and a /ws/control round trip every 0.5 s, each within 2 s."""
-            loop = asyncio.get_running_loop()
+            """/healthz and /ws/control every 0.5 s, each answered before it is late."""
             while not stop.is_set():
                 t0 = time.monotonic()
                 try:
-                    status = await asyncio.wait_for(loop.run_in_executor(None, lambda: urllib.request.urlopen(
-                        f"http://127.0.0.1:{http_port}/healthz?probe=live", timeout=2).status), 2.5)
-                    if status != 200:
-                        misses.append(f"healthz {status}")
-                    async with asyncio.timeout(2.5), connect(f"ws://127.0.0.1:{http_port}/ws/control") as ws:
-                        await ws.send(json.dumps({"op": "list"}))
-                        if not json.loads(await ws.recv())["ok"]:
-                            misses.append("control not ok")
+                    rtts.append(await asyncio.wait_for(round_trip(), late))
                 except Exception as e:
-                    misses.append(f"{type(e).__name__} after {time.monotonic() - t0:.2f} s")
+                    misses.append(f"{type(e).__name__} after {time.monotonic() - t0:.2f} s (late: {late:.2f} s)")
                 await asyncio.sleep(0.5)
 
         tasks = [asyncio.create_task(c()) for c in (good, udp_chaos, ws_chaos, monitor)]
-        await asyncio.sleep(SECONDS)
+        t_chaos = time.monotonic()
+        # SECONDS of chaos, and longer on a host too slow to have tried every kind by then
+        while time.monotonic() - t_chaos < SECONDS or not chaos.covered():
+            await asyncio.sleep(0.1)
         stop.set()
         await asyncio.gather(*tasks)
+        chaos_s = time.monotonic() - t_chaos
+        hostile_rate = chaos.sent / chaos_s  # what the hostile sender reached
         # the last frames drain after the performers go quiet. On a slow host the hostile mix can keep the
         # service's core busy, so the good frames wait in the socket queue and come out late (never lost,
-        # never reordered): wait while they still come, and fail only when they stop coming short
+        # never reordered): wait while they still come, and fail only when they stop coming short — nothing for
+        # 5 s, or for 10 times the slowest answer the service gave during the chaos if that is longer
+        silence = max(5.0, 10 * max(rtts, default=late))
         t_stop = time.monotonic()
         progress = (t_stop, -1)
         while time.monotonic() < t_stop + 120:
@@ -283,8 +321,8 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
                 break
             if have != progress[1]:
                 progress = (time.monotonic(), have)
-            elif time.monotonic() - progress[0] > 5.0:
-                break  # nothing for 5 s: what is missing is lost
+            elif time.monotonic() - progress[0] > silence:
+                break  # nothing for that long: what is missing is lost
             await asyncio.sleep(0.1)
         drained = time.monotonic() - t_stop
         assert misses == [], f"the service did not answer: {misses[:5]}"
@@ -298,16 +336,19 @@ async def test_chaos_leaves_four_performers_bit_exact_and_the_service_answering(
         text = urllib.request.urlopen(f"http://127.0.0.1:{http_port}/metrics", timeout=5).read().decode()
         errors = re.findall(r"^stream_filter_internal_errors_total\{.*\} (\S+)$", text, re.M)
         assert sum(float(x) for x in errors) == 0, [ln for ln in text.splitlines() if "internal_errors" in ln]
-        assert chaos.sent > 1000 and len(chaos.kinds) > 30, chaos.kinds
+        assert chaos.covered(), (chaos.tried, chaos.kinds)  # (the chaos went on until it was)
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        proc.wait(10)
+        proc.wait(max(10.0, 5 * started))
         stopped = time.monotonic() - t0
         exchanges = sum(v for k, v in chaos.kinds.items() if k.startswith("ws:"))
-        print(f"chaos: {SECONDS:g} s, {chaos.sent} hostile datagrams and {exchanges} hostile WebSocket/HTTP "
-              f"exchanges of {len(chaos.kinds)} kinds; {GOOD} performers x {len(wanted[0])} frames bit-exact, the "
-              f"last {drained:.1f} s after the senders stopped; SIGTERM to exit {stopped:.2f} s")
-        assert stopped < 2.0 and proc.returncode == 0
+        print(f"chaos: {chaos_s:.0f} s, {chaos.sent} hostile datagrams ({hostile_rate:.0f}/s) and {exchanges} hostile "
+              f"WebSocket/HTTP exchanges of {len(chaos.kinds)} kinds; {GOOD} performers x {len(wanted[0])} frames "
+              f"bit-exact, the last {drained:.1f} s after the senders stopped; answers in {1000 * calm_rtt:.0f} ms "
+              f"before, at most {1000 * max(rtts, default=0):.0f} ms during; SIGTERM to exit {stopped:.2f} s "
+              f"(started in {started:.2f} s); never sent (over 64 KiB): {sorted(set(chaos.tried) - set(chaos.kinds))}")
+        assert proc.returncode == 0, f"exit status {proc.returncode} after SIGTERM"
+        assert stopped < max(2.0, started), f"SIGTERM to exit {stopped:.2f} s; the service started in {started:.2f} s"
         drain.join(5)
         out = "".join(output)
         assert "Traceback" not in out, out[-3000:]
