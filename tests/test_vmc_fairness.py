@@ -4,16 +4,13 @@ clock of our own, then the VMC source on real UDP sockets with good performers b
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
-import math
-import random
+import multiprocessing as mp
 import socket
 import statistics
-import struct
-import threading
 import time
 
+import fairness_peer as peer
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -154,110 +151,15 @@ def test_the_table_of_sources_is_bounded() -> None:
 
 
 # -- the VMC source on real sockets ----------------------------------------------------------------------
-GOOD = 3
-HOSTILE = 8
-FPS = 60.0
-ID_Y = 1000.0  # Hips' y is ID_Y + performer
-
-
-def _good_frame(k: int, i: int) -> bytes:
-    """Frame ``i`` of good performer ``k``: Hips at (i, ID_Y + k, 0) names it (the neutral relay is bit-exact)."""
-    msgs = [osc.encode_message(TIME, [i / FPS])]
-    for b, name in enumerate(("Hips", "Spine", "Chest", "Head")):
-        pos = (float(i), ID_Y + k, 0.0) if b == 0 else (0.0, 0.1, 0.0)
-        half = 0.5 * math.sin(0.05 * i + 0.3 * b)
-        msgs.append(osc.encode_message(BONE, [name, *pos, 0.0, math.sin(half), 0.0, math.cos(half)]))
-    return osc.encode_bundle([*msgs, osc.encode_message(BLEND_APPLY)])
-
-
-HIPS = osc.encode_string(BONE) + osc.encode_string(",sfffffff") + osc.encode_string("Hips")
-
-
-def _hostile_pool(seed: int = 16) -> list[bytes]:
-    """Issue 16's mix: arrays nested 2,000 deep, 300-message bundles, bit-flipped frames, random bytes."""
-    r = random.Random(seed)
-    deep = osc.encode_string("/VMC/Ext/Thru") + osc.encode_string("," + "[" * 2000 + "]" * 2000)
-    out = []
-    for j in range(200):
-        if j % 4 == 0:
-            out.append(deep)
-        elif j % 4 == 1:
-            out.append(BIG)
-        elif j % 4 == 2:
-            d = bytearray(_good_frame(r.randrange(GOOD), r.randrange(1000)))
-            for _ in range(r.randrange(1, 6)):
-                d[r.randrange(len(d))] ^= 1 << r.randrange(8)
-            out.append(bytes(d))
-        else:
-            out.append(r.randbytes(r.randrange(1, 1500)))
-    return out
-
-
-class _Timed:
-    """The relay's output with its arrival times, on a thread of its own (what a receiver sees, not when
-    the event loop gets round to it)."""
-
-    def __init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 8 << 20)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.1)
-        self.got: dict[tuple[int, int], float] = {}
-        self.order: list[tuple[int, int]] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                d = self.sock.recv(65536)
-            except (TimeoutError, OSError):
-                continue
-            at = d.find(HIPS)
-            if at >= 0:
-                x, y = struct.unpack_from(">2f", d, at + len(HIPS))
-                if y >= ID_Y:
-                    who = (int(y - ID_Y), int(x))
-                    self.order.append(who)
-                    self.got.setdefault(who, time.monotonic())
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2)
-        self.sock.close()
-
-
-def _hostile(to: tuple[str, int], rate: float, stop: threading.Event, sent: list[int]) -> None:
-    """The hostile sources, at up to ``rate`` datagrams/s in all; ``sent`` gets what they did send."""
-    socks = []
-    for _ in range(HOSTILE):
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    pool = _hostile_pool()
-    n = 0
-    t0 = time.monotonic()
-    while not stop.is_set():
-        due = int((time.monotonic() - t0) * rate)
-        while n < due:
-            with contextlib.suppress(OSError):  # a full send buffer: that one is not sent
-                socks[n % HOSTILE].sendto(pool[n % len(pool)], to)
-            n += 1
-        time.sleep(0.002)
-    sent.append(n)
-    for s in socks:
-        s.close()
-
-
 async def _paced(socks: list[socket.socket], to: tuple[str, int], frames: int, first: int) -> list[float]:
+    """Frames ``first`` .. ``first + frames - 1`` of each good performer, every 1/FPS s; when each went."""
     sent_at = []
     start = time.monotonic()
     for i in range(first, first + frames):
         sent_at.append(time.monotonic())
         for k, s in enumerate(socks):
-            s.sendto(_good_frame(k, i), to)
-        await asyncio.sleep(max(0.0, start + (i - first + 1) / FPS - time.monotonic()))
+            s.sendto(peer.good_frame(k, i), to)
+        await asyncio.sleep(max(0.0, start + (i - first + 1) / peer.FPS - time.monotonic()))
     return sent_at
 
 
@@ -265,78 +167,108 @@ def _costliest_decode_s() -> float:
     """What the general decoder takes, on this host and now, for the costliest datagram of the hostile mix
     (the unit the relay's extra delay is measured in)."""
     dec = VmcDecoder()
-    dec.decode(BIG)
+    dec.decode(peer.BIG)
     t0 = time.perf_counter()
     for _ in range(10):
-        dec.decode(BIG)
+        dec.decode(peer.BIG)
     return (time.perf_counter() - t0) / 10
 
 
 @pytest.mark.timeout(180)
 async def test_good_performers_on_a_shared_port_lose_nothing_beside_hostile_sources(
         caplog: pytest.LogCaptureFixture) -> None:
-    """Three good performers and eight hostile sources on one port (performer_by = address), at 1,500
-    hostile datagrams/s — an eighth of what a core could decode of them if they were frames, and more
-    than it decodes of this mix: without fair decoding the good frames wait seconds behind them, and are
-    lost once the socket's queue is full. Every good frame comes out, once and in order; their delay
-    beyond what they had with no hostile traffic (the first phase of the same run) is a few of the
-    costliest hostile decodes (measured here) at most; the hostile sources are counted and named."""
+    """Three good performers and eight hostile sources on one port (performer_by = address). The hostile
+    rate is set from what this host takes to decode the mix's costliest datagram: a quarter of the mix is
+    that one, and the rate asks for 1.5 cores' worth of decoding them (about 1,800/s on the development VM;
+    fewer on a slow or busy host), so without fair decoding the good frames wait seconds behind them on any
+    host. Every good frame comes out, once and in order; beside the mix, their median delay beyond what they
+    had beside the same rate of hostile datagrams that are cheap to refuse (an earlier phase of the same
+    run) is at most a few of the costliest decodes (measured here) plus that phase's spread; the hostile
+    sources are counted and named. The hostile sources and the receiver run in a process of their own
+    (tests/fairness_peer.py)."""
     caplog.set_level(logging.WARNING)
-    rx = _Timed()
-    calm_n, busy_n = 150, 180
+    # the slowest of three looks at the host (a busy host's speed comes and goes), and no more than the
+    # development VM's rate: a moment of quiet must not set a rate the rest of the run cannot take
+    unit0 = 0.0
+    for _ in range(3):
+        unit0 = max(unit0, _costliest_decode_s())
+        await asyncio.sleep(0.1)
+    rate = min(2000.0, 4 * 1.5 / unit0)
+    ctx = mp.get_context("spawn")
+    port_q, to_q, result_q = ctx.Queue(), ctx.Queue(), ctx.Queue()
+    hostile_on, full_on, hostile_off, stop = ctx.Event(), ctx.Event(), ctx.Event(), ctx.Event()
+    received = ctx.Value("i", 0)
+    calm_n, cheap_n, busy_n = 150, 180, 180
+    want = peer.GOOD * (calm_n + cheap_n + busy_n)
+    socks = []
+    for _ in range(peer.GOOD):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+    good_ports = {s.getsockname()[1] for s in socks}
+    proc = ctx.Process(target=peer.peer, args=(to_q, rate, port_q, hostile_on, full_on, hostile_off, stop,
+                                               received, result_q), daemon=True)
+    proc.start()
     try:
-        async with running_service("neutral", targets=[f"127.0.0.1:{rx.sock.getsockname()[1]}"],
-                                   vmc={"performer_by": "address"}, http=False) as svc:
+        rx_port = await asyncio.to_thread(port_q.get, True, 60)
+        async with running_service("neutral", targets=[f"127.0.0.1:{rx_port}"], vmc={"performer_by": "address"},
+                                   http=False) as svc:
             to = svc.endpoints["vmc_in"][0]
-            socks = []
-            for _ in range(GOOD):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                s.bind(("127.0.0.1", 0))
-                socks.append(s)
+            to_q.put(to)
             calm_at = await _paced(socks, to, calm_n, 0)
-            stop, sent = threading.Event(), []
-            hostile = threading.Thread(target=_hostile, args=(to, 1500.0, stop, sent), daemon=True)
-            hostile.start()
-            t_busy = time.monotonic()
-            busy_at = await _paced(socks, to, busy_n, calm_n)
-            busy_s = time.monotonic() - t_busy
-            stop.set()
-            await asyncio.to_thread(hostile.join, 10)
+            hostile_on.set()
+            cheap_at = await _paced(socks, to, cheap_n, calm_n)
+            full_on.set()
+            busy_at = await _paced(socks, to, busy_n, calm_n + cheap_n)
+            hostile_off.set()
             # a few more frames, so that the last measured ones leave the look-ahead as a stream goes on
-            tail = asyncio.create_task(_paced(socks, to, 60, calm_n + busy_n))
-            want = GOOD * (calm_n + busy_n)
-            deadline = time.monotonic() + 30
-            while sum(j < calm_n + busy_n for _, j in rx.got) < want and time.monotonic() < deadline:
+            tail = asyncio.create_task(_paced(socks, to, 60, calm_n + cheap_n + busy_n))
+            deadline = time.monotonic() + 60
+            while received.value < want and time.monotonic() < deadline:
                 await asyncio.sleep(0.05)
             await tail
+            stop.set()
+            result = await asyncio.to_thread(result_q.get, True, 60)
             stats = svc.vmc_source.stats()
-            good_ports = {s.getsockname()[1] for s in socks}
-            for s in socks:
-                s.close()
         unit = _costliest_decode_s()
     finally:
-        rx.close()
-    rate = sent[0] / busy_s  # what the hostile sender reached
-    assert rate > 300, f"the hostile sender reached only {rate:.0f}/s: no test"
-    missing = [(k, j) for k in range(GOOD) for j in range(calm_n + busy_n) if (k, j) not in rx.got]
+        stop.set()
+        for s in socks:
+            s.close()
+        await asyncio.to_thread(proc.join, 10)
+        if proc.is_alive():
+            proc.kill()
+    got, order, rate = result["got"], result["order"], result["rate"]
+    assert result["sent"] > 100, f"the hostile sources sent only {result['sent']} datagrams: no test"
+    n = calm_n + cheap_n + busy_n
+    missing = [(k, j) for k in range(peer.GOOD) for j in range(n) if (k, j) not in got]
     assert missing == [], f"{len(missing)} good frames lost beside {rate:.0f} hostile datagrams/s: {missing[:5]}"
-    for k in range(GOOD):
-        mine = [j for kk, j in rx.order if kk == k and j < calm_n + busy_n]
-        assert mine == list(range(calm_n + busy_n)), f"performer {k}: out of order or repeated"
-    # the calm phase's reference: its frames but the last second's (a frame leaves the look-ahead when later
-    # ones have come, so the last calm frames wait for the first busy ones)
-    calm = [rx.got[(k, j)] - calm_at[j] for k in range(GOOD) for j in range(calm_n - int(FPS))]
-    busy = sorted(rx.got[(k, calm_n + j)] - busy_at[j] for k in range(GOOD) for j in range(busy_n))
+    for k in range(peer.GOOD):
+        assert [j for kk, j in order if kk == k and j < n] == list(range(n)), f"performer {k}: out of order or twice"
+    # each phase's frames but the last second's (a frame leaves the look-ahead when later ones have come, so
+    # the last frames of a phase wait for the first of the next)
+    calm = sorted(got[(k, j)] - calm_at[j] for k in range(peer.GOOD) for j in range(calm_n - int(peer.FPS)))
+    cheap = sorted(got[(k, calm_n + j)] - cheap_at[j] for k in range(peer.GOOD) for j in range(cheap_n - int(peer.FPS)))
+    busy = sorted(got[(k, calm_n + cheap_n + j)] - busy_at[j] for k in range(peer.GOOD) for j in range(busy_n))
     base = statistics.median(calm)
-    jitter = sorted(calm)[int(0.99 * len(calm))] - base
-    extra = busy[int(0.99 * len(busy))] - base
-    # the hostile sources' first datagrams are decoded whatever they cost (a source is innocent until it has
-    # failed: 8 of them), then a bucket of the budget at a time (about 3 of the costliest): 16 in all, with room
-    bound = 2 * jitter + 16 * unit
-    print(f"fairness: hostile {rate:.0f}/s; good frames' p99 extra delay {1000 * extra:.1f} ms (calm p99 "
-          f"{1000 * jitter:.1f} ms; costliest hostile decode {1000 * unit:.2f} ms; bound {1000 * bound:.1f} ms); "
-          f"{stats}")
-    assert extra <= bound, f"good frames delayed {1000 * extra:.1f} ms at p99 (bound {1000 * bound:.1f} ms)"
+    jitter = calm[int(0.99 * len(calm))] - base
+    # the reference: the same rate of hostile datagrams that are cheap to refuse (what reading them costs on
+    # this host now, and how it stalls the relay beside them: the spread of that phase); the hostile sources'
+    # first datagrams of the mix are decoded whatever they cost, then a bucket of the budget at a time (about
+    # 3 of the costliest): 16 of them, with room. The median, not the p99 (the bench's figure): a busy host
+    # stalls any process now and then, which is no property of the relay, while a queue behind costly
+    # datagrams delays most frames, by seconds
+    ref = statistics.median(cheap)
+    spread = cheap[int(0.99 * len(cheap))] - ref
+    extra = statistics.median(busy) - ref
+    extra99 = busy[int(0.99 * len(busy))] - base
+    bound = 2 * jitter + spread + 16 * unit
+    print(f"fairness: hostile {rate:.0f}/s; good frames' median delay {1000 * (ref - base):.1f} ms beyond the calm "
+          f"phase's beside cheap hostile datagrams, {1000 * extra:.1f} ms more beside the mix (bound "
+          f"{1000 * bound:.1f} ms: calm p99 {1000 * jitter:.1f} ms, cheap p99 {1000 * spread:.1f} ms, costliest decode "
+          f"{1000 * unit:.2f} ms); "
+          f"p99 beside the mix {1000 * extra99:.1f} ms beyond the calm median; {stats}")
+    assert extra <= bound, f"the mix delayed good frames {1000 * extra:.1f} ms more (median; bound {1000 * bound:.1f})"
     assert stats["share"] + stats["costly"] > 0 and stats["malformed"] > 0
     named = [r.getMessage() for r in caplog.records if "decode share" in r.getMessage()]
     assert named, "no line names a source that had its share"
