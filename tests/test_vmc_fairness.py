@@ -179,7 +179,7 @@ async def test_good_performers_on_a_shared_port_lose_nothing_beside_hostile_sour
         caplog: pytest.LogCaptureFixture) -> None:
     """Three good performers and eight hostile sources on one port (performer_by = address). The hostile
     rate is set from what this host takes to decode the mix's costliest datagram: a quarter of the mix is
-    that one, and the rate asks for 1.5 cores' worth of decoding them (about 1,800/s on the development VM;
+    that one, and the rate asks for 3 cores' worth of decoding them (2,000/s, the most, on the development VM;
     fewer on a slow or busy host), so without fair decoding the good frames wait seconds behind them on any
     host. Every good frame comes out, once and in order; beside the mix, their median delay beyond what they
     had beside the same rate of hostile datagrams that are cheap to refuse (an earlier phase of the same
@@ -193,7 +193,7 @@ async def test_good_performers_on_a_shared_port_lose_nothing_beside_hostile_sour
     for _ in range(3):
         unit0 = max(unit0, _costliest_decode_s())
         await asyncio.sleep(0.1)
-    rate = min(2000.0, 4 * 1.5 / unit0)
+    rate = min(2000.0, 4 * 3.0 / unit0)
     ctx = mp.get_context("spawn")
     port_q, to_q, result_q = ctx.Queue(), ctx.Queue(), ctx.Queue()
     hostile_on, full_on, hostile_off, stop = ctx.Event(), ctx.Event(), ctx.Event(), ctx.Event()
