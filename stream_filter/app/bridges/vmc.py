@@ -9,6 +9,9 @@ bundles."""
 
 from __future__ import annotations
 
+import bisect
+import heapq
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,11 +24,13 @@ from protocols.vmc.codec import (
     PASS,
     SET_PERIOD,
     SET_REQ,
+    Datagram,
     EncoderOptions,
     FrameAssembler,
     VmcDecoder,
     VmcEncoder,
 )
+from protocols.vmc.fairness import Admission, DecodeShares, Outcome, Standing
 from stream_filter.errors import DecodeError
 from stream_filter.faults import Faults
 from stream_filter.hub import Hub
@@ -33,7 +38,7 @@ from stream_filter.logs import RateLimitedLog
 from stream_filter.performer import Performer
 from stream_filter.pose import Frame
 
-__all__ = ["VmcSource", "VmcSink"]
+__all__ = ["VmcSource", "VmcSink", "SenderFacts"]
 
 Address = tuple[str, int]
 
@@ -58,6 +63,11 @@ class VmcSource:
         self.timeout_s = float(settings["frame_timeout_ms"]) / 1000.0
         self.max_curves = int(settings.get("max_blendshapes", 128))
         self._pids: dict[tuple[int, Address], str] = {}
+        #: fair decoding (the default; off only to measure what it is worth: bench/fairness.py)
+        self.fair = True
+        self.shares = DecodeShares()
+        self.over_share = 0  # datagrams dropped before decoding: their source had had its share
+        self.costly = 0  # ... or one would cost more than the general decoder's whole burst
         hub.on_gone.append(self.forget)
 
     async def start(self) -> None:
@@ -90,12 +100,140 @@ class VmcSource:
     async def run(self, listener: UdpListener) -> None:
         port = listener.port
         async for batch in listener:
+            if self.fair:
+                self.handle_batch(port, batch, listener.backlog())
+                continue
             for addr, data, t in batch:
                 try:
                     self.handle(port, addr, data, t)
                 except Exception as e:  # the fault boundary: this source starts over, the rest goes on
-                    self.faults.record("vmc-source", e, f"from {addr[0]}:{addr[1]}")
-                    self._reset(port, addr)
+                    self._fault(port, addr, e)
+
+    def _fault(self, port: int, addr: Address, e: Exception) -> None:
+        self.faults.record("vmc-source", e, f"from {addr[0]}:{addr[1]}")
+        self._reset(port, addr)
+
+    def handle_batch(self, port: int, batch: list[tuple[Address, bytes, float]], backlog: int | None = None) -> None:
+        """One loop turn's datagrams, fairly (:mod:`protocols.vmc.fairness`): those that take the fast path
+        first, in order; then the rest, in the order and as far as the sources' standing allows. A source
+        with a datagram waiting for the general decoder keeps its order: its later ones wait behind it.
+        ``backlog``: what the listener's kernel queue still holds (how far behind the relay is)."""
+        slow: dict[Address, list[tuple[bytes, float, bool]]] = {}  # by source: (data, arrival, missed the fast path)
+        decoders = self._decoders
+        allow = self.allow
+        for addr, data, t in batch:
+            if allow and addr[0] not in allow:
+                self._refuse(addr)
+                continue
+            if slow:
+                waiting = slow.get(addr)
+                if waiting is not None:
+                    waiting.append((data, t, False))
+                    continue
+            try:
+                dec = decoders.get(addr)
+                dg = dec.fast(data) if dec is not None else None
+                if dg is not None:
+                    self._decoded(port, addr, data, dg, t)
+                    continue
+            except Exception as e:  # the fault boundary: this source starts over, the rest goes on
+                self._fault(port, addr, e)
+                continue
+            slow[addr] = [(data, t, True)]
+        if slow:
+            self._slow_lane(port, slow, backlog)
+
+    def _slow_lane(self, port: int, slow: dict[Address, list[tuple[bytes, float, bool]]], backlog: int | None) -> None:
+        """The datagrams of a turn that need the general decoder (and those held behind them), by source,
+        served by weighted fair queueing over the sources' standing: each source's next datagram in turn,
+        the source that spent least for its share first."""
+        now = self.hub.clock()
+        shares = self.shares
+        shares.pressure(backlog, now)
+        spent = shares.refill(now) <= 0.0  # nothing left for sources not in good standing: drop theirs at once
+        lanes = []
+        for addr, items in slow.items():
+            dec = self._decoder(addr)
+            st = shares.standing(addr, now, dec.fast_hits)
+            if spent and not st.good(now):
+                self._drop_lane(port, addr, items, dec, st)
+                continue
+            lanes.append((addr, items, dec, st, dec.learned))
+        if not lanes:
+            return
+        if len(lanes) == 1:
+            addr, items, dec, st, learned = lanes[0]
+            for data, t, missed in items:
+                self._general(port, addr, data, t, missed and dec.learned == learned, dec, st, now)
+            return
+        heap = [(lane[3].key(now), order, 0) for order, lane in enumerate(lanes)]
+        heapq.heapify(heap)
+        while heap:
+            _, order, at = heapq.heappop(heap)
+            addr, items, dec, st, learned = lanes[order]
+            data, t, missed = items[at]
+            self._general(port, addr, data, t, missed and dec.learned == learned, dec, st, now)
+            if at + 1 < len(items):
+                heapq.heappush(heap, (st.key(now), order, at + 1))
+
+    def _drop_lane(self, port: int, addr: Address, items: list[tuple[bytes, float, bool]], dec: VmcDecoder,
+                   st: Standing) -> None:
+        """A source's slow datagrams when the budget is gone and the source is not in good standing: those
+        that take the fast path after all (held only for their order) go on, the rest are dropped."""
+        dropped = 0
+        for data, t, missed in items:
+            try:
+                dg = None if missed else dec.fast(data)
+                if dg is None:
+                    dropped += 1
+                else:
+                    self._decoded(port, addr, data, dg, t)
+            except Exception as e:  # the fault boundary
+                self._fault(port, addr, e)
+        if dropped:
+            first = st.dropped == 0
+            st.dropped += dropped
+            self.over_share += dropped
+            if first:
+                self._log_share(addr)
+
+    def _general(self, port: int, addr: Address, data: bytes, t: float, missed: bool, dec: VmcDecoder,
+                 st: Standing, now: float) -> None:
+        """One datagram of the slow lane (``missed``: it missed the fast path, and nothing was learnt since)."""
+        try:
+            dg = None if missed else dec.fast(data)  # held only for its order, or a layout learnt this turn
+            if dg is None:
+                verdict, cost = self.shares.admit(st, data, now)
+                if verdict is not Admission.DECODE:
+                    self._over_share(addr, st, verdict)
+                    return
+                learned = dec.learned
+                t0 = time.perf_counter()
+                try:
+                    dg = dec.decode(data)
+                except DecodeError as e:
+                    self.shares.spent(st, cost, time.perf_counter() - t0, Outcome.FAILED, now)
+                    self._malformed(self.pid_for(port, addr), addr, e)
+                    return
+                self.shares.spent(st, cost, time.perf_counter() - t0, Outcome.FAILED if dg.rejected else
+                                  Outcome.LEARNED if dec.learned != learned else Outcome.GENERAL, now)
+            self._decoded(port, addr, data, dg, t)
+        except Exception as e:  # the fault boundary: this source starts over, the rest goes on
+            self._fault(port, addr, e)
+
+    def _over_share(self, addr: Address, st: Standing, verdict: Admission) -> None:
+        if verdict is Admission.COSTLY:
+            self.costly += 1
+        else:
+            self.over_share += 1
+        if st.dropped == 1:
+            self._log_share(addr)
+
+    def _log_share(self, addr: Address) -> None:
+        """Once per source (while its standing is remembered), and at most every 5 s per host."""
+        self.log.warn(f"vmc {addr[0]}:{addr[1]}", "decode share",
+                      "its datagrams fail or need the general decoder, and it has had its share of it: "
+                      "dropped before decoding (stream_filter_vmc_dropped_total, reason share)")
 
     def _reset(self, port: int, addr: Address) -> None:
         self._decoders.pop(addr, None)
@@ -122,19 +260,30 @@ class VmcSource:
                 self._decoders.popitem(last=False)
         return dec
 
+    def _refuse(self, addr: Address) -> None:
+        self.refused += 1
+        self.log.warn(f"vmc {addr[0]}:{addr[1]}", "refused", "source not in vmc.allow; dropped")
+
+    def _malformed(self, pid: str, addr: Address, e: DecodeError) -> None:
+        self.malformed += 1
+        self.hub.count(pid, "malformed")
+        self.log.warn(f"vmc {addr[0]}:{addr[1]}", "malformed datagram", str(e))
+
     def handle(self, port: int, addr: Address, data: bytes, now: float) -> None:
+        """One datagram, decoded whatever it costs (the path without fair decoding, and tools)."""
         if self.allow and addr[0] not in self.allow:
-            self.refused += 1
-            self.log.warn(f"vmc {addr[0]}:{addr[1]}", "refused", "source not in vmc.allow; dropped")
+            self._refuse(addr)
             return
-        pid = self.pid_for(port, addr)
         try:
             dg = self._decoder(addr).decode(data)
         except DecodeError as e:
-            self.malformed += 1
-            self.hub.count(pid, "malformed")
-            self.log.warn(f"vmc {addr[0]}:{addr[1]}", "malformed datagram", str(e))
+            self._malformed(self.pid_for(port, addr), addr, e)
             return
+        self._decoded(port, addr, data, dg, now)
+
+    def _decoded(self, port: int, addr: Address, data: bytes, dg: Datagram, now: float) -> None:
+        """A decoded datagram into its performer's frame assembly (and what it passes through, out)."""
+        pid = self.pid_for(port, addr)
         if dg.rejected:
             self.rejected += len(dg.rejected)
             self.hub.count(pid, "malformed", len(dg.rejected))
@@ -173,16 +322,19 @@ class VmcSource:
                           f"more than {asm.max_curves} names (vmc.max_blendshapes); the new ones are ignored")
 
     def _ingest(self, pid: str, asm: FrameAssembler, af: Any, now: float) -> None:
-        # the facts the sink needs go to the performer only when one changed (or the performer is new):
-        # the assembler hands out the same ``sent`` array while the set of bones sent stays the same
+        # the facts the sink needs to write a frame back out go with the frame's sequence number, noted only
+        # when one changed: frames still in the look-ahead (or draining after their epoch ended) are written
+        # with the bones and names of their own time, not those of a stream that came after them
         p = self.hub.performers.get(pid)
-        ex = p.extras if p is not None else None
+        facts = p.extras.get("facts") if p is not None else None
+        seq = p.last_seq + 1 if p is not None else 0
         extras = None
-        if (ex is None or ex.get("sent") is not af.sent or ex.get("status") is not asm.status
-                or ex.get("wire_names") is not asm.wire_names or ex.get("curve_names") is not asm.curve_names):
-            extras = {"sent": af.sent, "wire_names": asm.wire_names, "curve_names": asm.curve_names,
-                      "status": asm.status}
-        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout, restart=af.restart, extras=extras)
+        if not isinstance(facts, SenderFacts):
+            facts = SenderFacts()
+            extras = {"facts": facts}
+        facts.note(seq, af.sent, asm.wire_names, asm.status)
+        self.hub.ingest(pid, "vmc", af.frame, now, new_layout=af.new_layout, restart=af.restart, extras=extras,
+                        seq=seq)
 
     def tick(self, now: float) -> None:
         for pid, asm in list(self._assemblers.items()):
@@ -200,11 +352,63 @@ class VmcSource:
             lst.close()
 
     def stats(self) -> dict[str, int]:
-        out = {"malformed": self.malformed, "rejected": self.rejected, "refused": self.refused}
+        out = {"malformed": self.malformed, "rejected": self.rejected, "refused": self.refused,
+               "share": self.over_share, "costly": self.costly}
         for lst in self.listeners:
             for k in ("received", "overflow", "oversize", "flood"):
                 out[k] = out.get(k, 0) + int(getattr(lst.stats, k))
         return out
+
+
+#: the /VMC/Ext/OK arguments sent for a source that never sent one (loaded, calibrated, no error, tracking)
+DEFAULT_STATUS = (1, 3, 0, 1)
+
+
+class SenderFacts:
+    """What the sink needs to write a performer's frames back out as their sender sent them — the bones it
+    had sent (the mask), their names as it spelt them, its last ``/VMC/Ext/OK`` — by the sequence number of
+    the first frame each set applies to.
+
+    A frame leaves the relay a look-ahead after it came in, and the frames of an epoch that ended drain
+    after the next epoch has begun: written with the facts current when they go out, a stream that resumed
+    with more bones gave its predecessor's last frames those bones at the rest pose (issue 16). So the facts
+    are kept per frame, as changes: one entry while they stay the same (the usual case: :meth:`at` is one
+    compare), a new one when the sender sends a new bone, a bad value takes one out, or a new epoch starts.
+    At most :attr:`MAX` changes are kept (a frame older than all of them gets the oldest)."""
+
+    MAX = 256
+    __slots__ = ("_entries", "_firsts", "_last", "_last_first")
+
+    def __init__(self) -> None:
+        self._firsts: list[int] = []
+        self._entries: list[tuple[Any, Any, tuple[Any, ...]]] = []
+        self._last: tuple[Any, Any, tuple[Any, ...]] = (None, None, ())
+        self._last_first = -1
+
+    def note(self, seq: int, sent: Any, names: Any, status: tuple[Any, ...]) -> None:
+        """The facts of frame ``seq`` (and of the frames after it, until the next change). Compared by
+        identity: the assembler hands out new objects when they change, never changes one in place."""
+        last = self._last
+        if last[0] is sent and last[1] is names and last[2] is status:
+            return
+        entry = (sent, names, status)
+        if self._firsts and self._firsts[-1] >= seq:  # the same frame again (it was refused): replace
+            while self._firsts and self._firsts[-1] >= seq:
+                self._firsts.pop()
+                self._entries.pop()
+        self._firsts.append(seq)
+        self._entries.append(entry)
+        if len(self._firsts) > self.MAX:
+            del self._firsts[: len(self._firsts) - self.MAX]
+            del self._entries[: len(self._entries) - self.MAX]
+        self._last, self._last_first = entry, seq
+
+    def at(self, seq: int) -> tuple[Any, Any, tuple[Any, ...]]:
+        """The facts frame ``seq`` was assembled with: ``(sent mask, wire names, status)``."""
+        if seq >= self._last_first:
+            return self._last
+        i = bisect.bisect_right(self._firsts, seq) - 1
+        return self._entries[max(i, 0)]
 
 
 @dataclass
@@ -266,23 +470,18 @@ class VmcSink:
         targets = self.targets_for(performer.pid)
         if not targets:
             return
-        ex = performer.extras
-        sent0 = ex.get("sent")
-        names0 = ex.get("wire_names")
-        status = ex.get("status") or (1, 3, 0, 1)
-        if not isinstance(status, tuple):
-            status = tuple(status)
-        for f in frames:
+        facts = performer.extras.get("facts")
+        for f, seq in zip(frames, seqs, strict=True):
+            sent, names, status = facts.at(seq) if isinstance(facts, SenderFacts) else (None, None, ())
             j = f.layout.n_joints
-            sent = sent0
             if sent is None or len(sent) != j:
                 sent = np.ones(j, dtype=bool)  # a source that does not say: every joint
-            names = names0
             if names is None or len(names) != j:
                 names = f.layout.skeleton.names  # the wire names describe another layout (or none were given)
             t_rel = f.time - (performer.started or 0.0)
             for addr in targets:
-                self._send(self._target(addr), addr, performer, f, sent, names, t_rel, status, False)
+                self._send(self._target(addr), addr, performer, f, sent, names, t_rel, status or DEFAULT_STATUS,
+                           False)
 
     def _send(self, tg: _Target, addr: Address, performer: Performer, f: Frame, sent: Any, names: Any,
               t_rel: float, status: tuple[int, ...], force: bool) -> None:
