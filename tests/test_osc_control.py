@@ -169,11 +169,13 @@ def test_one_datagram_of_deeply_nested_arrays_is_counted_not_fatal() -> None:
 
 
 def test_a_bundle_of_thousands_of_messages_costs_a_handful() -> None:
-    """Issue 9 #24: one bundle of 5,000 messages was 5,000 commands to parse and log."""
+    """Issue 9 #24: one bundle of 5,000 messages was 5,000 commands to parse and log; and (issue 16) a 60 KB
+    bundle cost the decoder ~0.1 s on a busy host before the message cap applied: a datagram over
+    MAX_PACKET_BYTES is dropped undecoded, one rejection; one within it runs at most 64 of its messages."""
     import time as _time
 
     from protocols.osc import codec as _osc
-    from stream_filter.app.bridges.osc_control import MAX_MESSAGES_PER_PACKET, OscControl
+    from stream_filter.app.bridges.osc_control import MAX_MESSAGES_PER_PACKET, MAX_PACKET_BYTES, OscControl
     from stream_filter.config import load_config as _load
     from stream_filter.control import Controller as _Controller
     from stream_filter.hub import Hub as _Hub
@@ -181,9 +183,15 @@ def test_a_bundle_of_thousands_of_messages_costs_a_handful() -> None:
     hub = _Hub(_load(preset="neutral"), _time.monotonic)
     ctl = OscControl(_Controller(hub), {"osc_prefix": "/stream_filter", "osc_allow": [], "osc_listen": None,
                                         "rate_limit": 0})
-    packet = _osc.encode_bundle([_osc.encode_message("/stream_filter/*/nope/x", [1.0])] * 5000)
-    t0 = _time.perf_counter()
-    ctl.handle(("127.0.0.1", 9), packet)
-    assert ctl.dropped == 5000 - MAX_MESSAGES_PER_PACKET
-    assert ctl.controller.stats.counts[("osc", "rejected")] == MAX_MESSAGES_PER_PACKET + 1
-    assert _time.perf_counter() - t0 < 0.5
+    msg = _osc.encode_message("/stream_filter/*/nope/x", [1.0])
+    huge = _osc.encode_bundle([msg] * 5000)
+    assert len(huge) > MAX_PACKET_BYTES
+    ctl.handle(("127.0.0.1", 9), huge)
+    assert ctl.oversized == 1 and ctl.dropped == 0
+    assert ctl.controller.stats.counts[("osc", "rejected")] == 1
+    many = _osc.encode_bundle([msg] * 150)
+    assert len(many) <= MAX_PACKET_BYTES
+    ctl.handle(("127.0.0.1", 9), many)
+    assert ctl.dropped == 150 - MAX_MESSAGES_PER_PACKET
+    assert ctl.controller.stats.counts[("osc", "rejected")] == 1 + MAX_MESSAGES_PER_PACKET + 1
+    assert ctl.stats()["oversized"] == 1

@@ -62,6 +62,9 @@ Address = tuple[str, int]
 IGNORE = Command("list")  # a button release: nothing to do
 #: messages of one packet handled; the rest are dropped (one bundle of 5,000 is no console's)
 MAX_MESSAGES_PER_PACKET = 64
+#: the largest control datagram decoded: 64 console messages fit in a few kB; a 60 KB bundle of thousands
+#: cost the pure-Python decoder about 0.1 s each on a busy host, so a sender of them stalled the service
+MAX_PACKET_BYTES = 8192
 
 
 _SWITCH_WORDS = {"on": True, "true": True, "1": True, "off": False, "false": False, "0": False}
@@ -198,6 +201,7 @@ class OscControl:
         self.refused = 0  # sources outside loopback and the allow-list
         self.malformed = 0
         self.dropped = 0  # messages past MAX_MESSAGES_PER_PACKET
+        self.oversized = 0  # datagrams over MAX_PACKET_BYTES, dropped undecoded
 
     async def start(self) -> None:
         host, port = self.settings["osc_listen"]
@@ -226,6 +230,11 @@ class OscControl:
             self.refused += 1
             self.controller.reject("osc", source, "source not in control.osc_allow; dropped")
             return
+        if len(data) > MAX_PACKET_BYTES:
+            self.oversized += 1
+            self.controller.reject("osc", source, f"a {len(data)}-byte datagram, over the {MAX_PACKET_BYTES} a "
+                                   "control packet may be; dropped undecoded")
+            return
         try:
             packet = osc.decode(data)
         except DecodeError as e:
@@ -250,7 +259,8 @@ class OscControl:
                 self.controller.run("osc", source, cmd)
 
     def stats(self) -> dict[str, int]:
-        return {"malformed": self.malformed, "refused": self.refused, "dropped": self.dropped}
+        return {"malformed": self.malformed, "refused": self.refused, "dropped": self.dropped,
+                "oversized": self.oversized}
 
     def close(self) -> None:
         if self.listener is not None:
