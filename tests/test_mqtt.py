@@ -542,7 +542,7 @@ def test_the_client_libraries_overload_warning_is_counted_not_flooded() -> None:
 
 
 def test_membership_is_fresh_heartbeats_bounded_and_ended_only_by_the_right_session() -> None:
-    from stream_filter.app.bridges.mqtt import Membership
+    from stream_filter.membership import Membership
 
     m = Membership(timeout=2.0, max_nodes=3)
     assert m.status("ghost", "online", "", 0.0) == "" and m.online(0.0) == set()  # a status grants nothing

@@ -13,7 +13,6 @@ from conftest import clip
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocols.mqtt.codec import rendezvous_owner
 from protocols.osc.udp import TokenBucket
 from protocols.vmc.codec import vmc_skeleton
 from stream_filter import quat as Q
@@ -23,6 +22,7 @@ from stream_filter.filters.weights import resolve
 from stream_filter.logs import RateLimitedLog
 from stream_filter.offline.measures import forward_kinematics
 from stream_filter.offline.retarget import load_map, to_humanoid
+from stream_filter.ownership import rendezvous_owner
 
 NODES = st.sets(st.text("abcdefgh", min_size=1, max_size=4), min_size=2, max_size=8)
 

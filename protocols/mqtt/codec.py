@@ -19,7 +19,6 @@ fits the frames that carry it. ``nodes`` is reserved for the node status topics.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 from collections.abc import Iterable
@@ -31,7 +30,7 @@ import orjson
 from stream_filter.errors import DecodeError
 from stream_filter.pose import performer_id_ok
 
-__all__ = ["Topics", "rendezvous_owner", "status_payload", "parse_status", "valid_level", "NODES", "Heartbeat",
+__all__ = ["Topics", "status_payload", "parse_status", "valid_level", "NODES", "Heartbeat",
            "heartbeat_payload", "parse_heartbeat"]
 
 NODES: Final = "nodes"
@@ -99,21 +98,6 @@ class Topics:
         if len(parts) == 3 and parts[1:] == ["config", "status"]:
             return parts[0], "config/status"
         return None
-
-
-def _score(node: str, pid: str) -> int:
-    return int.from_bytes(hashlib.blake2b(f"{node}\x00{pid}".encode(), digest_size=8).digest(), "big")
-
-
-def rendezvous_owner(pid: str, nodes: Iterable[str]) -> str | None:
-    """Highest-random-weight hashing: the node with the highest hash of (node, performer). Every node
-    computes the same owner from the same membership, and when a node leaves only its performers move."""
-    best: tuple[int, str] | None = None
-    for n in nodes:
-        s = (_score(n, pid), n)
-        if best is None or s > best:
-            best = s
-    return None if best is None else best[1]
 
 
 def status_payload(node: str, state: str, performers: Iterable[str] = (), **extra: Any) -> bytes:

@@ -1,0 +1,319 @@
+"""MQTT: raw frames in, styled frames out, live config, and scale-out across instances by ownership.
+
+Theory of operation
+-------------------
+**Membership is heartbeats.** Every instance publishes a small heartbeat on
+``<prefix>/nodes/<id>/heartbeat`` every ``heartbeat_s`` (QoS 0, not retained, expiring), and a node is a
+member while its last heartbeat arrived less than ``node_timeout_s`` ago
+(:class:`~stream_filter.membership.Membership`). Claiming membership therefore costs a live connection
+and a steady stream of messages; a retained message — once, by anyone — grants nothing, and stays
+nothing after restarts. The retained ``<prefix>/nodes/<id>/status`` (``online`` with the owned
+performers; the Last Will and a clean stop say ``offline``) is for display and for the Last Will: an
+``offline`` status ends a membership at once, but only if it names the *session* (the connection) of
+the node's live heartbeats. :mod:`.nodes` sends and receives all of it.
+
+**A node is its own member only while its own heartbeats come back**
+(:class:`~stream_filter.membership.Liveness`) *and* its own event loop keeps running: it counts itself
+out a heartbeat interval *before* the others would (``node_timeout_s − heartbeat_s``). A process that was
+stopped (SIGSTOP, a VM pause) sees on waking that its clock jumped and its echoes lapsed, and drops every
+performer — synchronously, on the first frame or tick it handles, before it processes the backlog the
+broker buffered for it — while the others, which stopped hearing it, have taken them over. It takes its
+share again like a new node. Membership travels on a connection of its own, so that a node whose frames
+queue up behind a flood still hears its peers and itself on time — overload is not death.
+
+**Ownership.** Performers are discovered from their retained ``skeleton`` topic (:mod:`.inputs`). Each
+is *owned* by one member, the rendezvous (highest-random-weight) hash winner
+(:mod:`stream_filter.ownership`), and only its owner subscribes to ``<prefix>/<performer>/raw``
+(:mod:`.subscriptions`): all frames of a performer reach one instance, in order, which stateful
+look-ahead filters need (a shared subscription deals consecutive frames to different instances). A node
+that joins (or comes back) takes its share only after ``settle_s`` *and* after every node whose status
+says ``online`` has been heard (waiting at most two heartbeat intervals), while the others drop theirs
+as soon as its first heartbeat arrives — a short gap rather than two instances emitting one performer.
+A node emits styled frames only for the MQTT performers it owns now: the look-ahead a node flushes after
+giving a performer up is not published.
+
+Output is one message per performer-frame on ``<prefix>/<performer>/styled`` (QoS 0, message expiry
+``expiry_s``, user property ``node`` = the emitting instance). While the broker is away, frames for it
+are dropped and counted; the other inputs and outputs carry on. A stop is bounded (:meth:`goodbye` and
+the link's teardown), whatever the broker does.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import socket
+import time
+from collections.abc import Callable
+from typing import Any
+
+from protocols.mqtt.adapter import MqttLink, TlsOptions, publish_properties
+from protocols.mqtt.codec import NODES, Topics, valid_level
+from protocols.pose.codec import encode_frame, encode_hello
+from stream_filter import control
+from stream_filter.errors import ConfigError
+from stream_filter.hub import Hub
+from stream_filter.logs import RateLimitedLog
+from stream_filter.membership import Membership
+from stream_filter.ownership import Ownership, rendezvous_owner
+from stream_filter.performer import Performer
+from stream_filter.pose import Frame
+
+from .inputs import PerformerInputs
+from .nodes import NodeChannel
+from .subscriptions import RawSubscriptions, retrieve
+
+__all__ = ["MqttBridge", "default_node_id"]
+
+#: on the way out: how long to wait for a rebalance in flight, then for the broker to take "offline"
+GOODBYE_LOCK_S = 0.2
+GOODBYE_PUBLISH_S = 0.3
+CONTROL_QUEUE = 64  # messages waiting on the membership connection (heartbeats, statuses)
+CLOSE_S = 0.7  # the connections' own teardown (MqttLink: writer, then DISCONNECT), both at once
+
+
+def default_node_id() -> str:
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
+def _tls(settings: dict[str, Any]) -> TlsOptions | None:
+    if not settings.get("tls"):
+        return None
+    return TlsOptions(settings["ca_file"] or None, settings["cert_file"] or None, settings["key_file"] or None,
+                      bool(settings["tls_insecure"]))
+
+
+class MqttBridge:
+    name = "mqtt"
+
+    def __init__(self, hub: Hub, settings: dict[str, Any], log: RateLimitedLog,
+                 clock: Callable[[], float] = time.monotonic, controller: control.Controller | None = None) -> None:
+        self.hub = hub
+        self.controller = controller or control.Controller(hub)
+        self.settings = settings
+        self.log = log
+        self.clock = clock
+        self.node = settings["node_id"] or default_node_id()
+        if not valid_level(self.node):
+            raise ConfigError("mqtt.node_id", self.node, "a topic level: no '/', '+', '#'")
+        self.topics = Topics(settings["prefix"])
+        host, port = settings["broker"]
+        user, password, tls = settings.get("username") or None, settings.get("password") or None, _tls(settings)
+        self.ownership = Ownership(self.node)
+        # two connections: frames (which may queue up behind a flood) and membership (which must not)
+        self.link = MqttLink(host, port, f"stream-filter-{self.node}", keepalive=settings["keepalive"],
+                             max_queue=settings["max_queue"], username=user, password=password, tls=tls,
+                             label="frames", warn=log)
+        self.control = MqttLink(host, port, f"stream-filter-{self.node}.{NODES}", will=self._will,
+                                keepalive=settings["keepalive"], max_queue=CONTROL_QUEUE, username=user,
+                                password=password, tls=tls, label="membership", warn=log)
+        self.subs = RawSubscriptions(self.link, self.topics, self._rebalance, bool(settings["input"]))
+        self.nodes = NodeChannel(self.node, self.topics, settings, self.control, log, clock,
+                                 hub.config.chain.total_lookahead_ms(), lambda: self.ownership.owned, self._give_up,
+                                 self.subs.kick)
+        self.inputs = PerformerInputs(hub, self.controller, self.node, self.topics, self.link, log, clock,
+                                      self._accepts, self.owner)
+        self.link.on_connect.append(self._announce)
+        self.control.on_connect.append(self.nodes.announce)
+        self.props = publish_properties(settings["expiry_s"], {"node": self.node})
+        self.suppressed = 0  # styled frames not published: the performer is no longer this node's
+        self._closing = False
+
+    # -- membership and ownership ---------------------------------------------------------------------
+    def _will(self) -> tuple[str, bytes]:
+        return self.nodes.will()
+
+    @property
+    def members(self) -> Membership:
+        return self.nodes.members
+
+    @property
+    def owned(self) -> set[str]:
+        return self.ownership.owned
+
+    @property
+    def session(self) -> str:
+        return self.nodes.session
+
+    def self_live(self, now: float) -> bool:
+        return self.nodes.self_live(now)
+
+    def online_nodes(self, now: float | None = None) -> set[str]:
+        return self.nodes.online_nodes(self.clock() if now is None else now)
+
+    def owner(self, pid: str) -> str | None:
+        return rendezvous_owner(pid, self.online_nodes())
+
+    def _accepts(self, pid: str, now: float) -> bool:
+        return pid in self.ownership.owned and self.nodes.check_live(now)
+
+    def _give_up(self) -> int:
+        """This node lapsed: everything it owns goes, and the frames queued for them (stale, and no
+        longer ours to send)."""
+        n = len(self.ownership.owned)
+        self.ownership.owned = set()
+        self.link.drop_queued()
+        return n
+
+    def _want(self, now: float) -> set[str]:
+        if not self.settings["input"] or not self.nodes.settled(now):
+            return set()
+        return self.ownership.want(self.inputs.hellos, self.inputs.hellos_version,
+                                   frozenset(self.nodes.online_nodes(now)))
+
+    def _announce(self) -> list[tuple[str, bytes, bool]]:
+        """On every (re)connect of the frames connection: the skeletons of the performers we emit that
+        did not come from MQTT (a restarted broker without persistence has forgotten them)."""
+        out: list[tuple[str, bytes, bool]] = []
+        if self.settings["output"]:
+            for p in self.hub.performers.values():
+                msg = self._hello_payload(p)
+                if msg is not None:
+                    out.append((self.topics.skeleton(p.pid), msg, True))
+        return out
+
+    def _hello_payload(self, p: Performer) -> bytes | None:
+        if p.layout is None or p.source == "mqtt" or not valid_level(p.pid):
+            return None
+        self.inputs.published_skeletons.add(p.pid)
+        return encode_hello(p.pid, p.layout.skeleton, p.fps, p.lookahead_ms)
+
+    async def rebalance(self) -> None:
+        """Take the performers this node owns now, drop the others (one rebalance at a time)."""
+        await self.subs.rebalance()
+
+    async def _rebalance(self) -> None:
+        own = self.ownership
+        before = set(own.owned)
+        want = self._want(self.clock())
+        own.owned &= want  # dropped at once: frames still on their way for them are ignored
+        await self.subs.sync(want, lambda pid: self.inputs.order.pop(pid, None))
+        # membership may have moved (or this node lapsed) while the broker answered
+        own.owned = want & self.subs.subscribed & self._want(self.clock())
+        if own.owned != before:
+            await self.control.publish_now(self.topics.node_status(self.node), self.nodes.status())
+
+    # -- the clock ------------------------------------------------------------------------------------------
+    async def _periodic(self) -> None:
+        period = min(0.1, self.nodes.heartbeat_s / 4)
+        while not self._closing:
+            await asyncio.sleep(period)
+            if not self._closing:
+                self.tick(self.clock())
+
+    def tick(self, now: float) -> None:
+        """The clock's work, never waiting: notice a stall, send the heartbeat that is due, follow
+        membership, and kick a rebalance."""
+        self.nodes.tick(now, self.link.connected)
+        self.subs.kick()
+
+    # -- incoming ------------------------------------------------------------------------------------------
+    async def run(self) -> None:
+        """Both connections, the clock and rebalancing, until cancelled (or :meth:`goodbye`); their
+        teardowns run at once, bounded (CLOSE_S)."""
+        for topic in (self.topics.all_skeletons, self.topics.all_configs):
+            await self.link.subscribe(topic)
+        await self.control.subscribe(self.topics.all_nodes)
+        await self.control.subscribe(self.topics.all_heartbeats, retain_as_published=True)  # retained: ignored
+        consumers = {asyncio.create_task(self._consume(self.link), name="mqtt-frames"),
+                     asyncio.create_task(self._consume(self.control), name="mqtt-nodes")}
+        ticker = asyncio.create_task(self._periodic(), name="mqtt-clock")
+        try:
+            done, _ = await asyncio.wait(consumers, return_when=asyncio.FIRST_COMPLETED)
+            for t in done:
+                t.result()  # the links end only when stopped (handling is a fault boundary of its own)
+        finally:
+            self._closing = self.subs.closing = True
+            self.link.stop()
+            self.control.stop()
+            tasks = {t for t in (*consumers, ticker, self.subs.task) if t is not None and not t.done()}
+            for t in tasks:
+                t.cancel()
+                t.add_done_callback(retrieve)
+            if tasks:  # they re-check _closing and tear down with timeouts: never wait on a cancellation
+                await asyncio.wait(tasks, timeout=CLOSE_S)
+
+    async def _consume(self, link: MqttLink) -> None:
+        async with contextlib.aclosing(link.messages()) as messages:
+            async for m in messages:
+                try:
+                    payload = m.payload if isinstance(m.payload, (bytes, bytearray)) else str(m.payload or "").encode()
+                    await self._handle(str(m.topic), bytes(payload), bool(m.retain))
+                except Exception as e:  # the fault boundary: this message is lost, nothing else
+                    self.hub.faults.record("mqtt", e, str(m.topic)[:200])
+
+    async def _handle(self, topic: str, payload: bytes, retained: bool = False) -> None:
+        parsed = self.topics.parse(topic)
+        if parsed is None:
+            return
+        who, kind = parsed
+        if kind in ("status", "heartbeat"):  # only node topics have these kinds (a performer id may be "node:x")
+            self.nodes.message(who[5:], kind, payload, retained, topic)
+            return
+        if kind == "raw":
+            self.inputs.raw(who, payload)
+        elif kind == "skeleton":
+            self.inputs.skeleton(who, payload)
+            self.subs.kick()
+        elif kind == "config":
+            await self.inputs.config(who, payload)
+
+    # -- the sink ----------------------------------------------------------------------------------------------
+    def hello(self, performer: Performer) -> None:
+        msg = self._hello_payload(performer) if self.settings["output"] else None
+        if msg is not None:  # offline now: _announce says it on connect
+            self.link.publish_nowait(self.topics.skeleton(performer.pid), msg, qos=0, retain=True)
+
+    def frames(self, performer: Performer, frames: list[Frame], seqs: list[int]) -> None:
+        if not self.settings["output"] or not frames or not valid_level(performer.pid):
+            return
+        if performer.source == "mqtt" and (performer.pid not in self.ownership.owned
+                                           or not self.nodes.check_live(self.clock())):
+            self.suppressed += len(frames)  # given up (its look-ahead flushing) or lapsed: another node emits it
+            return
+        topic = self.topics.styled(performer.pid)
+        fmt = self.settings["format"]
+        for f, seq in zip(frames, seqs, strict=True):
+            payload = encode_frame(fmt, performer.pid, seq, f)
+            self.link.publish_nowait(topic, payload, qos=self.settings["qos"], properties=self.props)
+
+    def gone(self, performer: Performer) -> None:
+        pass
+
+    def reset(self, performer: Performer) -> None:
+        pass  # nothing is held per performer on the way out
+
+    async def goodbye(self) -> None:
+        """A clean stop, bounded (GOODBYE_LOCK_S + GOODBYE_PUBLISH_S, whatever the broker does): say
+        offline ourselves (a clean disconnect does not fire the Last Will). A subscription change in flight
+        is given a moment to finish, not waited for."""
+        self._closing = self.subs.closing = True
+        acquired: bool
+        try:
+            acquired = await asyncio.wait_for(self.subs.lock.acquire(), GOODBYE_LOCK_S)
+        except TimeoutError:
+            acquired = False
+        if acquired:
+            self.subs.lock.release()
+        await self.control.publish_now(self.topics.node_status(self.node), self.nodes.offline(),
+                                       timeout=GOODBYE_PUBLISH_S)
+        self.link.stop()
+        self.control.stop()
+
+    def stats(self) -> dict[str, int]:
+        """The counters (for /metrics); :meth:`describe` has the rest."""
+        return {k: int(v) for k, v in self.describe().items() if isinstance(v, (int, bool))}
+
+    def describe(self) -> dict[str, Any]:
+        st = self.link.stats
+        now = self.clock()
+        return {"connected": self.link.connected, "nodes_connected": self.control.connected, "node": self.node,
+                "owned": sorted(self.ownership.owned),
+                "live": self.self_live(now), "nodes_online": sorted(self.online_nodes(now)),
+                "nodes_known": len(self.members.nodes), "published": st.published,
+                "dropped_offline": st.dropped_offline, "dropped_full": st.dropped_full,
+                "dropped_inbound": st.dropped_inbound, "publish_failed": st.publish_failed,
+                "suppressed": self.suppressed, "connects": st.connects, "disconnects": st.disconnects,
+                "connect_failures": st.connect_failures, "last_error": st.last_error,
+                "malformed": self.inputs.malformed}
