@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import os
 import signal
 import socket
@@ -290,6 +291,41 @@ async def test_retained_config_changes_a_parameter_live_and_rejects_invalid_ones
             peer.stop()
 
 
+async def test_only_a_retained_empty_skeleton_retires_a_performer(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 21.1: an empty message on the skeleton topic that is not retained clears nothing on the broker,
+    so it must not stop a performer whose frames still arrive; a retained one (what clears the broker's
+    copy) retires it."""
+    frames, _, fps = prepare(RUN)
+    with Broker() as broker:
+        peer = Peer(broker.port).start()
+        try:
+            with caplog.at_level(logging.WARNING):
+                async with running_service("neutral", extra=_mqtt(broker.port)) as svc:
+                    mqtt = svc.mqtt
+                    assert mqtt is not None
+                    peer.publish("stream-filter/alice/skeleton", encode_hello("alice", frames.layout.skeleton, fps),
+                                 retain=True, qos=1)
+                    await eventually(lambda: "alice" in mqtt.owned, 5, "ownership")
+                    await _publish_take(peer, "alice", frames, fps, count=30)
+                    await eventually(lambda: len(peer.on("/alice/styled")) >= 30, 10, "the first 30 styled frames")
+                    # any capture client may: the frames after it come on the same connection, so in order
+                    peer.publish("stream-filter/alice/skeleton", b"", retain=False, qos=1)
+                    await _publish_take(peer, "alice", frames, fps, first=30, count=90)
+                    await eventually(lambda: len(peer.on("/alice/styled")) >= 120, 10 * FACTOR,
+                                     "every frame after the non-retained empty message styled")
+                    seqs = [decode_message(p).seq for _, p, _, _ in peer.on("/alice/styled")]  # type: ignore[union-attr]
+                    assert seqs == list(range(120))
+                    assert "alice" in mqtt.owned and "alice" in mqtt.inputs.hellos
+                    assert mqtt.describe().get("skeleton_ignored") == 1
+                    peer.publish("stream-filter/alice/skeleton", b"", retain=True, qos=1)  # the source retires it
+                    await eventually(lambda: "alice" not in mqtt.inputs.hellos and "alice" not in mqtt.owned, 5,
+                                     "a retained empty skeleton retires the performer")
+            lines = [r.getMessage() for r in caplog.records if "empty skeleton not retained" in r.getMessage()]
+            assert len(lines) == 1 and "stream-filter/alice/skeleton" in lines[0], lines
+        finally:
+            peer.stop()
+
+
 async def test_broker_restart_reconnects_and_resumes() -> None:
     frames, _, fps = prepare(str(MOCAP / "cmu_02_04_jump_balance.bvh"))
     with Broker() as broker:
@@ -471,7 +507,6 @@ async def test_a_real_inbound_overflow_is_counted_and_logged_once(monkeypatch: p
                                                                   caplog: pytest.LogCaptureFixture) -> None:
     """A relay that falls behind a real broker: aiomqtt's inbound queue fills and it warns once per dropped
     message; the link counts every drop and lets one line through (the filter below, on the real thing)."""
-    import logging
 
     import protocols.mqtt.adapter as adapter
 

@@ -212,8 +212,9 @@ class MqttBridge:
     async def run(self) -> None:
         """Both connections, the clock and rebalancing, until cancelled (or :meth:`goodbye`); their
         teardowns run at once, bounded (CLOSE_S)."""
-        for topic in (self.topics.all_skeletons, self.topics.all_configs):
-            await self.link.subscribe(topic)
+        # skeletons with their retain flag as published: only a retained empty message retires a performer
+        await self.link.subscribe(self.topics.all_skeletons, retain_as_published=True)
+        await self.link.subscribe(self.topics.all_configs)
         await self.control.subscribe(self.topics.all_nodes)
         await self.control.subscribe(self.topics.all_heartbeats, retain_as_published=True)  # retained: ignored
         consumers = {asyncio.create_task(self._consume(self.link), name="mqtt-frames"),
@@ -254,7 +255,7 @@ class MqttBridge:
         if kind == "raw":
             self.inputs.raw(who, payload)
         elif kind == "skeleton":
-            self.inputs.skeleton(who, payload)
+            self.inputs.skeleton(who, payload, retained)
             self.subs.kick()
         elif kind == "config":
             await self.inputs.config(who, payload)
@@ -316,4 +317,4 @@ class MqttBridge:
                 "dropped_inbound": st.dropped_inbound, "publish_failed": st.publish_failed,
                 "suppressed": self.suppressed, "connects": st.connects, "disconnects": st.disconnects,
                 "connect_failures": st.connect_failures, "last_error": st.last_error,
-                "malformed": self.inputs.malformed}
+                "malformed": self.inputs.malformed, "skeleton_ignored": self.inputs.skeleton_ignored}

@@ -1,7 +1,11 @@
 """What the MQTT bridge takes in for performers: their retained skeletons (discovery), their raw frames
 (into the hub, for the performers this node owns) and their retained live config.
 
-Performers are discovered from their retained ``skeleton`` topic; a frame is decoded against the layout
+Performers are discovered from their retained ``skeleton`` topic, and retired only by a *retained* empty
+message there — what clears the broker's copy (the bridge subscribes with retain-as-published, so that a
+live clear keeps its flag). A non-retained empty message clears nothing on the broker, so it clears
+nothing here either: anyone allowed to publish a skeleton could otherwise stop a performer whose source
+still streams; it is counted (``skeleton_ignored``) and logged, rate-limited. A frame is decoded against the layout
 of that skeleton, ordered by its ``seq`` (:class:`~stream_filter.epoch.Order`), and handed to the hub. A
 config message is validated whole, applied, and answered on ``config/status``.
 """
@@ -49,10 +53,18 @@ class PerformerInputs:
         self.layouts: dict[str, tuple[Layout, bool]] = {}  # pid -> (layout, layout changed since last frame)
         self.order: dict[str, Order] = {}  # the seq order of each owned performer's raw stream
         self.malformed = 0
+        self.skeleton_ignored = 0  # empty skeleton messages that were not retained: no clear, ignored
         self.published_skeletons: set[str] = set()  # performers this node announces (from other sources)
 
-    def skeleton(self, pid: str, payload: bytes) -> None:
+    def skeleton(self, pid: str, payload: bytes, retained: bool) -> None:
+        """A message on ``pid``'s skeleton topic; ``retained``: its retain flag as published."""
         if not payload:
+            if not retained:  # not a clear: the broker still holds the skeleton, and so do we
+                self.skeleton_ignored += 1
+                self.log.warn(f"mqtt {self.topics.skeleton(pid)}", "empty skeleton not retained",
+                              "ignored: only a retained empty message retires a performer (it clears the "
+                              "broker's skeleton too)")
+                return
             if self.hellos.pop(pid, None) is not None:  # retained message cleared: the performer is retired
                 self.hellos_version += 1
             return
