@@ -1,19 +1,58 @@
 """Ownership — which member processes and emits which performer — pure: no I/O, every time passed in.
 
-Each performer is owned by one member, the rendezvous (highest-random-weight) hash winner, so that every
-node computes the same owner from the same membership.
+**The assignment** (:func:`assign`) is a pure function of the sets of members and performers, so nodes
+that agree on those agree on every owner, whatever order they heard of them in. It is rendezvous
+(highest-random-weight) hashing with a capacity — bounded-load consistent hashing: the performers, taken
+in the order of their own hash, each go to the highest-ranked member of *their* ranking that still has
+room, the room being ⌈N/M⌉. Plain rendezvous hashing gave three nodes 6, 2 and 0 of eight performers;
+this gives 3, 3 and 2, and never more than ⌈N/M⌉ (the promise is ⌈N/M⌉ + 1). A join or a leave moves
+little more than it must: a performer keeps its node unless that node is gone, a higher-ranked node
+appeared with room, or the capacity pushed it out — on random sets about 1.2× the share a new node
+takes (``tests/test_ownership.py``). A tighter or looser capacity trades balance for movement: with
+⌈N/M⌉ + 1 fewer performers move, but one node of three can be left idle.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections.abc import Iterable
 
-__all__ = ["rendezvous_owner", "Ownership"]
+__all__ = ["rendezvous_owner", "ranking", "assign", "capacity", "Ownership"]
 
 
+@functools.lru_cache(maxsize=65536)
 def _score(node: str, pid: str) -> int:
     return int.from_bytes(hashlib.blake2b(f"{node}\x00{pid}".encode(), digest_size=8).digest(), "big")
+
+
+def ranking(pid: str, nodes: Iterable[str]) -> list[str]:
+    """``nodes`` in ``pid``'s order of preference: the highest hash of (node, performer) first."""
+    return sorted(nodes, key=lambda n: (_score(n, pid), n), reverse=True)
+
+
+def capacity(n_performers: int, n_nodes: int) -> int:
+    """The most performers :func:`assign` gives one node: ⌈N/M⌉."""
+    return -(-n_performers // n_nodes) if n_nodes else 0
+
+
+def assign(performers: Iterable[str], nodes: Iterable[str]) -> dict[str, str]:
+    """Every performer's owner among ``nodes``: rendezvous hashing with a capacity (the module docstring).
+    The same sets give the same answer, in any order."""
+    members = sorted(set(nodes))
+    if not members:
+        return {}
+    order = sorted(set(performers), key=lambda p: (_score("", p), p))
+    room = capacity(len(order), len(members))
+    load = dict.fromkeys(members, 0)
+    out: dict[str, str] = {}
+    for pid in order:
+        for n in ranking(pid, members):
+            if load[n] < room:
+                out[pid] = n
+                load[n] += 1
+                break
+    return out
 
 
 def rendezvous_owner(pid: str, nodes: Iterable[str]) -> str | None:
@@ -42,5 +81,5 @@ class Ownership:
         key = (online, version)
         if key != self._key:
             self._key = key
-            self._want = {p for p in performers if rendezvous_owner(p, online) == self.node}
+            self._want = {p for p, n in assign(performers, online).items() if n == self.node}
         return set(self._want)

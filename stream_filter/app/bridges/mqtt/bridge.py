@@ -22,8 +22,8 @@ share again like a new node. Membership travels on a connection of its own, so t
 queue up behind a flood still hears its peers and itself on time — overload is not death.
 
 **Ownership.** Performers are discovered from their retained ``skeleton`` topic (:mod:`.inputs`). Each
-is *owned* by one member, the rendezvous (highest-random-weight) hash winner
-(:mod:`stream_filter.ownership`), and only its owner subscribes to ``<prefix>/<performer>/raw``
+is *owned* by one member, by rendezvous hashing with a capacity of ⌈N/M⌉
+(:func:`stream_filter.ownership.assign`), and only its owner subscribes to ``<prefix>/<performer>/raw``
 (:mod:`.subscriptions`): all frames of a performer reach one instance, in order, which stateful
 look-ahead filters need (a shared subscription deals consecutive frames to different instances). A node
 that joins (or comes back) takes its share only after ``settle_s`` *and* after every node whose status
@@ -56,7 +56,7 @@ from stream_filter.errors import ConfigError
 from stream_filter.hub import Hub
 from stream_filter.logs import RateLimitedLog
 from stream_filter.membership import Membership
-from stream_filter.ownership import Ownership, rendezvous_owner
+from stream_filter.ownership import Ownership, assign, rendezvous_owner
 from stream_filter.performer import Performer
 from stream_filter.pose import Frame
 
@@ -143,7 +143,11 @@ class MqttBridge:
         return self.nodes.online_nodes(self.clock() if now is None else now)
 
     def owner(self, pid: str) -> str | None:
-        return rendezvous_owner(pid, self.online_nodes())
+        """The member that owns ``pid`` (one not discovered yet: the one it would prefer)."""
+        online = self.online_nodes()
+        if pid not in self.inputs.hellos:
+            return rendezvous_owner(pid, online)
+        return assign(self.inputs.hellos, online).get(pid)
 
     def _accepts(self, pid: str, now: float) -> bool:
         return pid in self.ownership.owned and self.nodes.check_live(now)
