@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 __all__ = ["NodeInfo", "Membership", "Liveness", "Echo", "OWN_BEATS"]
 
@@ -36,6 +37,8 @@ class NodeInfo:
     candidate: bool = True  # it takes its share of performers (its last heartbeat said so)
     state: str = ""  # its retained status: "online", "offline", or "" (none seen)
     seen_at: float = -math.inf  # its last message of any kind
+    #: what its last heartbeat said it emits: performer -> the first source frame (stream_filter.ownership)
+    claims: Mapping[str, int] = field(default_factory=dict)
 
 
 class Membership:
@@ -68,15 +71,21 @@ class Membership:
         info.seen_at = now
         return info
 
-    def beat(self, node: str, session: str, now: float, candidate: bool = True) -> bool | None:
-        """A heartbeat arrived: whether the owners may have changed — the node just became a member, or
-        its candidacy flipped (``None``: refused, the table is full)."""
+    def beat(self, node: str, session: str, now: float, candidate: bool = True,
+             claims: Mapping[str, int] | None = None) -> bool | None:
+        """A heartbeat arrived: whether the owners may have changed — the node just became a member, its
+        candidacy flipped, or what it claims to emit changed (``None``: refused, the table is full)."""
         info = self._entry(node, now)
         if info is None:
             return None
-        changed = not self.fresh(info, now) or info.candidate != candidate
-        info.beat_at, info.session, info.candidate = now, session, candidate
+        claims = claims or {}
+        changed = not self.fresh(info, now) or info.candidate != candidate or info.claims != claims
+        info.beat_at, info.session, info.candidate, info.claims = now, session, candidate, claims
         return changed
+
+    def claimed(self, now: float) -> dict[str, Mapping[str, int]]:
+        """What each member says it emits (its latest heartbeat's claims)."""
+        return {n: i.claims for n, i in self.nodes.items() if self.fresh(i, now)}
 
     def status(self, node: str, state: str, session: str, now: float) -> str:
         """A status arrived: ``"left"`` when it ended a membership, ``"mismatch"`` when it said offline for

@@ -425,11 +425,13 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
             for pid, (frames, _, fps) in takes.items():
                 peer.publish(f"stream-filter/{pid}/skeleton", encode_hello(pid, frames.layout.skeleton, fps),
                              retain=True, qos=1)
-            def owned_now() -> set[str]:  # what the nodes' latest statuses say they own
+            def spread() -> bool:  # the nodes' latest statuses: every performer owned once, every node a share
                 latest = {json.loads(p)["node"]: json.loads(p) for t, p, *_ in peer.on("/status")}
-                return {pid for st in latest.values() if st["state"] == "online" for pid in st["performers"]}
+                shares = [st["performers"] for st in latest.values() if st["state"] == "online"]
+                owned = [pid for share in shares for pid in share]
+                return sorted(owned) == sorted(takes) and len(shares) == 3 and all(shares)
 
-            await eventually(lambda: owned_now() == set(takes), 10, "every performer owned")
+            await eventually(spread, 15, "every performer owned by one node, each node a share")
             start = time.monotonic()
             phase1 = 360  # 3 s at 120 Hz
 
@@ -604,11 +606,18 @@ def test_heartbeat_payloads_round_trip_and_bad_ones_raise_decode_errors() -> Non
 
     hb = parse_heartbeat(heartbeat_payload("a", "f00d.3", 7, 12.5, candidate=False))
     assert (hb.node, hb.session, hb.seq, hb.t, hb.candidate) == ("a", "f00d.3", 7, 12.5, False)
+    assert hb.claims == {}
+    claims = {"p": -1, "q": 120}
+    assert parse_heartbeat(heartbeat_payload("a", "s.1", 1, 0.0, claims=claims)).claims == claims
     assert parse_status(status_payload("a", "offline", session="f00d.3"))["session"] == "f00d.3"
     assert Topics("p").parse("p/nodes/a/heartbeat") == ("node:a", "heartbeat")
     for bad in (b"", b"[]", b'{"v": 1}', b'{"v": 1, "node": "a", "session": "", "seq": 1, "t": 0}',
                 b'{"v": 1, "node": "a", "session": "s", "seq": -1, "t": 0}',
                 b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": "now"}',
-                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "candidate": 1}'):
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "candidate": 1}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": []}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": {"p": -2}}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": {"p": 1.5}}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": {"a/b": 1}}'):
         with pytest.raises(DecodeError):
             parse_heartbeat(bad)

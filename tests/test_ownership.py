@@ -1,17 +1,21 @@
 """Ownership, pure (stream_filter/ownership.py): the bounded-load assignment — complete, within its
 capacity, a function of the sets alone (every node computes the same), and moving little when a node
-joins or leaves."""
+joins or leaves — and the make-before-break hand-over, step by step and in a simulated cluster of nodes
+that join, leave (a Last Will), freeze and resume while every performer streams: every performer ends
+with exactly one owner once the members agree, no node holds more than ⌈N/M⌉ + 1, no frame goes out
+twice, and frames are lost only to a death, never to a planned move."""
 
 from __future__ import annotations
 
 import math
 import random
-from collections import Counter
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stream_filter.ownership import assign, capacity, ranking, rendezvous_owner
+from stream_filter.ownership import ALL, Ownership, Phase, assign, capacity, ranking, rendezvous_owner
 
 NODES = st.sets(st.text("abcdefghij", min_size=1, max_size=3), min_size=1, max_size=9)
 PERFORMERS = st.sets(st.text("pqrstuvwxyz0123", min_size=1, max_size=4), max_size=40)
@@ -82,3 +86,204 @@ def test_with_room_to_spare_each_performer_gets_its_first_choice() -> None:
     if max(firsts.values()) == 1:  # no two want the same node: each has its first choice
         assert all(got[p] == ranking(p, nodes)[0] for p in pids)
     assert assign(set(), nodes) == {} and assign(pids, set()) == {}
+
+
+# -- one node's hand-overs, step by step ----------------------------------------------------------------
+#: a performer that a alone owns, and that goes to b once b is a member too
+P = next(p for p in (f"p{i}" for i in range(50)) if assign({p}, {"a", "b"})[p] == "b")
+
+
+def test_a_hand_over_is_warm_up_claim_then_the_switch_at_the_claimed_frame() -> None:
+    old, new = Ownership("a", warm_s=0.1, margin_s=0.05), Ownership("b", warm_s=0.1, margin_s=0.05)
+    old.update({"a"}, {P}, {}, 0.0)
+    assert old.holds[P].phase is Phase.ACTIVE and old.claims() == {P: ALL}  # nobody else had it
+    # b joins: the assignment moves p to b, which warms while a still emits
+    for own in (old, new):
+        own.update({"a", "b"}, {P}, {"a": old.claims()} if own is new else {}, 1.0)
+    assert new.target(P) == "b"
+    assert new.holds[P].phase is Phase.WARMING and new.claims() == {}
+    assert old.holds[P].phase is Phase.RELEASING and old.may_emit(P, 99, 1.0)
+    seq = 100
+    while new.holds[P].phase is Phase.WARMING:  # 100 fps of output at b, nothing emitted
+        t = 1.0 + (seq - 100) / 100
+        assert not new.may_emit(P, seq, t)
+        new.progress(P, seq, t)
+        seq += 1
+    assert seq - 100 >= 10  # warm_s of frames
+    s = new.claims()[P]
+    assert s == seq - 1 + 1 + 5  # its latest, plus margin_s (0.05 s) of frames
+    old.update({"a", "b"}, {P}, {"b": new.claims()}, 1.12)
+    assert [old.may_emit(P, q, 1.13) for q in (s - 2, s - 1, s, s + 1)] == [True, True, False, False]
+    assert [new.may_emit(P, q, 1.13) for q in (s - 2, s - 1, s, s + 1)] == [False, False, True, True]
+    assert not old.may_emit(P, s - 1, 1.12 + 0.05 + 0.06)  # its backlog is late after margin + slack
+    old.update({"a", "b"}, {P}, {"b": new.claims()}, 1.3)
+    assert P not in old.holds and old.claims() == {}
+
+
+def test_a_releasing_node_stops_at_the_deadline_and_a_warming_one_takes_over_when_nobody_claims() -> None:
+    own = Ownership("a", handover_s=2.0)
+    own.update({"a"}, {P}, {}, 0.0)
+    own.update({"a", "b"}, {P}, {}, 1.0)
+    assert own.holds[P].phase is Phase.RELEASING and own.may_emit(P, 5, 2.9)
+    own.update({"a", "b"}, {P}, {}, 3.0)
+    assert P not in own.holds  # the new owner never said it took over: at most handover_s
+    # the other side: warming while a claims it, active at once when a stops claiming it
+    new = Ownership("b")
+    new.update({"a", "b"}, {P}, {"a": {P: ALL}}, 0.0)
+    assert new.holds[P].phase is Phase.WARMING and not new.may_emit(P, 0, 0.0)
+    new.update({"a", "b"}, {P}, {"a": {}}, 0.5)
+    assert new.holds[P].phase is Phase.ACTIVE and new.may_emit(P, 0, 0.5)
+
+
+def test_a_node_that_is_no_longer_a_member_drops_everything_and_emits_nothing() -> None:
+    own = Ownership("a")
+    own.update({"a"}, {"p", "q"}, {}, 0.0)
+    assert own.active() == {"p", "q"}
+    assert own.drop_all() == 2 and own.holds == {} and not own.may_emit("p", 1, 0.1)
+
+
+# -- a simulated cluster ---------------------------------------------------------------------------------
+FPS = 100  # frames per second: one step of the simulation is one frame
+LOOKAHEAD = 5  # frames: a pipeline emits frame i once frame i + 5 has arrived
+CLAIM_DELAY = 2  # steps a heartbeat (and the claims it carries) takes to reach the others
+SUB_DELAY = 1  # steps from wanting a performer to its first frame
+TIMEOUT = 80  # steps after its last heartbeat that a frozen node is counted out
+SETTLE = 50  # steps a node listens after it (re)joins, before its heartbeats say it takes its share
+
+
+@dataclass
+class Node:
+    name: str
+    own: Ownership
+    joined: int  # the step from which everyone (itself included) counts it: SETTLE after it (re)started
+    frozen: int | None = None  # since when (None: running)
+    subscribed: dict[str, int] = field(default_factory=dict)  # performer -> first frame it gets
+    claims: dict[int, dict[str, int]] = field(default_factory=dict)  # step -> what its heartbeat said
+
+
+def _new(name: str, step: int) -> Node:
+    return Node(name, Ownership(name), step + SETTLE)
+
+
+EVENTS = st.lists(st.tuples(st.integers(0, 600), st.sampled_from(["join", "leave", "freeze"]), st.integers(0, 4),
+                            st.integers(20, 300)), max_size=6)
+
+
+@dataclass
+class Run:
+    """What a simulated run did: the frames each performer's owners emitted, the deaths, the end."""
+
+    emitted: dict[str, list[tuple[int, str]]]  # performer -> (frame, node), in order
+    windows: list[tuple[int, int]]  # frames a death may lose: (first, last)
+    twice: list[tuple[str, int, int]]  # frames two nodes may both emit: (performer, first, last)
+    nodes: dict[str, Node]
+    gone: set[str]
+    members: set[str]
+
+
+def simulate(first: int, pids: list[str], events: list[tuple[int, str, int, int]]) -> Run:
+    """Run ``first`` nodes and then ``events`` — (step, join|leave|freeze, node, freeze length) — over
+    every performer streaming at FPS, each node seeing the others' claims CLAIM_DELAY steps late."""
+    nodes: dict[str, Node] = {f"n{i}": _new(f"n{i}", 0) for i in range(first)}
+    gone: set[str] = set()
+    plan: dict[int, list[tuple[str, str, int]]] = defaultdict(list)
+    for at, kind, who, length in events:
+        plan[at].append((kind, f"n{who}", length))
+    resume: dict[int, list[str]] = defaultdict(list)
+    deaths: list[tuple[int, str]] = []  # (step, how): a node stopped emitting without a hand-over
+    serving: list[bool] = []  # by step: whether any member is running
+    emitted: dict[str, list[tuple[int, str]]] = defaultdict(list)
+    races: list[tuple[int, str]] = []  # (step, performer) a node took a performer nobody claimed
+    end = max((at + length for at, _, _, length in events), default=0) + 600
+
+    def counted(step: int) -> set[str]:
+        """The nodes every running node counts as members at ``step``."""
+        return {n.name for n in nodes.values() if n.name not in gone and step >= n.joined
+                and (n.frozen is None or step - n.frozen < TIMEOUT)}
+
+    for step in range(end):
+        now = step / FPS
+        for kind, name, length in plan.get(step, []):
+            node = nodes.get(name)
+            if kind == "join":
+                if node is None or name in gone:
+                    nodes[name] = _new(name, step)  # a new node, or a restarted one (a new process)
+                    gone.discard(name)
+            elif node is not None and name not in gone and node.frozen is None:
+                deaths.append((step, kind))
+                if kind == "leave":  # killed: its Last Will ends its membership at once
+                    gone.add(name)
+                else:
+                    node.frozen = step
+                    resume[step + length].append(name)
+        for name in resume.get(step, []):
+            node = nodes[name]
+            if name not in gone and node.frozen is not None:
+                node.frozen = None
+                node.own.drop_all()  # it notices its clock jumped before it handles anything
+                node.subscribed.clear()
+                node.joined = step + SETTLE  # and takes its share again like a new node
+        members = counted(step)
+        serving.append(any(nodes[m].frozen is None for m in members))
+        for node in nodes.values():
+            if node.name in gone or node.frozen is not None:
+                node.claims[step] = node.claims.get(step - 1, {})  # its last word stands
+                continue
+            if node.name not in members:
+                continue  # listening: not a member yet
+            view = set(members)
+            heard = {m: nodes[m].claims.get(step - CLAIM_DELAY, {}) for m in view if m != node.name}
+            before = node.own.takeovers
+            held = {p for p, h in node.own.holds.items() if h.phase is not Phase.WARMING}
+            node.own.update(view, pids, heard, now)
+            if node.own.takeovers != before:  # taken from nobody: another may have done so a moment ago
+                races.extend((step, p) for p, h in node.own.holds.items()
+                             if p not in held and h.phase is Phase.ACTIVE and h.since == ALL)
+            wanted = node.own.wanted()
+            node.subscribed = {p: s for p, s in node.subscribed.items() if p in wanted}
+            for p in wanted - set(node.subscribed):
+                node.subscribed[p] = step + SUB_DELAY
+            for p, first_frame in node.subscribed.items():
+                out = step - LOOKAHEAD
+                if out >= first_frame:
+                    ok = node.own.may_emit(p, out, now)
+                    node.own.progress(p, out, now)
+                    if ok:
+                        emitted[p].append((out, node.name))
+            node.claims[step] = node.own.claims()
+    # a death loses what the dead node held until another node takes over: once the others count it
+    # out (TIMEOUT after a freeze, at once after a Last Will) and a member runs, which then subscribes
+    windows = []
+    for d, kind in deaths:
+        e = d + (TIMEOUT if kind == "freeze" else 0)
+        while e < end and not serving[e]:
+            e += 1
+        windows.append((d - LOOKAHEAD - 1, e + CLAIM_DELAY + SUB_DELAY + LOOKAHEAD + 1))
+    # a performer taken from nobody goes out twice until the claims cross: the heartbeat's delay, plus
+    # the new owner's subscription and look-ahead before its first frame says where it took over
+    twice = [(p, t - LOOKAHEAD - 1, t + CLAIM_DELAY + SUB_DELAY + 1) for t, p in races]
+    return Run(emitted, windows, twice, nodes, gone, counted(end))
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(1, 3), st.integers(1, 12), EVENTS)
+def test_a_simulated_cluster_hands_over_without_duplicates_and_loses_frames_only_to_deaths(
+        first: int, n_performers: int, events: list[tuple[int, str, int, int]]) -> None:
+    pids = [f"p{i}" for i in range(n_performers)]
+    run = simulate(first, pids, events)
+    for p in pids:  # every frame out once — but where two nodes took it from nobody at once
+        twice = sorted(s for s, c in Counter(s for s, _ in run.emitted[p]).items() if c > 1)
+        assert all(any(q == p and a <= s <= b for q, a, b in run.twice) for s in twice), (p, twice[:10], run.twice)
+    for p in pids:  # frames lost only right after a death
+        got = sorted(s for s, _ in run.emitted[p])
+        missing = sorted(set(range(got[0], got[-1] + 1)) - set(got)) if got else []
+        assert all(any(a <= s <= b for a, b in run.windows) for s in missing), (p, missing[:20], run.windows)
+    # once the members agree: one owner each, active, and a bounded share
+    alive = [n for n in run.nodes.values() if n.name not in run.gone and n.frozen is None]
+    if alive:
+        owners = {p: [n.name for n in alive if p in n.own.holds] for p in pids}
+        assert all(len(o) == 1 for o in owners.values()), owners
+        assert all(run.nodes[o[0]].own.holds[p].phase is Phase.ACTIVE for p, o in owners.items())
+        load = Counter(o[0] for o in owners.values())
+        assert max(load.values()) <= math.ceil(len(pids) / len(run.members)) + 1, (load, run.members)
+        assert set(load) <= run.members

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
 from typing import Any, Final
 
 import orjson
@@ -120,23 +120,31 @@ def parse_status(payload: bytes) -> dict[str, Any]:
     return msg
 
 
+#: the most claims one heartbeat may carry (a node never owns more than its share of the performers)
+MAX_CLAIMS = 4096
+
+
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
     """One heartbeat: the node, its connection's ``session``, a sequence number, the sender's own
-    monotonic clock ``t`` (meaningful to the sender only: it is how a node recognises its own echo), and
+    monotonic clock ``t`` (meaningful to the sender only: it is how a node recognises its own echo),
     ``candidate``: whether the node takes its share of performers now (it takes raw input, and its own
-    heartbeats come back to it). A node that is not a candidate is alive but owns nothing."""
+    heartbeats come back to it) — a node that is not a candidate is alive but owns nothing — and
+    ``claims``: the performers it emits now, each with the first source frame it emits (-1: every frame),
+    which is how a hand-over is made before it is broken (:mod:`stream_filter.ownership`)."""
 
     node: str
     session: str
     seq: int
     t: float
     candidate: bool = True
+    claims: Mapping[str, int] = field(default_factory=dict)
 
 
-def heartbeat_payload(node: str, session: str, seq: int, t: float, candidate: bool = True) -> bytes:
+def heartbeat_payload(node: str, session: str, seq: int, t: float, candidate: bool = True,
+                      claims: Mapping[str, int] | None = None) -> bytes:
     return orjson.dumps({"v": 1, "node": node, "session": session, "seq": seq, "t": round(t, 6),
-                         "candidate": bool(candidate)})
+                         "candidate": bool(candidate), "claims": dict(claims or {})})
 
 
 def parse_heartbeat(payload: bytes) -> Heartbeat:
@@ -156,4 +164,10 @@ def parse_heartbeat(payload: bytes) -> Heartbeat:
     candidate = msg.get("candidate", True)
     if not isinstance(candidate, bool):
         raise DecodeError("heartbeat candidate must be true or false", 0)
-    return Heartbeat(node, session, seq, float(t), candidate)
+    claims = msg.get("claims", {})
+    if not isinstance(claims, dict) or len(claims) > MAX_CLAIMS:
+        raise DecodeError(f"heartbeat claims must be an object of at most {MAX_CLAIMS} performers", 0)
+    for pid, since in claims.items():
+        if not valid_level(pid) or not isinstance(since, int) or isinstance(since, bool) or since < -1:
+            raise DecodeError("heartbeat claims map performer ids to a frame number (-1 or more)", 0)
+    return Heartbeat(node, session, seq, float(t), candidate, claims)

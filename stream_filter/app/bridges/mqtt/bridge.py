@@ -100,7 +100,11 @@ class MqttBridge:
         self.topics = Topics(settings["prefix"])
         host, port = settings["broker"]
         user, password, tls = settings.get("username") or None, settings.get("password") or None, _tls(settings)
-        self.ownership = Ownership(self.node)
+        # a hand-over waits this long for the new owner's claim: it settles, hears everyone, then warms
+        handover_s = float(settings["settle_s"]) + 2 * float(settings.get("heartbeat_s", 0.5)) + 2.0
+        self.ownership = Ownership(self.node, handover_s=handover_s)
+        self._claims_sent = self.ownership.claims_version
+        self._wanted_seen = self.ownership.wanted_version
         # two connections: frames (which may queue up behind a flood) and membership (which must not)
         self.link = MqttLink(host, port, f"stream-filter-{self.node}", keepalive=settings["keepalive"],
                              max_queue=settings["max_queue"], username=user, password=password, tls=tls,
@@ -110,14 +114,15 @@ class MqttBridge:
                                 password=password, tls=tls, label="membership", warn=log)
         self.subs = RawSubscriptions(self.link, self.topics, self._rebalance, bool(settings["input"]))
         self.nodes = NodeChannel(self.node, self.topics, settings, self.control, log, clock,
-                                 hub.config.chain.total_lookahead_ms(), lambda: self.ownership.owned, self._give_up,
-                                 self.subs.kick)
+                                 hub.config.chain.total_lookahead_ms(), lambda: self.owned, self._give_up,
+                                 self._changed, self.ownership.claims)
         self.inputs = PerformerInputs(hub, self.controller, self.node, self.topics, self.link, log, clock,
                                       self._accepts, self.owner)
         self.link.on_connect.append(self._announce)
         self.control.on_connect.append(self.nodes.announce)
         self.props = publish_properties(settings["expiry_s"], {"node": self.node})
-        self.suppressed = 0  # styled frames not published: the performer is no longer this node's
+        self.suppressed = 0  # styled frames not published: the performer is not (or no longer) this node's
+        self._status_said: set[str] = set()
         self._closing = False
 
     # -- membership and ownership ---------------------------------------------------------------------
@@ -130,7 +135,9 @@ class MqttBridge:
 
     @property
     def owned(self) -> set[str]:
-        return self.ownership.owned
+        """The performers this node owns and emits now, their raw topics subscribed (warming ones not yet,
+        releasing ones no more)."""
+        return self.ownership.active() & self.subs.subscribed
 
     @property
     def session(self) -> str:
@@ -150,21 +157,44 @@ class MqttBridge:
         return assign(self.inputs.hellos, online).get(pid)
 
     def _accepts(self, pid: str, now: float) -> bool:
-        return pid in self.ownership.owned and self.nodes.check_live(now)
+        """Raw frames of ``pid`` go into the pipeline while this node holds it: warming, active or releasing."""
+        return pid in self.ownership.holds and self.nodes.check_live(now)
 
     def _give_up(self) -> int:
-        """This node lapsed: everything it owns goes, and the frames queued for them (stale, and no
+        """This node lapsed: everything it holds goes, and the frames queued for them (stale, and no
         longer ours to send)."""
-        n = len(self.ownership.owned)
-        self.ownership.owned = set()
+        n = self.ownership.drop_all()
         self.link.drop_queued()
+        self._follow(self.clock())
         return n
 
-    def _want(self, now: float) -> set[str]:
-        if not self.settings["input"] or not self.nodes.settled(now):
-            return set()
-        return self.ownership.want(self.inputs.hellos, self.inputs.hellos_version,
-                                   frozenset(self.nodes.online_nodes(now)))
+    def _changed(self) -> None:
+        """The members, their claims or the performers changed: follow ownership now, and rebalance."""
+        self._follow(self.clock())
+        self.subs.kick()
+
+    def _follow(self, now: float) -> None:
+        """Feed ownership what this node knows now: the members it counts (itself once it has settled),
+        the performers, the others' claims; then say what changed — a heartbeat at once for new claims, a
+        rebalance for new subscriptions."""
+        own = self.ownership
+        if self.settings["input"] and self.nodes.self_live(now):
+            members = self.nodes.online_nodes(now)
+            if not self.nodes.settled(now):
+                members.discard(self.node)
+            own.update(members, self.inputs.hellos.keys(), self.members.claimed(now), now)
+        elif own.holds:
+            own.drop_all()
+        self._announce_changes(now)
+
+    def _announce_changes(self, now: float) -> None:
+        own = self.ownership
+        if own.claims_version != self._claims_sent:
+            self._claims_sent = own.claims_version
+            self.nodes.beat_now(now)
+        if own.wanted_version != self._wanted_seen:
+            self._wanted_seen = own.wanted_version
+            self.subs.kick()
 
     def _announce(self) -> list[tuple[str, bytes, bool]]:
         """On every (re)connect of the frames connection: the skeletons of the performers we emit that
@@ -188,14 +218,13 @@ class MqttBridge:
         await self.subs.rebalance()
 
     async def _rebalance(self) -> None:
-        own = self.ownership
-        before = set(own.owned)
-        want = self._want(self.clock())
-        own.owned &= want  # dropped at once: frames still on their way for them are ignored
+        """Subscribe to the raw topics of the performers this node holds, drop the others; the retained
+        status names what it emits whenever that changed."""
+        want = self.ownership.wanted() if self.settings["input"] else set()
         await self.subs.sync(want, lambda pid: self.inputs.order.pop(pid, None))
-        # membership may have moved (or this node lapsed) while the broker answered
-        own.owned = want & self.subs.subscribed & self._want(self.clock())
-        if own.owned != before:
+        active = self.owned
+        if active != self._status_said:
+            self._status_said = active
             await self.control.publish_now(self.topics.node_status(self.node), self.nodes.status())
 
     # -- the clock ------------------------------------------------------------------------------------------
@@ -210,6 +239,7 @@ class MqttBridge:
         """The clock's work, never waiting: notice a stall, send the heartbeat that is due, follow
         membership, and kick a rebalance."""
         self.nodes.tick(now, self.link.connected)
+        self._follow(now)
         self.subs.kick()
 
     # -- incoming ------------------------------------------------------------------------------------------
@@ -259,8 +289,10 @@ class MqttBridge:
         if kind == "raw":
             self.inputs.raw(who, payload)
         elif kind == "skeleton":
+            before = self.inputs.hellos_version
             self.inputs.skeleton(who, payload, retained)
-            self.subs.kick()
+            if self.inputs.hellos_version != before:
+                self._changed()
         elif kind == "config":
             await self.inputs.config(who, payload)
 
@@ -273,15 +305,28 @@ class MqttBridge:
     def frames(self, performer: Performer, frames: list[Frame], seqs: list[int]) -> None:
         if not self.settings["output"] or not frames or not valid_level(performer.pid):
             return
-        if performer.source == "mqtt" and (performer.pid not in self.ownership.owned
-                                           or not self.nodes.check_live(self.clock())):
-            self.suppressed += len(frames)  # given up (its look-ahead flushing) or lapsed: another node emits it
-            return
         topic = self.topics.styled(performer.pid)
         fmt = self.settings["format"]
+        qos = self.settings["qos"]
+        if performer.source != "mqtt":
+            for f, seq in zip(frames, seqs, strict=True):
+                payload = encode_frame(fmt, performer.pid, seq, f)
+                self.link.publish_nowait(topic, payload, qos=qos, properties=self.props)
+            return
+        # ownership is asked for each frame as it goes out: a warming node emits nothing yet, a releasing
+        # one only frames before the new owner's first, and nothing of a performer it no longer holds
+        now = self.clock()
+        own = self.ownership
+        pid = performer.pid
+        live = self.nodes.check_live(now)
         for f, seq in zip(frames, seqs, strict=True):
-            payload = encode_frame(fmt, performer.pid, seq, f)
-            self.link.publish_nowait(topic, payload, qos=self.settings["qos"], properties=self.props)
+            ok = live and own.may_emit(pid, seq, now)
+            own.progress(pid, seq, now)
+            if ok:
+                self.link.publish_nowait(topic, encode_frame(fmt, pid, seq, f), qos=qos, properties=self.props)
+            else:
+                self.suppressed += 1
+        self._announce_changes(now)
 
     def gone(self, performer: Performer) -> None:
         pass
@@ -314,7 +359,9 @@ class MqttBridge:
         st = self.link.stats
         now = self.clock()
         return {"connected": self.link.connected, "nodes_connected": self.control.connected, "node": self.node,
-                "owned": sorted(self.ownership.owned),
+                "owned": sorted(self.owned),
+                "holds": {p: h.phase.value for p, h in sorted(self.ownership.holds.items())},
+                "handovers": self.ownership.handovers, "takeovers": self.ownership.takeovers,
                 "live": self.self_live(now), "nodes_online": sorted(self.online_nodes(now)),
                 "nodes_known": len(self.members.nodes), "published": st.published,
                 "dropped_offline": st.dropped_offline, "dropped_full": st.dropped_full,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import secrets
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from protocols.mqtt.adapter import MqttLink, publish_properties
@@ -31,12 +31,14 @@ FORGET_S = 60.0  # a node silent this long (and not a member) is forgotten
 class NodeChannel:
     """Heartbeats out and in, statuses, and this node's own membership.
 
-    ``owned()`` is what this node owns now (its status names it); ``give_up()`` drops all of it when this
-    node lapses and returns how many performers that was; ``kick()`` asks for a rebalance."""
+    ``owned()`` is what this node owns now (its status names it); ``claims()`` what its heartbeats say it
+    emits, from which frame; ``give_up()`` drops all of it when this node lapses and returns how many
+    performers that was; ``kick()`` says the members (or what they claim) changed: follow ownership."""
 
     def __init__(self, node: str, topics: Topics, settings: dict[str, Any], control: MqttLink,
                  log: RateLimitedLog, clock: Callable[[], float], lookahead_ms: float,
-                 owned: Callable[[], set[str]], give_up: Callable[[], int], kick: Callable[[], None]) -> None:
+                 owned: Callable[[], set[str]], give_up: Callable[[], int], kick: Callable[[], None],
+                 claims: Callable[[], Mapping[str, int]] = dict) -> None:
         self.node = node
         self.topics = topics
         self.settings = settings
@@ -47,6 +49,7 @@ class NodeChannel:
         self.owned = owned
         self.give_up = give_up
         self.kick = kick
+        self.claims = claims
         self.heartbeat_s = float(settings.get("heartbeat_s", 0.5))
         self.node_timeout = float(settings.get("node_timeout_s", 2.0))
         # a node counts itself out one heartbeat interval before the others would
@@ -153,10 +156,15 @@ class NodeChannel:
         if now >= self._next_tidy:
             self._tidy(now)
 
+    def beat_now(self, now: float) -> None:
+        """A heartbeat at once (what this node claims changed: the others must hear it now)."""
+        if self.control.connected:
+            self._beat(now)
+
     def _beat(self, now: float) -> None:
         candidate = bool(self.settings["input"]) and self.reachable(now)
         seq = self.liveness.sent(self.session, now)
-        payload = heartbeat_payload(self.node, self.session, seq, now, candidate=candidate)
+        payload = heartbeat_payload(self.node, self.session, seq, now, candidate=candidate, claims=self.claims())
         self.control.publish_urgent(self.topics.node_heartbeat(self.node), payload, self.beat_props)
         self._next_beat = max(self._next_beat + self.heartbeat_s, now + self.heartbeat_s / 2)
 
@@ -203,7 +211,7 @@ class NodeChannel:
             if node == self.node:
                 self._own_heartbeat(hb, now)
                 return
-            changed = self.members.beat(node, hb.session, now, hb.candidate)
+            changed = self.members.beat(node, hb.session, now, hb.candidate, hb.claims)
             if changed is None:
                 self.log.warn(f"mqtt {self.topics.prefix}/nodes", "node table full",
                               f"node {node!r} not counted: {self.members.max_nodes} live nodes already "
