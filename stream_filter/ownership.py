@@ -20,11 +20,13 @@ member still says it emits it (every heartbeat carries the node's *claims*: the 
 and from which frame), this node subscribes and **warms** its pipeline on the live frames without
 emitting. Once it has run ``warm_s`` of frames it is **active from frame S** — its latest output plus
 ``margin_s`` of frames — and says so in a heartbeat sent at once. The old owner, **releasing**, goes on
-emitting until it hears that claim, then emits only frames before S, for at most ``margin_s + slack_s``
-after hearing it (frames it still holds beyond that are a backlog: late, and no longer its to send), and
-stops. Both run the same frames, numbered by their source, so the switch at S loses nothing and
-duplicates nothing when both keep up; when the old owner lags, it stops anyway and loses only what it
-had not sent in time. Without a claim from the new owner the old one stops at ``handover_s``.
+emitting until it hears that claim, then emits only frames before S, and stops once its output has
+reached S − 1 — or ``release_s`` after hearing the claim, whichever comes first (frames it still holds
+beyond that are a backlog: late, and no longer its to send). Both run the same frames, numbered by their
+source, so the switch at S loses nothing and duplicates nothing — also when the old owner lags behind
+the new one (a busy host, a longer queue): it finishes the frames before S late rather than not at all.
+A time limit alone (``margin_s`` after the claim) would lose the frames a lagging old owner had not
+sent by then. Without a claim from the new owner the old one stops at ``handover_s``.
 
 **A performer nobody else claims is taken at once** — its owner died (its Last Will, or heartbeats that
 stopped), or it is new — and emitted from its first frame. A node that stops being a member drops
@@ -119,6 +121,8 @@ class Hold:
     last_at: float = 0.0
     #: frames this node still sends from before a take-back: (first, boundary, until when); see _superseded
     tail: tuple[int, int, float] | None = None
+    #: WARMING, and ACTIVE from a claimed frame: the members that emitted it when this node took it over
+    came_from: frozenset[str] = frozenset()
 
 
 class Ownership:
@@ -130,12 +134,12 @@ class Ownership:
     frame before it goes out. :attr:`claims_version` changes whenever :meth:`claims` does (say it in a
     heartbeat at once), :attr:`wanted_version` whenever :meth:`wanted` does (subscribe)."""
 
-    def __init__(self, node: str, *, warm_s: float = 0.25, margin_s: float = 0.2, slack_s: float = 0.06,
+    def __init__(self, node: str, *, warm_s: float = 0.25, margin_s: float = 0.2, release_s: float = 1.0,
                  handover_s: float = 3.0) -> None:
         self.node = node
         self.warm_s = warm_s
         self.margin_s = margin_s
-        self.slack_s = slack_s
+        self.release_s = release_s
         self.handover_s = handover_s
         self.holds: dict[str, Hold] = {}
         self.targets: dict[str, str] = {}  # the assignment of the last update
@@ -199,20 +203,25 @@ class Ownership:
         if target == self.node:
             if h is None:
                 if self._claimants(pid, claims):
-                    self._set(pid, Hold(Phase.WARMING, now))
+                    self._set(pid, Hold(Phase.WARMING, now, came_from=frozenset(self._claimants(pid, claims))))
                 else:
                     self._take(pid, now)
             elif h.phase is Phase.WARMING:
-                if not self._claimants(pid, claims):
+                claimants = self._claimants(pid, claims)
+                if not claimants:
                     self._take(pid, now)  # whoever emitted it stopped (or left): nobody to wait for
                 else:
+                    h.came_from = frozenset(claimants)
                     self._ready(pid, h, now)
+            elif h.since != ALL and h.came_from and not h.came_from & self.members:
+                # the old owner left before the switch (it died mid-hand-over): emit from now, not from S
+                self._set(pid, Hold(Phase.ACTIVE, now, since=ALL))
             elif (after := self._after(pid, h, claims) if h.boundary is None else h.boundary) is not None:
                 # another member took it over from a later frame (given back before the hand-over ended,
                 # or views disagreed for a moment): take it back the same way, warming first — while it
                 # sends what it still has before that frame, as a releasing node would
                 until = h.seen_at if h.boundary is not None else now
-                self._set(pid, Hold(Phase.WARMING, now, tail=(h.since, after, until + self.margin_s + self.slack_s)))
+                self._set(pid, Hold(Phase.WARMING, now, tail=(h.since, after, until + self.release_s)))
             elif h.phase is Phase.RELEASING:  # given back, and nobody took over: still ours
                 self._set(pid, Hold(Phase.ACTIVE, now, since=h.since))
             return
@@ -241,7 +250,11 @@ class Ownership:
         if h.phase is not Phase.WARMING:
             if h.since == ALL:  # taken from nobody: its first frame out is where it took over
                 self._set(pid, Hold(h.phase, h.at, h.to, seq, h.boundary, h.seen_at))
+            elif h.phase is Phase.RELEASING and h.boundary is not None and self._reached(seq, h.boundary):
+                self._drop(pid)  # every frame before the new owner's first is out: the hand-over is done
             return
+        if h.tail is not None and self._reached(seq, h.tail[1]):
+            h.tail = None  # what it still had to send before a take-back is out
         if h.first_seq is None or seq < h.first_seq:  # (a restart starts the warm-up again)
             h.first_seq, h.first_at = seq, now
         h.last_seq, h.last_at = seq, now
@@ -274,7 +287,12 @@ class Ownership:
             return True
         if h.boundary is None:
             return now < h.at + self.handover_s
-        return h.boundary - RESTART_BACK_FRAMES <= seq < h.boundary and now < h.seen_at + self.margin_s + self.slack_s
+        return h.boundary - RESTART_BACK_FRAMES <= seq < h.boundary and now < h.seen_at + self.release_s
+
+    @staticmethod
+    def _reached(seq: int, boundary: int) -> bool:
+        """Whether output frame ``seq`` is the last one before ``boundary`` or later (in this epoch)."""
+        return boundary - 1 <= seq < boundary + RESTART_BACK_FRAMES
 
     @staticmethod
     def _within(seq: int, since: int, boundary: int) -> bool:
@@ -295,7 +313,7 @@ class Ownership:
             return
         rate = (h.last_seq - h.first_seq) / span
         since = h.last_seq + 1 + math.ceil(self.margin_s * rate)
-        self._set(pid, Hold(Phase.ACTIVE, now, since=since))
+        self._set(pid, Hold(Phase.ACTIVE, now, since=since, came_from=h.came_from))
         self.handovers += 1
 
     def _take(self, pid: str, now: float) -> None:
@@ -306,7 +324,7 @@ class Ownership:
         if h.boundary is None:
             if now >= h.at + self.handover_s:
                 self._drop(pid)
-        elif now >= h.seen_at + self.margin_s + self.slack_s:
+        elif now >= h.seen_at + self.release_s:
             self._drop(pid)
 
     @staticmethod

@@ -115,9 +115,35 @@ def test_a_hand_over_is_warm_up_claim_then_the_switch_at_the_claimed_frame() -> 
     old.update({"a", "b"}, {P}, {"b": new.claims()}, 1.12)
     assert [old.may_emit(P, q, 1.13) for q in (s - 2, s - 1, s, s + 1)] == [True, True, False, False]
     assert [new.may_emit(P, q, 1.13) for q in (s - 2, s - 1, s, s + 1)] == [False, False, True, True]
-    assert not old.may_emit(P, s - 1, 1.12 + 0.05 + 0.06)  # its backlog is late after margin + slack
-    old.update({"a", "b"}, {P}, {"b": new.claims()}, 1.3)
+    assert not old.may_emit(P, s - 1, 1.12 + old.release_s)  # a backlog still held after release_s is late
+    old.update({"a", "b"}, {P}, {"b": new.claims()}, 1.12 + old.release_s)
     assert P not in old.holds and old.claims() == {}
+
+
+def test_a_lagging_old_owner_still_sends_every_frame_before_the_switch_then_stops() -> None:
+    """The old owner's output runs 0.4 s behind the new owner's (a busy host): it still sends every frame
+    before S, however late after hearing the claim (within release_s), and stops at S − 1 — so nothing is
+    lost and nothing doubled (stopping margin_s after the claim lost every frame it had not sent by then)."""
+    old, new = Ownership("a", warm_s=0.1, margin_s=0.05), Ownership("b", warm_s=0.1, margin_s=0.05)
+    old.update({"a"}, {P}, {}, 0.0)
+    old.progress(P, 0, 0.0)
+    new.update({"a", "b"}, {P}, {"a": old.claims()}, 1.0)
+    old.update({"a", "b"}, {P}, {}, 1.0)
+    seq = 100
+    while new.holds[P].phase is Phase.WARMING:
+        new.progress(P, seq, 1.0 + (seq - 100) / 100)
+        seq += 1
+    s = new.claims()[P]
+    heard = 1.0 + (seq - 100) / 100
+    old.update({"a", "b"}, {P}, {"b": new.claims()}, heard)
+    sent = []
+    for q in range(100, s + 3):  # a's output of frame q comes 0.4 s after b's
+        t = 1.0 + (q - 100) / 100 + 0.4
+        if old.may_emit(P, q, t):
+            sent.append(q)
+        old.progress(P, q, t)
+    assert sent == list(range(100, s))  # every frame before S (and none from S on: b emits those)
+    assert P not in old.holds  # done at S − 1, without waiting for release_s
 
 
 def test_a_releasing_node_stops_at_the_deadline_and_a_warming_one_takes_over_when_nobody_claims() -> None:

@@ -159,14 +159,15 @@ class NodeChannel:
     def beat_now(self, now: float) -> None:
         """A heartbeat at once (what this node claims changed: the others must hear it now)."""
         if self.control.connected:
-            self._beat(now)
+            self._beat(now, scheduled=False)
 
-    def _beat(self, now: float) -> None:
+    def _beat(self, now: float, scheduled: bool = True) -> None:
         candidate = bool(self.settings["input"]) and self.reachable(now)
         seq = self.liveness.sent(self.session, now)
         payload = heartbeat_payload(self.node, self.session, seq, now, candidate=candidate, claims=self.claims())
         self.control.publish_urgent(self.topics.node_heartbeat(self.node), payload, self.beat_props)
-        self._next_beat = max(self._next_beat + self.heartbeat_s, now + self.heartbeat_s / 2)
+        if scheduled:  # (an extra one leaves the schedule alone: a burst of them must not postpone it)
+            self._next_beat = max(self._next_beat + self.heartbeat_s, now + self.heartbeat_s / 2)
 
     def _tidy(self, now: float) -> None:
         self._next_tidy = now + TIDY_S
