@@ -326,6 +326,32 @@ async def test_only_a_retained_empty_skeleton_retires_a_performer(caplog: pytest
             peer.stop()
 
 
+async def test_a_viewer_cannot_knock_a_node_off_with_the_client_ids_it_could_guess() -> None:
+    """Issue 21.4: frames name their node, so client ids made from the node id alone let any client
+    (an engine with read-only rights) take them over — the broker drops the older connection. The ids
+    carry a random part, new at every start."""
+    from stream_filter.app.bridges.mqtt.bridge import client_id
+
+    assert client_id("n1") != client_id("n1") and client_id("n1").startswith("stream-filter-n1-")
+    with Broker() as broker:
+        async with running_service("neutral", extra=_mqtt(broker.port)) as svc:
+            mqtt = svc.mqtt
+            assert mqtt is not None
+            await eventually(lambda: mqtt.link.connected and mqtt.control.connected, 5, "both connections")
+            assert "n1" not in mqtt.client_id.removeprefix("stream-filter-n1")  # the rest is random
+            for _ in range(5):  # the ids a viewer could guess from "node": "n1"
+                for guess in ("stream-filter-n1", "stream-filter-n1.nodes"):
+                    c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=guess, protocol=paho.MQTTv5)
+                    c.connect("127.0.0.1", broker.port)
+                    c.loop_start()
+                    await asyncio.sleep(0.1)
+                    c.loop_stop()
+                    c.disconnect()
+            await asyncio.sleep(0.3)
+            assert mqtt.link.stats.disconnects == 0 and mqtt.control.stats.disconnects == 0
+            assert mqtt.link.connected and mqtt.control.connected
+
+
 async def test_broker_restart_reconnects_and_resumes() -> None:
     frames, _, fps = prepare(str(MOCAP / "cmu_02_04_jump_balance.bvh"))
     with Broker() as broker:

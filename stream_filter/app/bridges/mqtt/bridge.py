@@ -43,6 +43,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import secrets
 import socket
 import time
 from collections.abc import Callable
@@ -64,7 +65,7 @@ from .inputs import PerformerInputs
 from .nodes import NodeChannel
 from .subscriptions import RawSubscriptions, retrieve
 
-__all__ = ["MqttBridge", "default_node_id"]
+__all__ = ["MqttBridge", "default_node_id", "client_id"]
 
 #: on the way out: how long to wait for a rebalance in flight, then for the broker to take "offline"
 GOODBYE_LOCK_S = 0.2
@@ -75,6 +76,11 @@ CLOSE_S = 0.7  # the connections' own teardown (MqttLink: writer, then DISCONNEC
 
 def default_node_id() -> str:
     return f"{socket.gethostname()}-{os.getpid()}"
+
+
+def client_id(node: str) -> str:
+    """``stream-filter-<node>-<64 random bits>``, new at every start: not guessable from the node id."""
+    return f"stream-filter-{node}-{secrets.token_hex(8)}"
 
 
 def _tls(settings: dict[str, Any]) -> TlsOptions | None:
@@ -106,10 +112,13 @@ class MqttBridge:
         self._claims_sent = self.ownership.claims_version
         self._wanted_seen = self.ownership.wanted_version
         # two connections: frames (which may queue up behind a flood) and membership (which must not)
-        self.link = MqttLink(host, port, f"stream-filter-{self.node}", keepalive=settings["keepalive"],
+        # client ids a viewer cannot guess from what it reads (frames name the node): a broker drops the
+        # older of two connections with one client id, so a predictable one let anyone knock a node off
+        self.client_id = client_id(self.node)
+        self.link = MqttLink(host, port, self.client_id, keepalive=settings["keepalive"],
                              max_queue=settings["max_queue"], username=user, password=password, tls=tls,
                              label="frames", warn=log)
-        self.control = MqttLink(host, port, f"stream-filter-{self.node}.{NODES}", will=self._will,
+        self.control = MqttLink(host, port, f"{self.client_id}.{NODES}", will=self._will,
                                 keepalive=settings["keepalive"], max_queue=CONTROL_QUEUE, username=user,
                                 password=password, tls=tls, label="membership", warn=log)
         self.subs = RawSubscriptions(self.link, self.topics, self._rebalance, bool(settings["input"]))
