@@ -352,6 +352,66 @@ async def test_a_viewer_cannot_knock_a_node_off_with_the_client_ids_it_could_gue
             assert mqtt.link.connected and mqtt.control.connected
 
 
+async def test_a_broker_at_max_connections_is_named_in_healthz_and_the_log(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 21.5: a broker at its connection limit refused one of the node's two connections; the log
+    said only "Operation timed out" and /healthz answered 200 while another input streamed. Now /healthz
+    says 503 whatever streams, with the link's state, the broker and the last error, and the log names the
+    broker and what it did."""
+    import urllib.error
+    import urllib.request
+
+    from stream_filter.app.service import SyntheticSource
+
+    with Broker() as broker:
+        broker.stop()
+        broker.conf.write_text(broker.conf.read_text() + "max_connections 1\n")
+        broker.start()
+        hogs = []
+        for i in range(3):  # fill the broker up, whatever its count allows (2.0.11 admits one more than set)
+            c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=f"hog{i}", protocol=paho.MQTTv5)
+            c.connect("127.0.0.1", broker.port)
+            c.loop_start()
+            hogs.append(c)
+        await eventually(lambda: sum(c.is_connected() for c in hogs) >= 1, 5, "the broker full")
+        for c in hogs[1:]:  # leave exactly the room the broker gave: one of the node's connections may fit
+            if not c.is_connected():
+                c.loop_stop()
+        try:
+            with caplog.at_level(logging.WARNING):
+                async with running_service("neutral", extra=_mqtt(broker.port)) as svc:
+                    task = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
+                    mqtt = svc.mqtt
+                    assert mqtt is not None
+                    await eventually(lambda: any(p.state.value == "streaming" for p in svc.hub.performers.values()),
+                                     10, "another input streaming")
+                    links = (mqtt.link, mqtt.control)
+                    await eventually(lambda: sum(ln.stats.connect_failures for ln in links) >= 2, 10,
+                                     "refused connections")
+                    host, port = svc.endpoints["http"]
+
+                    def get() -> tuple[int, dict[str, Any]]:
+                        try:
+                            with urllib.request.urlopen(f"http://{host}:{port}/healthz", timeout=5) as r:
+                                return r.status, json.loads(r.read())
+                        except urllib.error.HTTPError as e:
+                            return e.code, json.loads(e.read())
+
+                    status, body = await asyncio.to_thread(get)
+                    task.cancel()
+            assert status == 503, body
+            link = body["mqtt"]
+            assert link["state"] in ("offline", "partial") and link["broker"] == f"127.0.0.1:{broker.port}"
+            assert "max_connections" in link["last_error"], link
+            assert any(f"127.0.0.1:{broker.port} is not connected" in r for r in body["reasons"]), body["reasons"]
+            lines = [r.getMessage() for r in caplog.records if "cannot connect" in r.getMessage()]
+            assert lines and f"127.0.0.1:{broker.port}" in lines[0] and "max_connections" in lines[0], lines
+        finally:
+            for c in hogs:
+                c.loop_stop()
+                c.disconnect()
+
+
 async def test_broker_restart_reconnects_and_resumes() -> None:
     frames, _, fps = prepare(str(MOCAP / "cmu_02_04_jump_balance.bvh"))
     with Broker() as broker:
@@ -366,13 +426,13 @@ async def test_broker_restart_reconnects_and_resumes() -> None:
             peer.stop()
             broker.stop()  # killed mid-stream
             await eventually(lambda: not svc.mqtt.link.connected, 5, "the outage to be noticed")  # type: ignore[union-attr]
-            assert svc.health()["mqtt"] == "offline"
+            assert svc.health()["mqtt"]["state"] == "offline"
             await asyncio.sleep(1.0)  # the service carries on without it (frames for MQTT are dropped)
             broker.start()
             t_up = time.monotonic()
             await eventually(lambda: svc.mqtt.link.connected, 8, "reconnection")  # type: ignore[union-attr]
             assert time.monotonic() - t_up < 5.0
-            assert svc.health()["mqtt"] == "online"
+            assert svc.health()["mqtt"]["state"] == "online"
             peer = Peer(broker.port).start()
             await eventually(lambda: peer.on("/nodes/n1/status"), 5, "the status again")
             assert json.loads(peer.on("/nodes/n1/status")[-1][1])["state"] == "online"

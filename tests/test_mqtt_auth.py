@@ -152,7 +152,7 @@ async def test_username_and_password_from_the_environment_connect_and_relay(
                                    extra=_mqtt(password_broker.port, username="stream-filter")) as svc:
             await eventually(lambda: svc.mqtt.link.connected, 10, "the authenticated connection")  # type: ignore[union-attr]
             await _round_trip(peer, frames, fps, svc)
-            assert svc.health()["mqtt"] == "online"
+            assert svc.health()["mqtt"]["state"] == "online"
     finally:
         peer.stop()
     assert PASSWORD not in caplog.text
@@ -171,8 +171,8 @@ async def test_a_wrong_password_retries_with_backoff_logs_rate_limited_and_repor
         took = time.monotonic() - t0
         assert took >= 0.6, took  # 0.25, 0.5, 1 s apart at least: backoff, not a tight loop
         status, body = await _get(svc, "/healthz")
-        assert status == 503 and body["mqtt"] == "offline"
-        assert "the MQTT broker is not connected" in body["reasons"]
+        assert status == 503 and body["mqtt"]["state"] == "offline"
+        assert any("is not connected (offline)" in r for r in body["reasons"]), body["reasons"]
         st = svc.mqtt.describe()
         assert not st["connected"] and st["last_error"]
         assert PASSWORD not in json.dumps(body) + json.dumps(st)
@@ -255,7 +255,7 @@ async def test_tls_refusals_keep_the_service_running_and_unready(
             return
         await eventually(lambda: svc.mqtt.link.stats.connect_failures >= 3, 10, "three refused attempts")  # type: ignore[union-attr]
         status, body = await _get(svc, "/healthz")
-        assert status == 503 and "the MQTT broker is not connected" in body["reasons"]
+        assert status == 503 and any("is not connected (offline)" in r for r in body["reasons"]), body["reasons"]
         assert not svc.mqtt.link.connected
         print(f"\n{case}: {svc.mqtt.link.stats.last_error}")
     assert "cannot connect" in caplog.text

@@ -45,6 +45,7 @@ __all__ = ["MqttLink", "LinkStats", "TlsOptions", "publish_properties"]
 log = logging.getLogger("stream_filter.mqtt")
 QUEUE_FULL = "Message queue is full"
 LATE_ACK = "Unexpected message ID"
+SOCKET_ERROR = "failed to receive on socket"  # paho, when the broker closes the connection
 #: how long one broker round-trip may take in normal operation (subscribe, a retained status, a frame's
 #: hand-off to the socket) before it counts as failed
 OP_TIMEOUT = 2.0
@@ -75,6 +76,8 @@ class _ClientLog(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         text = str(record.msg)
+        if text.startswith(SOCKET_ERROR):  # the broker closed on us: the reason a bare timeout hides
+            self.stats.socket_error = record.getMessage()[len(SOCKET_ERROR):].strip(": ")
         if LATE_ACK in text:
             self.stats.late_acks += 1
             now = self.clock()
@@ -139,6 +142,7 @@ class LinkStats:
     received: int = 0
     dropped_inbound: int = 0  # arrived while the inbound queue was full (the relay fell behind)
     late_acks: int = 0  # acknowledgements that came after their call had timed out
+    socket_error: str = ""  # what the socket said last (e.g. the broker reset the connection)
     last_error: str = ""
 
 
@@ -428,12 +432,21 @@ class MqttLink:
 
     def _cannot_connect(self, e: aiomqtt.MqttError, backoff: float) -> None:
         self.stats.connect_failures += 1
-        self.stats.last_error = str(e)
-        hint = ""
+        reason = str(e)
         rc = getattr(e, "rc", None)
         if getattr(rc, "value", rc) in (4, 5, 134, 135):  # v3 codes 4/5, v5 0x86 bad credentials, 0x87 not authorised
-            hint = " (check mqtt.username and mqtt.password, or $STREAM_FILTER_MQTT_PASSWORD)"
-        self._warn.warn(self.where, "cannot connect", f"{e}{hint}; retrying with backoff (now {backoff:.2f} s)")
+            reason += " (check mqtt.username and mqtt.password, or $STREAM_FILTER_MQTT_PASSWORD)"
+        elif "timed out" in reason and "SSL" not in self.stats.socket_error:
+            # no CONNACK: say what the socket saw, and what it usually means
+            said = self.stats.socket_error
+            reason = (f"the broker {'closed the connection (' + said + ')' if said else 'did not answer'} "
+                      f"before accepting it — at its max_connections limit, or refusing this client ({e})")
+        elif "timed out" in reason:
+            reason = f"the TLS handshake failed ({self.stats.socket_error}) ({e})"
+        self.stats.socket_error = ""
+        self.stats.last_error = reason
+        what = f"cannot connect{f' ({self.label})' if self.label else ''}"
+        self._warn.warn(self.where, what, f"{reason}; retrying with backoff (now {backoff:.2f} s)")
 
     async def _close(self, client: aiomqtt.Client, writer: asyncio.Task[None] | None) -> None:
         """Tear one connection down in at most WRITER_GRACE + DISCONNECT_TIMEOUT seconds: stop the writer

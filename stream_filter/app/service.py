@@ -158,9 +158,10 @@ class Service:
         out: dict[str, Any] = {"ready": False, "reasons": reasons, "performers": performers,
                                "uptime_s": round(now - self.started_at, 1)}
         if self.mqtt is not None:
-            out["mqtt"] = "online" if self.mqtt.link.connected else "offline"
-            if not self.mqtt.link.connected:
-                reasons.append("the MQTT broker is not connected")
+            out["mqtt"] = mqtt = self.mqtt.link_state()
+            if mqtt["state"] != "online":  # whatever else streams: a show on several nodes needs its broker
+                why = f": {mqtt['last_error']}" if mqtt["last_error"] else ""
+                reasons.append(f"the MQTT broker {mqtt['broker']} is not connected ({mqtt['state']}){why}")
         out["ready"] = not reasons
         return out
 

@@ -360,6 +360,17 @@ class MqttBridge:
         self.link.stop()
         self.control.stop()
 
+    def link_state(self) -> dict[str, Any]:
+        """The MQTT link for /healthz and the page: ``state`` online (both connections up), ``partial``
+        (one of them down: frames, or membership) or offline; the broker; the last error each gave (kept
+        after a reconnect: what went wrong last)."""
+        up = {"frames": self.link.connected, "membership": self.control.connected}
+        state = "online" if all(up.values()) else "offline" if not any(up.values()) else "partial"
+        links = (("frames", self.link), ("membership", self.control))
+        errors = [f"{name}: {link.stats.last_error}" for name, link in links if link.stats.last_error]
+        return {"state": state, "broker": f"{self.link.host}:{self.link.port}", **up,
+                "last_error": "; ".join(errors)}
+
     def stats(self) -> dict[str, int]:
         """The counters (for /metrics); :meth:`describe` has the rest."""
         return {k: int(v) for k, v in self.describe().items() if isinstance(v, (int, bool))}
