@@ -26,11 +26,14 @@ is *owned* by one member, by rendezvous hashing with a capacity of ⌈N/M⌉
 (:func:`stream_filter.ownership.assign`), and only its owner subscribes to ``<prefix>/<performer>/raw``
 (:mod:`.subscriptions`): all frames of a performer reach one instance, in order, which stateful
 look-ahead filters need (a shared subscription deals consecutive frames to different instances). A node
-that joins (or comes back) takes its share only after ``settle_s`` *and* after every node whose status
-says ``online`` has been heard (waiting at most two heartbeat intervals), while the others drop theirs
-as soon as its first heartbeat arrives — a short gap rather than two instances emitting one performer.
-A node emits styled frames only for the MQTT performers it owns now: the look-ahead a node flushes after
-giving a performer up is not published.
+that joins (or comes back) counts itself only after ``settle_s`` *and* after every node whose status
+says ``online`` has been heard (waiting at most two heartbeat intervals). **Hand-overs are
+make-before-break** (:class:`~stream_filter.ownership.Ownership`): heartbeats carry each node's claims
+(performer → the first frame it emits); a new owner subscribes and warms its pipeline without emitting,
+claims a frame S a margin ahead in a heartbeat sent at once, and the old owner emits only frames before
+S, then stops. Whether a frame may go out is asked for every frame as it is emitted (:meth:`frames`), so
+a backlog — the look-ahead a node flushes after giving a performer up, or what a frozen node finds queued
+on waking — goes nowhere.
 
 Output is one message per performer-frame on ``<prefix>/<performer>/styled`` (QoS 0, message expiry
 ``expiry_s``, user property ``node`` = the emitting instance). While the broker is away, frames for it
