@@ -221,3 +221,28 @@ async def test_page_records_a_take_and_saves_a_show(tmp_path: Path) -> None:
             proc.communicate(timeout=15)
         except Exception:
             proc.kill()
+
+
+async def test_the_page_names_the_mqtt_link_its_broker_and_its_last_error() -> None:
+    """Issue 21.5: the MQTT link's state shows on the page whatever else streams (a performer streams
+    here, the broker is nowhere): the header pill says offline, its title the broker and the error."""
+    from brokers import free_port
+
+    port = free_port()  # nothing listens there: every connection is refused
+    extra = {"mqtt": {"broker": f"127.0.0.1:{port}", "node_id": "n1"}}
+    async with running_service("neutral", extra=extra) as svc:
+        feed = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
+        host, http_port = svc.endpoints["http"]
+        try:
+            async with launch() as page:
+                await page.goto(f"http://{host}:{http_port}/")
+                await page.wait_for("document.querySelector('#mqtt').textContent === 'MQTT offline'", 10,
+                                    "the MQTT pill")
+                await page.wait_for("document.querySelector('#mqtt').title.includes('last error')", 10,
+                                    "the last error in the pill's title")
+                title = await page.evaluate("document.querySelector('#mqtt').title")
+                assert f"broker 127.0.0.1:{port}" in title and "refused" in title.lower(), title
+                assert not await page.evaluate("document.querySelector('#mqtt').hidden")
+                assert page.exceptions == []
+        finally:
+            feed.cancel()

@@ -12,12 +12,14 @@
 // - Frames only write into fixed-size typed arrays (ring buffers, the latest pose); drawing happens in
 //   requestAnimationFrame and only when something new arrived. A 120 Hz stream therefore costs one
 //   decode per frame and at most one draw per display refresh, and memory stays flat.
+// - links.js: the MQTT link's state, broker and last error in the header, from /healthz.
 import { invalidate, stats, takeDirty } from "./shared.js";
 import * as connection from "./connection.js";
 import * as performers from "./performers.js";
 import * as controls from "./controls.js";
 import * as plot from "./plot.js";
 import * as skeleton from "./skeleton.js";
+import * as links from "./links.js";
 
 // the streams of one performer (none for null): the views start over
 function watch(pid) {
@@ -32,6 +34,7 @@ document.getElementById("save-show").addEventListener("click", performers.saveSh
 controls.init();
 plot.init();
 skeleton.init();
+links.init();
 
 function frame() {
   if (takeDirty()) {
