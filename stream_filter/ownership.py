@@ -52,6 +52,8 @@ __all__ = ["rendezvous_owner", "ranking", "assign", "capacity", "Phase", "Hold",
 
 #: a claim "from frame ALL": every frame (the claimant did not take the performer over from anyone)
 ALL = -1
+#: a warming pipeline whose output comes faster than this many times the source's rate is catching up
+BACKLOG_RATE = 1.5
 
 
 @functools.lru_cache(maxsize=65536)
@@ -241,9 +243,11 @@ class Ownership:
             h.boundary = after
         self._expire(pid, h, now)
 
-    def progress(self, pid: str, seq: int, now: float) -> None:
+    def progress(self, pid: str, seq: int, now: float, fps: float | None = None) -> None:
         """Output frame ``seq`` of ``pid`` came out of this node's pipeline, emitted or not (ask
-        :meth:`may_emit` first: this may end a warm-up)."""
+        :meth:`may_emit` first: this may end a warm-up). ``fps``: the source's frame rate, when known — a
+        warm-up ends only once the output comes at about that rate: a pipeline still working through a
+        backlog (a node that was stopped, and finds the broker's queue on waking) is not warm yet."""
         h = self.holds.get(pid)
         if h is None:
             return
@@ -258,7 +262,7 @@ class Ownership:
         if h.first_seq is None or seq < h.first_seq:  # (a restart starts the warm-up again)
             h.first_seq, h.first_at = seq, now
         h.last_seq, h.last_at = seq, now
-        self._ready(pid, h, now)
+        self._ready(pid, h, now, fps)
 
     def drop(self, pid: str) -> None:
         """Stop holding ``pid`` (a retired performer that went quiet)."""
@@ -303,15 +307,19 @@ class Ownership:
         return boundary - RESTART_BACK_FRAMES <= seq < boundary
 
     # -- transitions -----------------------------------------------------------------------------------
-    def _ready(self, pid: str, h: Hold, now: float) -> None:
-        """A warming hold that has run ``warm_s`` of frames becomes active from its latest output plus
-        ``margin_s`` of frames (at the rate it saw)."""
+    def _ready(self, pid: str, h: Hold, now: float, fps: float | None = None) -> None:
+        """A warming hold that has run ``warm_s`` of frames in real time becomes active from its latest
+        output plus ``margin_s`` of frames (at the rate it saw). Faster than ``BACKLOG_RATE`` × ``fps``
+        is a backlog: the warm-up starts again from here."""
         if h.first_seq is None or h.last_seq is None or h.last_seq <= h.first_seq:
             return
         span = h.last_at - h.first_at
         if span < self.warm_s:
             return
         rate = (h.last_seq - h.first_seq) / span
+        if fps and rate > BACKLOG_RATE * fps:
+            h.first_seq, h.first_at = h.last_seq, h.last_at
+            return
         since = h.last_seq + 1 + math.ceil(self.margin_s * rate)
         self._set(pid, Hold(Phase.ACTIVE, now, since=since, came_from=h.came_from))
         self.handovers += 1

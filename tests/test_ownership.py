@@ -313,3 +313,24 @@ def test_a_simulated_cluster_hands_over_without_duplicates_and_loses_frames_only
         load = Counter(o[0] for o in owners.values())
         assert max(load.values()) <= math.ceil(len(pids) / len(run.members)) + 1, (load, run.members)
         assert set(load) <= run.members
+
+
+def test_a_warming_node_working_through_a_backlog_is_not_warm_until_it_keeps_up() -> None:
+    """A node that was stopped finds the broker's queue on waking: its pipeline outputs 10 s of old frames
+    at 10× the source's rate. Claiming a frame from those (seen live on a loaded VM: 7 s emitted twice)
+    would put S in the past; it claims only once the output runs at the source's rate again."""
+    new = Ownership("b", warm_s=0.25, margin_s=0.2)
+    new.update({"a", "b"}, {P}, {"a": {P: ALL}}, 0.0)
+    fps = 60.0
+    t = 0.0
+    for seq in range(600):  # the backlog: 600 frames in 1 s
+        t = seq / 600
+        new.progress(P, seq, t, fps)
+    assert new.holds[P].phase is Phase.WARMING, new.holds[P]  # still catching up
+    for seq in range(600, 660):  # live again: 60 fps
+        t += 1 / fps
+        new.progress(P, seq, t, fps)
+        if new.holds[P].phase is Phase.ACTIVE:
+            break
+    since = new.claims()[P]
+    assert new.holds[P].phase is Phase.ACTIVE and since > 600 + 0.2 * fps, since  # after the backlog

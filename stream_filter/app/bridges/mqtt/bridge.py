@@ -333,7 +333,7 @@ class MqttBridge:
         live = self.nodes.check_live(now)
         for f, seq in zip(frames, seqs, strict=True):
             ok = live and own.may_emit(pid, seq, now)
-            own.progress(pid, seq, now)
+            own.progress(pid, seq, now, performer.fps)
             if ok:
                 self.link.publish_nowait(topic, encode_frame(fmt, pid, seq, f), qos=qos, properties=self.props)
             else:
