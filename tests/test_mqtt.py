@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import os
 import signal
 import socket
@@ -290,6 +291,127 @@ async def test_retained_config_changes_a_parameter_live_and_rejects_invalid_ones
             peer.stop()
 
 
+async def test_only_a_retained_empty_skeleton_retires_a_performer(caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 21.1: an empty message on the skeleton topic that is not retained clears nothing on the broker,
+    so it must not stop a performer whose frames still arrive; a retained one (what clears the broker's
+    copy) retires it."""
+    frames, _, fps = prepare(RUN)
+    with Broker() as broker:
+        peer = Peer(broker.port).start()
+        try:
+            with caplog.at_level(logging.WARNING):
+                async with running_service("neutral", extra=_mqtt(broker.port)) as svc:
+                    mqtt = svc.mqtt
+                    assert mqtt is not None
+                    peer.publish("stream-filter/alice/skeleton", encode_hello("alice", frames.layout.skeleton, fps),
+                                 retain=True, qos=1)
+                    await eventually(lambda: "alice" in mqtt.owned, 5, "ownership")
+                    await _publish_take(peer, "alice", frames, fps, count=30)
+                    await eventually(lambda: len(peer.on("/alice/styled")) >= 30, 10, "the first 30 styled frames")
+                    # any capture client may: the frames after it come on the same connection, so in order
+                    peer.publish("stream-filter/alice/skeleton", b"", retain=False, qos=1)
+                    await _publish_take(peer, "alice", frames, fps, first=30, count=90)
+                    await eventually(lambda: len(peer.on("/alice/styled")) >= 120, 10 * FACTOR,
+                                     "every frame after the non-retained empty message styled")
+                    seqs = [decode_message(p).seq for _, p, _, _ in peer.on("/alice/styled")]  # type: ignore[union-attr]
+                    assert seqs == list(range(120))
+                    assert "alice" in mqtt.owned and "alice" in mqtt.inputs.hellos
+                    assert mqtt.describe().get("skeleton_ignored") == 1
+                    peer.publish("stream-filter/alice/skeleton", b"", retain=True, qos=1)  # the source retires it
+                    await eventually(lambda: "alice" not in mqtt.inputs.hellos and "alice" not in mqtt.owned, 5,
+                                     "a retained empty skeleton retires the performer")
+            lines = [r.getMessage() for r in caplog.records if "empty skeleton not retained" in r.getMessage()]
+            assert len(lines) == 1 and "stream-filter/alice/skeleton" in lines[0], lines
+        finally:
+            peer.stop()
+
+
+async def test_a_viewer_cannot_knock_a_node_off_with_the_client_ids_it_could_guess() -> None:
+    """Issue 21.4: frames name their node, so client ids made from the node id alone let any client
+    (an engine with read-only rights) take them over — the broker drops the older connection. The ids
+    carry a random part, new at every start."""
+    from stream_filter.app.bridges.mqtt.bridge import client_id
+
+    assert client_id("n1") != client_id("n1") and client_id("n1").startswith("stream-filter-n1-")
+    with Broker() as broker:
+        async with running_service("neutral", extra=_mqtt(broker.port)) as svc:
+            mqtt = svc.mqtt
+            assert mqtt is not None
+            await eventually(lambda: mqtt.link.connected and mqtt.control.connected, 5, "both connections")
+            assert "n1" not in mqtt.client_id.removeprefix("stream-filter-n1")  # the rest is random
+            for _ in range(5):  # the ids a viewer could guess from "node": "n1"
+                for guess in ("stream-filter-n1", "stream-filter-n1.nodes"):
+                    c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=guess, protocol=paho.MQTTv5)
+                    c.connect("127.0.0.1", broker.port)
+                    c.loop_start()
+                    await asyncio.sleep(0.1)
+                    c.loop_stop()
+                    c.disconnect()
+            await asyncio.sleep(0.3)
+            assert mqtt.link.stats.disconnects == 0 and mqtt.control.stats.disconnects == 0
+            assert mqtt.link.connected and mqtt.control.connected
+
+
+async def test_a_broker_at_max_connections_is_named_in_healthz_and_the_log(
+        caplog: pytest.LogCaptureFixture) -> None:
+    """Issue 21.5: a broker at its connection limit refused one of the node's two connections; the log
+    said only "Operation timed out" and /healthz answered 200 while another input streamed. Now /healthz
+    says 503 whatever streams, with the link's state, the broker and the last error, and the log names the
+    broker and what it did."""
+    import urllib.error
+    import urllib.request
+
+    from stream_filter.app.service import SyntheticSource
+
+    with Broker() as broker:
+        broker.stop()
+        broker.conf.write_text(broker.conf.read_text() + "max_connections 1\n")
+        broker.start()
+        hogs = []
+        for i in range(3):  # fill the broker up, whatever its count allows (2.0.11 admits one more than set)
+            c = paho.Client(paho.CallbackAPIVersion.VERSION2, client_id=f"hog{i}", protocol=paho.MQTTv5)
+            c.connect("127.0.0.1", broker.port)
+            c.loop_start()
+            hogs.append(c)
+        await eventually(lambda: sum(c.is_connected() for c in hogs) >= 1, 5, "the broker full")
+        for c in hogs[1:]:  # leave exactly the room the broker gave: one of the node's connections may fit
+            if not c.is_connected():
+                c.loop_stop()
+        try:
+            with caplog.at_level(logging.WARNING):
+                async with running_service("neutral", extra=_mqtt(broker.port)) as svc:
+                    task = asyncio.create_task(SyntheticSource(fps=60.0).run(svc.hub, time.monotonic))
+                    mqtt = svc.mqtt
+                    assert mqtt is not None
+                    await eventually(lambda: any(p.state.value == "streaming" for p in svc.hub.performers.values()),
+                                     10, "another input streaming")
+                    links = (mqtt.link, mqtt.control)
+                    await eventually(lambda: sum(ln.stats.connect_failures for ln in links) >= 2, 10,
+                                     "refused connections")
+                    host, port = svc.endpoints["http"]
+
+                    def get() -> tuple[int, dict[str, Any]]:
+                        try:
+                            with urllib.request.urlopen(f"http://{host}:{port}/healthz", timeout=5) as r:
+                                return r.status, json.loads(r.read())
+                        except urllib.error.HTTPError as e:
+                            return e.code, json.loads(e.read())
+
+                    status, body = await asyncio.to_thread(get)
+                    task.cancel()
+            assert status == 503, body
+            link = body["mqtt"]
+            assert link["state"] in ("offline", "partial") and link["broker"] == f"127.0.0.1:{broker.port}"
+            assert "max_connections" in link["last_error"], link
+            assert any(f"127.0.0.1:{broker.port} is not connected" in r for r in body["reasons"]), body["reasons"]
+            lines = [r.getMessage() for r in caplog.records if "cannot connect" in r.getMessage()]
+            assert lines and f"127.0.0.1:{broker.port}" in lines[0] and "max_connections" in lines[0], lines
+        finally:
+            for c in hogs:
+                c.loop_stop()
+                c.disconnect()
+
+
 async def test_broker_restart_reconnects_and_resumes() -> None:
     frames, _, fps = prepare(str(MOCAP / "cmu_02_04_jump_balance.bvh"))
     with Broker() as broker:
@@ -304,13 +426,13 @@ async def test_broker_restart_reconnects_and_resumes() -> None:
             peer.stop()
             broker.stop()  # killed mid-stream
             await eventually(lambda: not svc.mqtt.link.connected, 5, "the outage to be noticed")  # type: ignore[union-attr]
-            assert svc.health()["mqtt"] == "offline"
+            assert svc.health()["mqtt"]["state"] == "offline"
             await asyncio.sleep(1.0)  # the service carries on without it (frames for MQTT are dropped)
             broker.start()
             t_up = time.monotonic()
             await eventually(lambda: svc.mqtt.link.connected, 8, "reconnection")  # type: ignore[union-attr]
             assert time.monotonic() - t_up < 5.0
-            assert svc.health()["mqtt"] == "online"
+            assert svc.health()["mqtt"]["state"] == "online"
             peer = Peer(broker.port).start()
             await eventually(lambda: peer.on("/nodes/n1/status"), 5, "the status again")
             assert json.loads(peer.on("/nodes/n1/status")[-1][1])["state"] == "online"
@@ -389,11 +511,13 @@ async def test_scale_out_three_instances_eight_performers_and_failover() -> None
             for pid, (frames, _, fps) in takes.items():
                 peer.publish(f"stream-filter/{pid}/skeleton", encode_hello(pid, frames.layout.skeleton, fps),
                              retain=True, qos=1)
-            def owned_now() -> set[str]:  # what the nodes' latest statuses say they own
+            def spread() -> bool:  # the nodes' latest statuses: every performer owned once, every node a share
                 latest = {json.loads(p)["node"]: json.loads(p) for t, p, *_ in peer.on("/status")}
-                return {pid for st in latest.values() if st["state"] == "online" for pid in st["performers"]}
+                shares = [st["performers"] for st in latest.values() if st["state"] == "online"]
+                owned = [pid for share in shares for pid in share]
+                return sorted(owned) == sorted(takes) and len(shares) == 3 and all(shares)
 
-            await eventually(lambda: owned_now() == set(takes), 10, "every performer owned")
+            await eventually(spread, 15, "every performer owned by one node, each node a share")
             start = time.monotonic()
             phase1 = 360  # 3 s at 120 Hz
 
@@ -471,7 +595,6 @@ async def test_a_real_inbound_overflow_is_counted_and_logged_once(monkeypatch: p
                                                                   caplog: pytest.LogCaptureFixture) -> None:
     """A relay that falls behind a real broker: aiomqtt's inbound queue fills and it warns once per dropped
     message; the link counts every drop and lets one line through (the filter below, on the real thing)."""
-    import logging
 
     import protocols.mqtt.adapter as adapter
 
@@ -542,7 +665,7 @@ def test_the_client_libraries_overload_warning_is_counted_not_flooded() -> None:
 
 
 def test_membership_is_fresh_heartbeats_bounded_and_ended_only_by_the_right_session() -> None:
-    from stream_filter.app.bridges.mqtt import Membership
+    from stream_filter.membership import Membership
 
     m = Membership(timeout=2.0, max_nodes=3)
     assert m.status("ghost", "online", "", 0.0) == "" and m.online(0.0) == set()  # a status grants nothing
@@ -569,11 +692,18 @@ def test_heartbeat_payloads_round_trip_and_bad_ones_raise_decode_errors() -> Non
 
     hb = parse_heartbeat(heartbeat_payload("a", "f00d.3", 7, 12.5, candidate=False))
     assert (hb.node, hb.session, hb.seq, hb.t, hb.candidate) == ("a", "f00d.3", 7, 12.5, False)
+    assert hb.claims == {}
+    claims = {"p": -1, "q": 120}
+    assert parse_heartbeat(heartbeat_payload("a", "s.1", 1, 0.0, claims=claims)).claims == claims
     assert parse_status(status_payload("a", "offline", session="f00d.3"))["session"] == "f00d.3"
     assert Topics("p").parse("p/nodes/a/heartbeat") == ("node:a", "heartbeat")
     for bad in (b"", b"[]", b'{"v": 1}', b'{"v": 1, "node": "a", "session": "", "seq": 1, "t": 0}',
                 b'{"v": 1, "node": "a", "session": "s", "seq": -1, "t": 0}',
                 b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": "now"}',
-                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "candidate": 1}'):
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "candidate": 1}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": []}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": {"p": -2}}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": {"p": 1.5}}',
+                b'{"v": 1, "node": "a", "session": "s", "seq": 1, "t": 0, "claims": {"a/b": 1}}'):
         with pytest.raises(DecodeError):
             parse_heartbeat(bad)
