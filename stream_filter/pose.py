@@ -119,11 +119,19 @@ class Skeleton:
         return tuple(np.flatnonzero(raw == k) for k in range(int(raw.max()) + 1))
 
     @cached_property
+    def rest_positions(self) -> F64:
+        """World positions ``(J, 3)`` of the rest pose (identity rotations, rest offsets, root at the
+        origin): forward kinematics with nothing turned, a sum along each chain. Read-only."""
+        world = np.zeros((self.n_joints, 3))
+        for i, p in enumerate(self.parents):  # once per skeleton
+            world[i] = self.offsets[i] + (world[p] if p >= 0 else 0.0)
+        world.setflags(write=False)
+        return world
+
+    @cached_property
     def height(self) -> float:
         """A characteristic body length in skeleton units (root to farthest joint along the rest pose)."""
-        world = np.zeros((self.n_joints, 3))
-        for i, p in enumerate(self.parents):
-            world[i] = self.offsets[i] + (world[p] if p >= 0 else 0.0)
+        world = self.rest_positions
         extent = float(np.ptp(world[:, self.up_axis])) if self.n_joints > 1 else 0.0
         return extent if extent > 0 else 1.0
 

@@ -24,15 +24,17 @@ are left alone.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from stream_filter import quat as Q
+from stream_filter import kquat as K
+from stream_filter.jit import kernel
 
-from .base import Filter, FilterContext, Increments, fir, frames_for_ms, increment_taps
+from .base import Filter, FilterContext, frames_for_ms, increment_taps
+from .increments import IncrementRing, fill_increments, fir_increments
 from .params import Param, column
 
 __all__ = ["Cartoon", "cartoon_mask"]
@@ -77,13 +79,16 @@ class Cartoon(Filter):
         self.history = math.ceil(4.0 * self.sigma)
         self.lookahead = self.lookahead_for(params, ctx.fps)
         self.mask = cartoon_mask(self.sigma, self.history, self.lookahead)
-        self.inc_taps = increment_taps(self.mask, self.history)
-        self._inc: Increments | None = None
+        self.inc_taps = np.ascontiguousarray(increment_taps(self.mask, self.history))
         lay = ctx.layout
-        self._lin = np.concatenate([np.arange(0, 3), np.arange(lay.curves.start, lay.curves.stop)])
+        lin = np.concatenate([np.arange(0, 3), np.arange(lay.curves.start, lay.curves.stop)])
+        self._ring = IncrementRing(lay.n_joints, lin, self.history + self.lookahead + 1)
+
+    def idle(self) -> bool:
+        return not self.ramping() and self.ramps["strength"].current == 0.0
 
     def _gains(self, n: int) -> F64:
-        """Gain on each FIR output column (``−A`` times the joint, root or curve weight): ``(W,)`` while
+        """Gain on each increment column (``−A`` times the joint, root or curve weight): ``(1, W)`` while
         nothing ramps (kept, :meth:`Filter.steady`), ``(n, W)`` during a ramp."""
         return self.steady(n, self._make_gains)
 
@@ -94,88 +99,51 @@ class Cartoon(Filter):
         big_a = column(self.ramps["strength"].take(n)) * -(self.sigma**2)  # float or (n, 1)
         root_w = column(self.ramps["root"].take(n))
         wj, wc = self.take_weights(n)
-        g = np.empty((n, 3 * j + 3 + lay.n_curves) if ramping else (3 * j + 3 + lay.n_curves,))
-        g[..., : 3 * j] = np.repeat(np.broadcast_to(big_a * wj, (n, j) if ramping else (j,)), 3, axis=-1)
-        g[..., 3 * j : 3 * j + 3] = big_a * root_w
-        g[..., 3 * j + 3 :] = big_a * wc
+        g = np.empty((n if ramping else 1, 3 * j + 3 + lay.n_curves))
+        g[:, : 3 * j] = np.repeat(np.broadcast_to(big_a * wj, (n, j) if ramping else (1, j)), 3, axis=-1)
+        g[:, 3 * j : 3 * j + 3] = big_a * root_w
+        g[:, 3 * j + 3 :] = big_a * wc
         return g
 
     def process(self, data: F64, start: int, n: int) -> F64:
-        lay = self.ctx.layout
-        if not self.ramping() and self.ramps["strength"].current == 0.0:
-            self._inc = None  # idle: the increments are rebuilt from the window when switched on
+        if self.idle():
+            self._ring.clear()  # idle: the increments are rebuilt from the window when switched on
             return self.center(data, n)
-        if self._inc is None:
-            self._inc = Increments(lay.n_joints, self.history + self.lookahead + 256, lay, self._lin)
-        self._inc.update(data, start - self.history)
-        j = lay.n_joints
-        x = self.center(data, n)
-        out = x.copy()
-        # one FIR over the cached increments gives rotations and linear channels alike
-        d = fir(self._inc.window(start - self.history, start + n + self.lookahead - 1), self.inc_taps)
-        d *= self._gains(n)
-        self._inc.trim(start + n - self.history)
-        Q.mul(lay.rot_view(x), Q.exp(d[:, : 3 * j].reshape(n, j, 3)), out=lay.rot_view(out))
-        out[:, 0:3] += d[:, 3 * j : 3 * j + 3]
-        if lay.n_curves:
-            curves = lay.curves
-            cur = x[:, curves] + d[:, 3 * j + 3 :]
-            np.maximum(cur, 0.0, out=cur)
-            np.minimum(cur, 1.0, out=out[:, curves])
+        lay = self.ctx.layout
+        out = np.empty((n, data.shape[1]))
+        ring = self._ring
+        ring.end = _cartoon(data, start - self.history, n, self.history, self.inc_taps, self._gains(n), ring.rows,
+                            ring.end, lay.n_joints, ring.lin, lay.curves.start, out)
         return out
 
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One frame of many performers (see :meth:`Filter.process_rows`): the FIR, the gains, the
-        rotation update and the linear channels as one computation over ``[P, 1, …]``.
 
-        Per row it is :meth:`process` exactly: each row's increments come from its own cache (updated per
-        row), the FIR of each row is the same vector-matrix product over the same ``(K, W)`` shape, and
-        everything after it is elementwise. Idle rows (strength 0, nothing ramping) take the idle path."""
-        rows: list[F64 | None] = [None] * len(filters)
-        busy: list[int] = []
-        for p, f in enumerate(filters):
-            assert isinstance(f, Cartoon)
-            if not f.ramping() and f.ramps["strength"].current == 0.0:
-                rows[p] = f.process(windows[p], starts[p], 1)  # idle: a view of the input, and forgets the cache
-            else:
-                busy.append(p)
-        if len(busy) < 2:
-            for p in busy:
-                rows[p] = filters[p].process(windows[p], starts[p], 1)
-            return rows  # type: ignore[return-value]
-        f0 = filters[busy[0]]
-        assert isinstance(f0, Cartoon)
-        lay = f0.ctx.layout
-        j = lay.n_joints
-        h = f0.history
-        b = len(busy)
-        width = 3 * j + 3 + lay.n_curves
-        incs = np.empty((b, h + f0.lookahead, width))
-        gains = np.empty((b, 1, width))
-        x = np.empty((b, 1, windows[busy[0]].shape[1]))
-        for r, p in enumerate(busy):
-            f = filters[p]
-            assert isinstance(f, Cartoon)
-            start = starts[p]
-            if f._inc is None:
-                f._inc = Increments(j, f.history + f.lookahead + 256, lay, f._lin)
-            f._inc.update(windows[p], start - h)
-            incs[r] = f._inc.window(start - h, start + f.lookahead)
-            gains[r] = f._gains(1)
-            f._inc.trim(start + 1 - h)
-            x[r] = windows[p][h]
-        out = x.copy()
-        d = (f0.inc_taps @ incs)[:, None, :]  # per row the (K,) @ (K, W) product process() does
-        d *= gains
-        Q.mul(x[..., lay.rot].reshape(b, 1, j, 4), Q.exp(d[..., : 3 * j].reshape(b, 1, j, 3)),
-              out=out[..., lay.rot].reshape(b, 1, j, 4))
-        out[..., 0:3] += d[..., 3 * j : 3 * j + 3]
-        if lay.n_curves:
-            curves = lay.curves
-            cur = x[..., curves] + d[..., 3 * j + 3 :]
-            np.maximum(cur, 0.0, out=cur)
-            np.minimum(cur, 1.0, out=out[..., curves])
-        for r, p in enumerate(busy):
-            rows[p] = out[r]
-        return rows  # type: ignore[return-value]
+@kernel("int64(float64[:, ::1], int64, int64, int64, float64[::1], float64[:, ::1], float64[:, ::1], int64, int64,"
+        " int64[::1], int64, float64[:, ::1])")
+def _cartoon(data, a, n, hist, taps, gains, rows, end, nj, lin, c0, out):  # type: ignore[no-untyped-def]
+    """Output rows ``out`` for frames ``[a + hist, a + hist + n)`` from the window ``data`` (row 0 is frame
+    ``a``): ``q·exp(g·Σ b_k w(t+k))`` per joint, ``x + g·Σ b_k Δx(t+k)`` on the root and curves (clamped).
+    Returns the increment ring's new end."""
+    k = taps.shape[0]
+    width = rows.shape[1]
+    d = np.empty(width)
+    n_lin = lin.shape[0]
+    for i in range(n):
+        t = a + hist + i
+        end = fill_increments(data, a, t - hist + k, rows, end, nj, lin)
+        fir_increments(rows, t - hist, taps, d)
+        g = gains[min(i, gains.shape[0] - 1)]
+        x = data[hist + i]
+        o = out[i]
+        o[:] = x
+        for j in range(nj):
+            c = 3 + 4 * j
+            ex, ey, ez, ew = K.exp(d[3 * j] * g[3 * j], d[3 * j + 1] * g[3 * j + 1], d[3 * j + 2] * g[3 * j + 2])
+            qx, qy, qz, qw = K.mul(x[c], x[c + 1], x[c + 2], x[c + 3], ex, ey, ez, ew)
+            K.store(o, c, qx, qy, qz, qw)
+        at = 3 * nj
+        for m in range(3):
+            o[m] = x[m] + d[at + m] * g[at + m]
+        for m in range(3, n_lin):
+            v = x[c0 + m - 3] + d[at + m] * g[at + m]
+            o[c0 + m - 3] = min(max(v, 0.0), 1.0)
+    return end

@@ -27,7 +27,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from stream_filter import quat as Q
+from stream_filter import kquat as K
+from stream_filter.jit import kernel
 from stream_filter.pose import Layout
 
 __all__ = ["KeyPoseDetector", "SegmentTracker", "Segment", "sample_rows", "pose_speed"]
@@ -42,19 +43,29 @@ def pose_speed(rows: F64, layout: Layout, weights: Any, fps: float, root_weight:
 
     A baseline of a few frames averages out capture jitter, which a frame-to-frame difference at 120 Hz
     amplifies into false minima. The angle comes from ``arccos`` of the quaternion dot product: imprecise
-    only below ~1e-7 rad, far under any speed that separates key poses."""
-    rot = layout.rot_view(rows)
-    b = baseline
-    ang = np.arccos(np.minimum(np.abs(np.vecdot(rot[:-b], rot[b:])), 1.0))  # half angles (m-b, J)
-    joint = ang.sum(axis=1) if isinstance(weights, float) else ang @ weights
-    if len(rows) == b + 1:  # one new frame: three root coordinates are cheaper in plain Python
-        x0, y0, z0 = rows[0, 0:3].tolist()
-        x1, y1, z1 = rows[b, 0:3].tolist()
-        root_speed = math.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2 + (z1 - z0) ** 2) * (fps / (b * height))
-    else:
-        root = rows[b:, 0:3] - rows[:-b, 0:3]
-        root_speed = np.sqrt(np.vecdot(root, root)) * (fps / (b * height))
-    return (2.0 * fps / b) * joint + root_weight * root_speed
+    only below ~1e-7 rad, far under any speed that separates key poses. ``weights``: a float (every joint
+    alike) or ``(J,)``."""
+    w = np.full(layout.n_joints, float(weights)) if isinstance(weights, float) else np.ascontiguousarray(weights,
+                                                                                                      dtype=np.float64)
+    out = np.empty(max(len(rows) - baseline, 0))
+    _pose_speed(np.ascontiguousarray(rows), w, fps, root_weight, height, baseline, out)
+    return out
+
+
+@kernel("void(float64[:, ::1], float64[::1], float64, float64, float64, int64, float64[::1])")
+def _pose_speed(rows, w, fps, root_weight, height, b, out):  # type: ignore[no-untyped-def]
+    nj = w.shape[0]
+    for i in range(out.shape[0]):
+        r0 = rows[i]
+        r1 = rows[i + b]
+        joint = 0.0
+        for j in range(nj):
+            c = 3 + 4 * j
+            d = abs(K.dot(r0[c], r0[c + 1], r0[c + 2], r0[c + 3], r1[c], r1[c + 1], r1[c + 2], r1[c + 3]))
+            joint += w[j] * math.acos(min(d, 1.0))
+        dx, dy, dz = r1[0] - r0[0], r1[1] - r0[1], r1[2] - r0[2]
+        root = math.sqrt(dx * dx + dy * dy + dz * dz) * (fps / (b * height))
+        out[i] = (2.0 * fps / b) * joint + root_weight * root
 
 
 class KeyPoseDetector:
@@ -169,30 +180,29 @@ def sample_rows(data: F64, rows: NDArray[np.intp], offsets: F64, layout: Layout)
 
     The offset is passed apart from the row so its fraction never depends on where the frame sits in
     the window (``(70 - 2.4) - 67 != (49 - 2.4) - 46`` in floating point): any chunking, same bits."""
-    if len(rows) == 1:
-        off = float(offsets[0])
+    out = np.empty((len(rows), data.shape[1]))
+    _sample(np.ascontiguousarray(data), np.ascontiguousarray(rows, dtype=np.int64),
+            np.ascontiguousarray(offsets, dtype=np.float64), layout.n_joints, out)
+    return out
+
+
+@kernel("void(float64[:, ::1], int64[::1], float64[::1], int64, float64[:, ::1])")
+def _sample(data, rows, offsets, nj, out):  # type: ignore[no-untyped-def]
+    width = data.shape[1]
+    for k in range(rows.shape[0]):
+        off = offsets[k]
         step = math.floor(off)
         f = off - step
-        i = int(rows[0]) + step
+        i = rows[k] + np.int64(step)
+        o = out[k]
+        a = data[i]
         if f == 0.0:
-            return data[i : i + 1].copy()
-        a = data[i : i + 1]
-        b = data[i + 1 : i + 2]
-        mixed = a + f * (b - a)
-        mixed[:, layout.rot] = Q.slerp(layout.rot_view(a), layout.rot_view(b), f).reshape(1, -1)
-        return mixed
-    whole = np.floor(offsets)
-    frac = offsets - whole
-    lo = rows + whole.astype(np.intp)
-    out = data[lo]
-    frac_idx = np.flatnonzero(frac > 0.0)
-    if len(frac_idx):
-        k = lo[frac_idx]
-        a = data[k]
-        b = data[k + 1]
-        fr = frac[frac_idx][:, None]
-        mixed = a + fr * (b - a)  # right for every linear column; rotations are redone below
-        q = Q.slerp(layout.rot_view(a), layout.rot_view(b), fr)
-        mixed[:, layout.rot] = q.reshape(len(k), -1)
-        out[frac_idx] = mixed
-    return out
+            o[:] = a
+            continue
+        b = data[i + 1]
+        for c in range(width):
+            o[c] = a[c] + f * (b[c] - a[c])
+        for j in range(nj):
+            c = 3 + 4 * j
+            qx, qy, qz, qw = K.slerp(a[c], a[c + 1], a[c + 2], a[c + 3], b[c], b[c + 1], b[c + 2], b[c + 3], f)
+            K.store(o, c, qx, qy, qz, qw)

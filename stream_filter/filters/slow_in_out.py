@@ -16,21 +16,18 @@ than ``max_segment_ms`` (the filter's look-ahead, minus the detection delay) pas
 
 from __future__ import annotations
 
-import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-
-from stream_filter.pose import Layout
 
 from .base import Filter, FilterContext, frames_for_ms
 from .easing import FUNCTIONS, TYPES, easing_scalar
 from .params import Param, per_frame
 from .segments import KeyPoseDetector, SegmentTracker, sample_rows
 
-__all__ = ["SlowInOut", "sample_one_each"]
+__all__ = ["SlowInOut"]
 
 F64 = NDArray[np.float64]
 
@@ -117,86 +114,3 @@ class SlowInOut(Filter):
                 offsets = np.zeros(n)
             offsets[i] = span * amount[i] * (seg.latched(u) - u)
         return offsets
-
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One frame of many performers (see :meth:`Filter.process_rows`). Idle rows are their centre
-        row with no numpy call; key detection stays per row (each row's own tracker); the re-spaced rows
-        are sampled together (:func:`sample_one_each`)."""
-        rows: list[F64 | None] = [None] * len(filters)
-        want: list[tuple[int, F64, int, float]] = []
-        lay: Layout | None = None
-        for p, f in enumerate(filters):
-            assert isinstance(f, SlowInOut)
-            h = f.history
-            w = windows[p]
-            if f._is_idle():
-                f._idle = True
-                rows[p] = w[h : h + 1]
-                continue
-            offsets = f._offsets(w, starts[p], 1)
-            if offsets is None:
-                rows[p] = w[h : h + 1]
-                continue
-            want.append((p, w, h, float(offsets[0])))
-            lay = f.ctx.layout
-        if want:
-            assert lay is not None
-            for (p, _, _, _), row in zip(want, sample_one_each([(w, h, off) for _, w, h, off in want], lay),
-                                         strict=True):
-                rows[p] = row
-        return rows  # type: ignore[return-value]
-
-
-def sample_one_each(items: Sequence[tuple[F64, int, float]], layout: Layout) -> list[F64]:
-    """:func:`~stream_filter.filters.segments.sample_rows` of one row per window, for many windows at once:
-    item ``(data, row, offset)`` gives ``sample_rows(data, [row], [offset], layout)``, bit for bit.
-
-    A whole-frame offset is a copy of that row; fractional ones are mixed together over ``[m, 1, D]``
-    with the arithmetic of the one-row path (the slerp's scalar-``t`` form: its three sines as one
-    call over ``(1 − t, t, 1)·θ``)."""
-    out: list[F64 | None] = [None] * len(items)
-    frac: list[int] = []
-    fracs: list[float] = []
-    for k, (data, row, off) in enumerate(items):
-        step = math.floor(off)
-        f = off - step
-        i = row + step
-        if f == 0.0:
-            out[k] = data[i : i + 1].copy()
-        else:
-            frac.append(k)
-            fracs.append(f)
-    if len(frac) == 1:
-        k = frac[0]
-        data, row, off = items[k]
-        out[k] = sample_rows(data, np.array([row]), np.array([off]), layout)
-    elif frac:
-        m = len(frac)
-        width = items[frac[0]][0].shape[1]
-        a = np.empty((m, 1, width))
-        b = np.empty((m, 1, width))
-        for r, k in enumerate(frac):
-            data, row, off = items[k]
-            i = row + math.floor(off)
-            a[r] = data[i]
-            b[r] = data[i + 1]
-        t = np.array(fracs).reshape(m, 1, 1)
-        mixed = a + t * (b - a)
-        j = layout.n_joints
-        qa = a[..., layout.rot].reshape(m, 1, j, 4)
-        qb = b[..., layout.rot].reshape(m, 1, j, 4)
-        d = np.vecdot(qa, qb)
-        neg = d < 0.0
-        if np.count_nonzero(neg):
-            qb = np.where(neg[..., None], -qb, qb)
-            d = np.abs(d)
-        theta = np.arccos(np.minimum(d, 1.0)) + 1e-300
-        coef = np.stack([1.0 - t, t, np.ones_like(t)])  # (3, m, 1, 1): per row (1 − t, t, 1)
-        sines = np.sin(coef * theta)
-        k0 = sines[0] / sines[2]
-        k1 = sines[1] / sines[2]
-        mixed[..., layout.rot] = (qa * k0[..., None] + qb * k1[..., None]).reshape(m, 1, 4 * j)
-        for r, k in enumerate(frac):
-            out[k] = mixed[r]
-    return out  # type: ignore[return-value]

@@ -20,25 +20,21 @@ would otherwise jump by its lag); per-joint weights blend the same way.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from stream_filter import quat as Q
+from stream_filter import kquat as K
+from stream_filter.jit import kernel
 
 from .base import Filter, FilterContext
-from .params import Param, Ramp, column, per_frame
+from .params import Param, Ramp
 
 __all__ = ["Smooth"]
 
 F64 = NDArray[np.float64]
-
-
-def _alpha(cutoff: F64 | float, te: float) -> Any:
-    tau = 1.0 / (2.0 * math.pi * np.asarray(cutoff))
-    return 1.0 / (1.0 + tau / te)
 
 
 class Smooth(Filter):
@@ -57,76 +53,107 @@ class Smooth(Filter):
         super().__init__(ctx, params)
         self.mix = Ramp(1.0 if params["enabled"] else 0.0, ctx.ramp_frames)
         lay = ctx.layout
-        self._lin = np.concatenate([np.arange(0, 3), np.arange(lay.curves.start, lay.curves.stop)])
-        self._state: tuple[F64, F64, F64, F64, float] | None = None  # q̂, rot speed, x̂, lin speed, t
-        self._te = 1.0 / ctx.fps
+        self._lin = np.concatenate([np.arange(0, 3), np.arange(lay.curves.start, lay.curves.stop)]).astype(np.int64)
+        j = lay.n_joints
+        #: the recursion's state: q̂ (J, 4) and angular speeds (J,), x̂ and speeds of the linear columns,
+        #: [t_prev, Te, started]
+        self._q = np.zeros((j, 4))
+        self._rs = np.zeros(j)
+        self._x = np.zeros(len(self._lin))
+        self._ls = np.zeros(len(self._lin))
+        self._clock = np.array([0.0, 1.0 / ctx.fps, 0.0])
 
     def update(self, changes: Mapping[str, Any]) -> None:
         super().update(changes)
         if "enabled" in changes:
             self.mix.set(1.0 if changes["enabled"] else 0.0)
 
-    def _off(self) -> bool:
+    def idle(self) -> bool:
         return not self.mix.ramping and self.mix.current == 0.0 and not self.ramping()
 
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One frame of many performers (see :meth:`Filter.process_rows`). Rows switched off (the usual
-        case) are their input, as :meth:`process` returns them, with no numpy call; the recursion of a row
-        that smooths is sequential per row and runs as :meth:`process`."""
-        out: list[F64] = []
-        for f, w, s in zip(filters, windows, starts, strict=True):
-            assert isinstance(f, Smooth)
-            if f._off():
-                f._state = None
-                out.append(w)  # no history, no look-ahead: the window is the frame
-            else:
-                out.append(f.process(w, s, 1))
-        return out
+    def _weights(self, n: int) -> tuple[F64, F64]:
+        """Per frame: the mix times each joint's weight ``(m, J)``, and times each linear column's ``(m, L)``
+        (the root at full weight), ``m = 1`` unless something ramps."""
+        return self.steady(n, self._make_weights)
+
+    def _make_weights(self, n: int) -> tuple[F64, F64]:
+        ramping = self.ramping() or self.mix.ramping
+        m = n if ramping else 1
+        lay = self.ctx.layout
+        mix = np.broadcast_to(np.asarray(self.mix.take(n), dtype=np.float64), (n,))[:m, None]
+        wj, wc = self.take_weights(n)
+        kj = np.ascontiguousarray(np.broadcast_to(np.broadcast_to(wj, (n, lay.n_joints))[:m] * mix, (m, lay.n_joints)))
+        klin = np.empty((m, len(self._lin)))
+        klin[:, :3] = mix
+        if lay.n_curves:
+            klin[:, 3:] = np.broadcast_to(wc, (n, lay.n_curves))[:m] * mix
+        return kj, klin
+
+    def _cutoffs(self, n: int) -> F64:
+        """``(m, 3)``: min_cutoff, beta, d_cutoff per frame."""
+        ramps = [self.ramps[k] for k in ("min_cutoff", "beta", "d_cutoff")]
+        if not any(r.remaining for r in ramps):
+            return np.array([[r.current for r in ramps]])
+        return np.stack([np.broadcast_to(r.take(n), (n,)) for r in ramps], axis=1)
 
     def process(self, data: F64, start: int, n: int) -> F64:
-        x = self.center(data, n)
-        if self._off():
-            self._state = None  # off: restart from the live input when switched on
-            return x
-        lay = self.ctx.layout
-        j = lay.n_joints
-        mix = self.mix.take(n)
-        mincut = per_frame(self.ramps["min_cutoff"].take(n), n)
-        beta = per_frame(self.ramps["beta"].take(n), n)
-        dcut = per_frame(self.ramps["d_cutoff"].take(n), n)
-        wj, wc = self.take_weights(n)
-        times = self.times(start, start + n)
-        rot_in = lay.rot_view(x)
-        lin_in = x[:, self._lin]
-        out = x.copy()
-        rot_out = np.empty_like(rot_in)
-        lin_out = np.empty_like(lin_in)
-        for i in range(n):
-            q = rot_in[i]
-            v = lin_in[i]
-            t = float(times[i])
-            if self._state is None:
-                q_hat, rs, x_hat, ls = q.copy(), np.zeros(j), v.copy(), np.zeros(len(v))
-            else:
-                q_prev, rs_prev, x_prev, ls_prev, t_prev = self._state
-                if t > t_prev:
-                    self._te = t - t_prev
-                te = self._te
-                ad = _alpha(float(dcut[i]), te)
-                rs = ad * (Q.angle_between(q_prev, q) / te) + (1.0 - ad) * rs_prev
-                q_hat = Q.slerp(q_prev, q, _alpha(mincut[i] + beta[i] * rs, te))
-                ls = ad * ((v - x_prev) / te) + (1.0 - ad) * ls_prev
-                x_hat = x_prev + _alpha(mincut[i] + beta[i] * np.abs(ls), te) * (v - x_prev)
-            self._state = (q_hat, rs, x_hat, ls, t)
-            rot_out[i] = q_hat
-            lin_out[i] = x_hat
-        kj = wj * column(mix)
-        blended = rot_out if isinstance(kj, float) and kj == 1.0 else Q.slerp(rot_in, rot_out, kj)
-        out[:, lay.rot] = blended.reshape(n, 4 * j)
-        klin = np.empty((n, len(self._lin)))
-        klin[:, :3] = column(mix)
-        if lay.n_curves:
-            klin[:, 3:] = wc * column(mix)
-        out[:, self._lin] = lin_in + klin * (lin_out - lin_in)
+        if self.idle():
+            self._clock[2] = 0.0  # off: restart from the live input when switched on
+            return self.center(data, n)
+        cut = self._cutoffs(n)
+        kj, klin = self._weights(n)
+        out = np.empty((n, data.shape[1]))
+        _smooth(data, self.times(start, start + n), n, cut, kj, klin, self._lin, self.ctx.layout.n_joints,
+                self._q, self._rs, self._x, self._ls, self._clock, out)
         return out
+
+
+@kernel("void(float64[:, ::1], float64[::1], int64, float64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1],"
+        " int64, float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1])")
+def _smooth(data, times, n, cut, kj, klin, lin, nj, qh, rs, xh, ls, clock, out):  # type: ignore[no-untyped-def]
+    """The One Euro recursion frame by frame (module docstring), then the cross-fade with the input."""
+    two_pi = 2.0 * math.pi
+    for i in range(n):
+        x = data[i]
+        o = out[i]
+        o[:] = x
+        t = times[i]
+        c = cut[min(i, cut.shape[0] - 1)]
+        started = clock[2] != 0.0
+        if started:
+            if t > clock[0]:
+                clock[1] = t - clock[0]
+            te = clock[1]
+            ad = 1.0 / (1.0 + (1.0 / (two_pi * c[2])) / te)
+        for j in range(nj):
+            col = 3 + 4 * j
+            qx, qy, qz, qw = x[col], x[col + 1], x[col + 2], x[col + 3]
+            if not started:
+                hx, hy, hz, hw = qx, qy, qz, qw
+                rs[j] = 0.0
+            else:
+                px, py, pz, pw = qh[j, 0], qh[j, 1], qh[j, 2], qh[j, 3]
+                speed = K.angle_between(px, py, pz, pw, qx, qy, qz, qw) / te
+                rs[j] = ad * speed + (1.0 - ad) * rs[j]
+                a = 1.0 / (1.0 + (1.0 / (two_pi * (c[0] + c[1] * rs[j]))) / te)
+                hx, hy, hz, hw = K.slerp(px, py, pz, pw, qx, qy, qz, qw, a)
+            qh[j, 0], qh[j, 1], qh[j, 2], qh[j, 3] = hx, hy, hz, hw
+            w = kj[min(i, kj.shape[0] - 1), j]
+            if w == 1.0:
+                K.store(o, col, hx, hy, hz, hw)
+            else:
+                bx, by, bz, bw = K.slerp(qx, qy, qz, qw, hx, hy, hz, hw, w)
+                K.store(o, col, bx, by, bz, bw)
+        kl = klin[min(i, klin.shape[0] - 1)]
+        for m in range(lin.shape[0]):
+            v = x[lin[m]]
+            if not started:
+                xh[m] = v
+                ls[m] = 0.0
+            else:
+                ls[m] = ad * ((v - xh[m]) / te) + (1.0 - ad) * ls[m]
+                a = 1.0 / (1.0 + (1.0 / (two_pi * (c[0] + c[1] * abs(ls[m])))) / te)
+                xh[m] = xh[m] + a * (v - xh[m])
+            o[lin[m]] = v + kl[m] * (xh[m] - v)
+        clock[0] = t
+        clock[2] = 1.0

@@ -24,7 +24,7 @@ applies them after the streaming chain. Live, they are ignored.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -152,22 +152,6 @@ class Timing(Filter):
             else:
                 src[i] = (since - half) * span / (span - hold) - since
         return src
-
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One frame of many performers (see :meth:`Filter.process_rows`). Rows with timing off and no
-        key detection to keep current (no look-ahead reserved) are their centre row with no numpy call;
-        the others run as :meth:`process`."""
-        out: list[F64] = []
-        for f, w, s in zip(filters, windows, starts, strict=True):
-            assert isinstance(f, Timing)
-            if f.tracker is None and f.params["mode"] == "off":
-                f._hold_start = None
-                h = f.history
-                out.append(w[h : h + 1])
-            else:
-                out.append(f.process(w, s, 1))
-        return out
 
     def process(self, data: F64, start: int, n: int) -> F64:
         mode = self.params["mode"]

@@ -1,8 +1,7 @@
 """Motion-quality measures (ALGORITHMS.md §7), used by the tests, the benchmark and ``apply --report``.
 
 All take packed frames (:class:`~stream_filter.pose.FrameBlock`) or plain arrays and are vectorised over
-frames; forward kinematics walks the hierarchy one *depth level* at a time, all joints of a level at
-once.
+frames; world positions come from the one forward kinematics of :mod:`stream_filter.kinematics`.
 """
 
 from __future__ import annotations
@@ -18,6 +17,7 @@ from numpy.typing import NDArray
 
 from stream_filter import quat as Q
 from stream_filter.filters.weights import REGIONS
+from stream_filter.kinematics import forward_kinematics
 from stream_filter.pose import FrameBlock, Skeleton
 from stream_filter.rig import FEATURES, SIDES, Rig, map_rig
 
@@ -51,33 +51,6 @@ __all__ = [
 ]
 
 F64 = NDArray[np.float64]
-
-
-def forward_kinematics(frames: FrameBlock) -> tuple[F64, F64]:
-    """World positions ``(T, J, 3)`` and world rotations ``(T, J, 4)`` of every joint.
-
-    The root joint sits at the root translation; every other joint at its parent's position plus its local
-    offset (the frame's local position where the skeleton carries positions, else the rest offset)
-    rotated by the parent's world rotation.
-    """
-    sk = frames.layout.skeleton
-    t = len(frames)
-    rot = frames.rot
-    local = frames.pos if frames.pos is not None else np.broadcast_to(sk.offsets, (t, sk.n_joints, 3))
-    world_pos = np.zeros((t, sk.n_joints, 3))
-    world_rot = np.zeros((t, sk.n_joints, 4))
-    parents = sk.parent_array
-    for level in sk.levels:
-        roots = level[parents[level] < 0]
-        if len(roots):
-            world_pos[:, roots] = frames.root[:, None, :]
-            world_rot[:, roots] = rot[:, roots]
-        kids = level[parents[level] >= 0]
-        if len(kids):
-            par = parents[kids]
-            world_rot[:, kids] = Q.mul(world_rot[:, par], rot[:, kids])
-            world_pos[:, kids] = world_pos[:, par] + Q.rotate(world_rot[:, par], local[:, kids])
-    return world_pos, world_rot
 
 
 def bone_length_error(frames: FrameBlock, positions: F64 | None = None) -> float:

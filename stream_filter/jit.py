@@ -1,0 +1,189 @@
+"""Compiled kernels: the one place that configures numba, where kernels are cached and how they warm up.
+
+Theory of operation
+-------------------
+The per-frame math of every filter is a numba kernel (``@kernel(signature, ...)``): ``nogil``, fastmath off
+(no reassociation: the same operations in the same order give the same bits, which is what makes an
+offline block, a live frame and a batch agree bit for bit), the numpy error model (a division by zero is
+an infinity the chain's last step catches, never an exception inside a frame). Kernels loop over frames
+and joints in a fixed order; none uses BLAS, ``@`` or a parallel reduction.
+
+Each kernel declares the signatures it is called with. :func:`warm` compiles exactly those — or loads them
+from the on-disk cache — and the service calls it before it reports ready, so no frame ever pays for
+compilation. A call with argument types no signature covers would compile on the spot; tests run every
+preset on every test rig and then check that no kernel gained a signature it did not declare
+(:func:`undeclared`).
+
+The cache lives in ``$STREAM_FILTER_CACHE``, else ``$XDG_CACHE_HOME/stream-filter`` (``~/.cache``), in a folder
+named after a hash of the kernels' source files and the numba version: numba checks a cached kernel
+against its own file's time stamp only, not against the helpers it inlines from other files, so an edited
+helper must not find a stale kernel. Where no cache folder is writable (a read-only install and home),
+kernels compile in memory, said once in the log — never an import error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from .logs import get_logger
+
+__all__ = ["kernel", "inline", "warm", "warmed", "cache_dir", "undeclared", "registered"]
+
+log = get_logger("kernels")
+F = TypeVar("F", bound=Callable[..., Any])
+
+_ROOT = Path(__file__).resolve().parent
+#: kernels sit beside the code they serve (a filter and its kernel are one idea), so the cache key is every
+#: source file of the package: any edit anywhere gives a fresh folder, never a stale kernel
+KERNEL_SOURCES = "stream_filter/**/*.py"
+#: cache folders of other versions are removed once nobody has used them for this long
+_STALE_S = 7 * 86400.0
+
+
+def _source_hash() -> str:
+    import numba
+
+    h = hashlib.sha256(numba.__version__.encode())
+    for f in sorted(_ROOT.rglob("*.py")):
+        h.update(str(f.relative_to(_ROOT)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe-"):
+            pass
+        return True
+    except OSError:
+        return False
+
+
+def _choose_cache() -> tuple[Path | None, str]:
+    """The cache folder to use (``None``: compile in memory) and why, for the one log line."""
+    env = os.environ.get("STREAM_FILTER_CACHE")
+    if env:
+        base = Path(env).expanduser()
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        base = (Path(xdg) if xdg else Path.home() / ".cache") / "stream-filter"
+    folder = base / f"kernels-{_source_hash()}"
+    if _writable(folder):
+        return folder, ""
+    return None, f"{base} is not writable"
+
+
+_CACHE, _WHY_NOT = _choose_cache()
+if _CACHE is not None:
+    # numba reads its cache folder when a cached kernel is decorated; set it before numba is imported
+    os.environ["NUMBA_CACHE_DIR"] = str(_CACHE)
+
+import numba  # noqa: E402 - after the cache folder is chosen
+
+if _CACHE is not None:
+    numba.config.CACHE_DIR = str(_CACHE)
+else:
+    log.warning("kernels: no writable cache folder (%s): they compile in memory at every start", _WHY_NOT)
+
+_OPTIONS: dict[str, Any] = {"nogil": True, "fastmath": False, "error_model": "numpy", "cache": _CACHE is not None}
+
+
+@dataclass
+class _Entry:
+    dispatcher: Any
+    signatures: tuple[str, ...]
+    name: str = ""
+    compiled: frozenset[Any] = field(default_factory=frozenset)  # what warm() compiled
+
+
+_REGISTRY: list[_Entry] = []
+_warmed = False
+
+
+def kernel(*signatures: str) -> Callable[[F], F]:
+    """Compile ``fn`` as a kernel called with these numba signatures (``"void(float64[:, ::1], int64)"``).
+    The signatures are compiled (or loaded from the cache) by :func:`warm`, not at import."""
+    if not signatures:
+        raise ValueError("a kernel declares the signatures it is called with")
+
+    def wrap(fn: F) -> F:
+        disp = numba.njit(**_OPTIONS)(fn)
+        _REGISTRY.append(_Entry(disp, signatures, f"{fn.__module__}.{fn.__qualname__}"))
+        return disp  # type: ignore[no-any-return]
+
+    return wrap
+
+
+def inline(fn: F) -> F:
+    """A helper that kernels call (quaternion algebra and the like): compiled into each caller, never
+    called from Python on a hot path."""
+    return numba.njit(inline="always", nogil=True, fastmath=False, error_model="numpy")(fn)  # type: ignore[no-any-return]
+
+
+def registered() -> list[tuple[str, tuple[str, ...]]]:
+    return [(e.name, e.signatures) for e in _REGISTRY]
+
+
+def warm(progress: Callable[[int, int, str], None] | None = None) -> float:
+    """Compile or load every declared signature of every kernel; returns the seconds it took. Idempotent
+    (a second call costs nothing). ``progress(done, total, name)`` is called after each kernel."""
+    global _warmed
+    _import_kernel_modules()
+    if _warmed:
+        return 0.0
+    t0 = time.monotonic()
+    total = len(_REGISTRY)
+    for k, entry in enumerate(_REGISTRY, 1):
+        for sig in entry.signatures:
+            entry.dispatcher.compile(sig)
+        entry.compiled = frozenset(entry.dispatcher.signatures)
+        if progress is not None:
+            progress(k, total, entry.name)
+    _warmed = True
+    _prune()
+    return time.monotonic() - t0
+
+
+def _prune() -> None:
+    """Remove the cache folders of other source versions that nobody has used for a week."""
+    if _CACHE is None:
+        return
+    now = time.time()
+    os.utime(_CACHE)
+    for other in _CACHE.parent.glob("kernels-*"):
+        try:
+            if other != _CACHE and now - other.stat().st_mtime > _STALE_S:
+                import shutil
+
+                shutil.rmtree(other, ignore_errors=True)
+        except OSError:
+            pass
+
+
+def warmed() -> bool:
+    return _warmed
+
+
+def undeclared() -> list[tuple[str, str]]:
+    """Signatures some kernel compiled at a call, beyond those it declares (each one a frame that paid for
+    compilation, had it happened live): ``[(kernel, signature)]``."""
+    return [(e.name, str(sig)) for e in _REGISTRY for sig in e.dispatcher.signatures if sig not in e.compiled]
+
+
+def cache_dir() -> Path | None:
+    """Where compiled kernels are kept (``None``: in memory only)."""
+    return _CACHE
+
+
+def _import_kernel_modules() -> None:
+    """Import every module that defines kernels, so that :func:`warm` sees them all."""
+    from . import pipeline  # noqa: F401 - imports the filters and their kernels
+    from .offline import measures  # noqa: F401
