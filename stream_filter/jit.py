@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from .logs import get_logger
 
@@ -89,7 +89,7 @@ if _CACHE is not None:
 import numba  # noqa: E402 - after the cache folder is chosen
 
 if _CACHE is not None:
-    numba.config.CACHE_DIR = str(_CACHE)
+    numba.config.CACHE_DIR = str(_CACHE)  # type: ignore[attr-defined]
 else:
     log.warning("kernels: no writable cache folder (%s): they compile in memory at every start", _WHY_NOT)
 
@@ -117,7 +117,7 @@ def kernel(*signatures: str) -> Callable[[F], F]:
     def wrap(fn: F) -> F:
         disp = numba.njit(**_OPTIONS)(fn)
         _REGISTRY.append(_Entry(disp, signatures, f"{fn.__module__}.{fn.__qualname__}"))
-        return disp  # type: ignore[no-any-return]
+        return cast(F, disp)
 
     return wrap
 
@@ -125,7 +125,7 @@ def kernel(*signatures: str) -> Callable[[F], F]:
 def inline(fn: F) -> F:
     """A helper that kernels call (quaternion algebra and the like): compiled into each caller, never
     called from Python on a hot path."""
-    return numba.njit(inline="always", nogil=True, fastmath=False, error_model="numpy")(fn)  # type: ignore[no-any-return]
+    return cast(F, numba.njit(inline="always", nogil=True, fastmath=False, error_model="numpy")(fn))
 
 
 def registered() -> list[tuple[str, tuple[str, ...]]]:

@@ -22,10 +22,11 @@ from .pose import FrameBlock, Skeleton
 __all__ = ["forward_kinematics", "rest_positions", "fk_row", "rotate"]
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
 
 
 @inline
-def rotate(qx, qy, qz, qw, vx, vy, vz):  # type: ignore[no-untyped-def]
+def rotate(qx: float, qy: float, qz: float, qw: float, vx: float, vy: float, vz: float) -> tuple[float, float, float]:
     """``v`` rotated by the unit quaternion ``q`` (``v + 2w(u×v) + 2u×(u×v)``, as :func:`stream_filter.quat.rotate`)."""
     cx = qy * vz - qz * vy
     cy = qz * vx - qx * vz
@@ -37,7 +38,7 @@ def rotate(qx, qy, qz, qw, vx, vy, vz):  # type: ignore[no-untyped-def]
 
 
 @inline
-def fk_row(row, joints, parents, offsets, pos_col, scale, wq, wp):  # type: ignore[no-untyped-def]
+def fk_row(row: F64, joints: I64, parents: I64, offsets: F64, pos_col: int, scale: float, wq: F64, wp: F64) -> None:
     """World rotations ``wq[j]`` and positions ``wp[j]`` (times ``scale``) of the ``joints`` (ascending, closed
     under parents) for one packed data row. ``pos_col`` is the first local-position column (``-1``: the
     skeleton has none, the rest ``offsets`` are used)."""
@@ -67,7 +68,8 @@ def fk_row(row, joints, parents, offsets, pos_col, scale, wq, wp):  # type: igno
 
 @kernel("void(float64[:, ::1], int64[::1], int64[::1], float64[:, ::1], int64, float64, float64[:, :, ::1],"
         " float64[:, :, ::1])")
-def _fk_block(data, joints, parents, offsets, pos_col, scale, wq, wp):  # type: ignore[no-untyped-def]
+def _fk_block(data: F64, joints: I64, parents: I64, offsets: F64, pos_col: int, scale: float, wq: F64,
+              wp: F64) -> None:
     for i in range(data.shape[0]):
         fk_row(data[i], joints, parents, offsets, pos_col, scale, wq[i], wp[i])
 

@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+from numpy.typing import NDArray
+
 from .jit import inline
 
 __all__ = ["mul", "mul_conj", "exp", "log_canonical", "slerp", "load", "store", "dot", "angle_between"]
 
 Quat = tuple[float, float, float, float]
+F64 = NDArray[np.float64]
 
 
 @inline
@@ -85,13 +89,13 @@ def angle_between(ax: float, ay: float, az: float, aw: float, bx: float, by: flo
 
 
 @inline
-def load(a, i):  # type: ignore[no-untyped-def]
+def load(a: F64, i: int) -> Quat:
     """The quaternion at ``a[i : i + 4]`` (a row of packed values)."""
     return (a[i], a[i + 1], a[i + 2], a[i + 3])
 
 
 @inline
-def store(a, i, x: float, y: float, z: float, w: float) -> None:  # type: ignore[no-untyped-def]
+def store(a: F64, i: int, x: float, y: float, z: float, w: float) -> None:
     a[i] = x
     a[i + 1] = y
     a[i + 2] = z

@@ -119,7 +119,8 @@ class Cartoon(Filter):
 
 @kernel("int64(float64[:, ::1], int64, int64, int64, float64[::1], float64[:, ::1], float64[:, ::1], int64, int64,"
         " int64[::1], int64, float64[:, ::1])")
-def _cartoon(data, a, n, hist, taps, gains, rows, end, nj, lin, c0, out):  # type: ignore[no-untyped-def]
+def _cartoon(data: F64, a: int, n: int, hist: int, taps: F64, gains: F64, rows: F64, end: int, nj: int,
+             lin: NDArray[np.int64], c0: int, out: F64) -> int:
     """Output rows ``out`` for frames ``[a + hist, a + hist + n)`` from the window ``data`` (row 0 is frame
     ``a``): ``q·exp(g·Σ b_k w(t+k))`` per joint, ``x + g·Σ b_k Δx(t+k)`` on the root and curves (clamped).
     Returns the increment ring's new end."""

@@ -43,7 +43,7 @@ class IncrementRing:
 
 
 @inline
-def fill_increments(data, a, upto, rows, end, nj, lin):  # type: ignore[no-untyped-def]
+def fill_increments(data: F64, a: int, upto: int, rows: F64, end: int, nj: int, lin: I64) -> int:
     """Compute ``w(i)`` for ``i`` in ``[end, upto)`` from the window ``data`` (row 0 is frame ``a``) into
     ``rows``; returns the new end. ``end < a`` (or ``-1``) starts at the window's first row."""
     cap = rows.shape[0]
@@ -69,7 +69,7 @@ def fill_increments(data, a, upto, rows, end, nj, lin):  # type: ignore[no-untyp
 
 
 @inline
-def fir_increments(rows, first, taps, d):  # type: ignore[no-untyped-def]
+def fir_increments(rows: F64, first: int, taps: F64, d: F64) -> None:
     """``d[c] = Σ_k taps[k] · w(first + k)[c]``, summed in ``k`` order (any chunking: the same bits)."""
     cap = rows.shape[0]
     width = d.shape[0]
@@ -83,6 +83,6 @@ def fir_increments(rows, first, taps, d):  # type: ignore[no-untyped-def]
 
 
 @kernel("int64(float64[:, ::1], int64, int64, float64[:, ::1], int64, int64, int64[::1])")
-def update_increments(data, a, upto, rows, end, nj, lin):  # type: ignore[no-untyped-def]
+def update_increments(data: F64, a: int, upto: int, rows: F64, end: int, nj: int, lin: I64) -> int:
     """:func:`fill_increments` as a kernel of its own (for a filter that only keeps its ring current)."""
     return fill_increments(data, a, upto, rows, end, nj, lin)

@@ -100,7 +100,7 @@ class Overlap(Filter):
 
 
 @kernel("void(float64[:, ::1], int64, int64, int64[:, ::1], float64[:, ::1], int64, float64[:, ::1])")
-def _overlap(data, hist, n, back, frac, nj, out):  # type: ignore[no-untyped-def]
+def _overlap(data: F64, hist: int, n: int, back: I64, frac: F64, nj: int, out: F64) -> None:
     """Each joint's local rotation from ``back`` rows earlier, slerped by ``frac`` towards the row after
     (never past the frame itself); everything else is the frame's own."""
     for i in range(n):

@@ -53,7 +53,7 @@ def pose_speed(rows: F64, layout: Layout, weights: Any, fps: float, root_weight:
 
 
 @kernel("void(float64[:, ::1], float64[::1], float64, float64, float64, int64, float64[::1])")
-def _pose_speed(rows, w, fps, root_weight, height, b, out):  # type: ignore[no-untyped-def]
+def _pose_speed(rows: F64, w: F64, fps: float, root_weight: float, height: float, b: int, out: F64) -> None:
     nj = w.shape[0]
     for i in range(out.shape[0]):
         r0 = rows[i]
@@ -187,7 +187,7 @@ def sample_rows(data: F64, rows: NDArray[np.intp], offsets: F64, layout: Layout)
 
 
 @kernel("void(float64[:, ::1], int64[::1], float64[::1], int64, float64[:, ::1])")
-def _sample(data, rows, offsets, nj, out):  # type: ignore[no-untyped-def]
+def _sample(data: F64, rows: NDArray[np.int64], offsets: F64, nj: int, out: F64) -> None:
     width = data.shape[1]
     for k in range(rows.shape[0]):
         off = offsets[k]

@@ -35,6 +35,7 @@ from .params import Param, Ramp
 __all__ = ["Smooth"]
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
 
 
 class Smooth(Filter):
@@ -110,7 +111,8 @@ class Smooth(Filter):
 
 @kernel("void(float64[:, ::1], float64[::1], int64, float64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1],"
         " int64, float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1])")
-def _smooth(data, times, n, cut, kj, klin, lin, nj, qh, rs, xh, ls, clock, out):  # type: ignore[no-untyped-def]
+def _smooth(data: F64, times: F64, n: int, cut: F64, kj: F64, klin: F64, lin: I64, nj: int, qh: F64, rs: F64,
+            xh: F64, ls: F64, clock: F64, out: F64) -> None:
     """The One Euro recursion frame by frame (module docstring), then the cross-fade with the input."""
     two_pi = 2.0 * math.pi
     for i in range(n):
