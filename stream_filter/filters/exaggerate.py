@@ -39,33 +39,31 @@ Look-ahead: ``W/2`` for the windowed bases, 0 otherwise.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import math
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
+from stream_filter import kquat as K
 from stream_filter import quat as Q
+from stream_filter.jit import inline, kernel
 from stream_filter.rig import heading_chain
 
-from .base import (
-    Filter,
-    FilterContext,
-    Increments,
-    RowCache,
-    fir,
-    frames_for_ms,
-    increment_taps,
-    saturate,
-    saturated_power,
-)
-from .params import Param, Ramp, column
+from .base import Filter, FilterContext, frames_for_ms, increment_taps
+from .increments import EMPTY, IncrementRing, fill_increments, fir_increments
+from .params import Param, Ramp
 
-__all__ = ["Exaggerate"]
+__all__ = ["Exaggerate", "saturated_scale"]
 
 F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
 WINDOWED = ("mean", "min", "max", "center")
+#: how the kernel finds the base rotations: a trend in the increments, a pose (one row or one per frame), or
+#: the identity
+MEAN, POSE, IDENTITY = 0, 1, 2
+EXTREMES = {"min": 0, "max": 1, "center": 2}
 
 
 class Exaggerate(Filter):
@@ -110,40 +108,29 @@ class Exaggerate(Filter):
         if self.touch_pos:
             assert lay.pos is not None
             cols.append(np.arange(lay.pos.start + 3, lay.pos.stop))  # skip the root joint's own offset
-        self.lin_cols = np.concatenate(cols)
+        self.lin_cols = np.ascontiguousarray(np.concatenate(cols), dtype=np.int64)
         self.n_curves = lay.n_curves
         self._first: F64 | None = None
         self._lin_base: F64 | None = None
-        self._chan_prev: F64 | None = None
         #: the neutral pose (a data row) once latched; during a recalibration it slerps in over ramp_ms
         self.neutral: F64 | None = None
         self._neutral_ramp: Ramp | None = None
         self._neutral_from: F64 | None = None
         #: root-to-pelvis joints whose rotation splits into yaw (root_yaw) and tilt (their own weight)
-        self.heading = np.asarray(heading_chain(ctx.skeleton), dtype=np.intp)
+        self.heading = np.asarray(heading_chain(ctx.skeleton), dtype=np.int64)
         self._up = ctx.skeleton.up_axis
+        self._no_ring = IncrementRing(0, np.zeros(0, dtype=np.int64), 1)
+        self._none = np.zeros((1, 0))
         if self.base == "mean":
             mask = np.hanning(2 * self.half + 3)[1:-1]
             mask /= mask.sum()
-            self._mask = mask
-            self._ctaps = increment_taps(mask, self.half)
-            self._inc = Increments(j, 2 * self.half + 256, lay)
+            self._mask = np.ascontiguousarray(mask)
+            self._ctaps = np.ascontiguousarray(increment_taps(mask, self.half))
+            self._ring = IncrementRing(j, np.zeros(0, dtype=np.int64), 2 * self.half + 1)
         elif self.base in WINDOWED:
-            width = 3 * j + len(self.lin_cols)
-            self._chan = RowCache(self._channels, width, 3 * self.half + 256)
-            self._ext = RowCache(None, 2 * width, 2 * self.half + 256)
-            self._box = np.full(self.half + 1, 1.0 / (self.half + 1))
+            self._ext = _ExtremeState(j, self.lin_cols, self.half)
 
     # -- helpers -------------------------------------------------------------------------------------------
-    def _channels(self, rows: F64) -> F64:
-        """Per-frame channel vector for the extreme bases: rotation vectors of the (made continuous)
-        rotations, then the linear channels."""
-        lay = self.ctx.layout
-        rot, _ = Q.continuous(lay.rot_view(rows), self._chan_prev)
-        self._chan_prev = rot[-1].copy()
-        rv = 2.0 * Q.log(rot).reshape(len(rows), -1)
-        return np.concatenate([rv, rows[:, self.lin_cols]], axis=1)
-
     def calibrate(self, row: F64) -> None:
         """Take this pose (a data row) as the ``neutral`` base (live recalibration, ``apply --neutral``).
         Once streaming, the base slerps from the old neutral pose to the new one over ``ramp_ms``."""
@@ -177,334 +164,353 @@ class Exaggerate(Filter):
         return rows
 
     def _gains(self, n: int) -> _Gains:
-        """The per-frame gains for the next ``n`` frames (advancing the ramps). While nothing ramps they
-        are constants, computed once and kept until the next :meth:`update` (:meth:`Filter.steady`)."""
+        """The per-frame gains for the next ``n`` frames (advancing the ramps), as ``(m, …)`` arrays with
+        ``m = 1`` while nothing ramps — then computed once and kept until the next :meth:`update`
+        (:meth:`Filter.steady`) — and ``m = n`` during a ramp."""
         return self.steady(n, self._make_gains)
 
     def _make_gains(self, n: int) -> _Gains:
         ramping = self.ramping()
-        amount = self.ramps["amount"].take(n)
-        root_gain = self.ramps["root"].take(n)
-        max_deg = self.ramps["max_angle_deg"].take(n)
-        yaw_w = self.ramps["root_yaw"].take(n)
-        wj, wc = self.take_weights(n)
-        aj = 1.0 + wj * (column(amount) - 1.0)  # float, (J,) or (n, J)
-        identity = not ramping and amount == 1.0 and root_gain == 1.0
-        cap_half = np.radians(max_deg) * 0.5
-        # the heading joints: tilt by their own gain, yaw by root_yaw (times their weight)
-        h = self.heading
-        wh = np.full(len(h), wj) if isinstance(wj, float) else wj[..., h]  # (H,) or (n, H) while ramping
-        a_tilt = 1.0 + wh * (column(amount) - 1.0)
-        a_yaw = 1.0 + wh * column(yaw_w) * (column(amount) - 1.0)
-        split = bool(len(h)) and not (np.all(a_tilt == 1.0) and np.all(a_yaw == 1.0))
-        return _Gains(identity, root_gain, aj, cap_half, 1.0 + wc * (column(amount) - 1.0), a_tilt, a_yaw, split)
+        m = n if ramping else 1
+        lay = self.ctx.layout
 
-    def _extreme_bases(self, data: F64, start: int, n: int) -> F64:
-        """Smoothed min/max/center of every channel for frames ``[start, start+n)``: ``(n, width)``."""
-        h = self.half
-        self._chan.update(data, start - self.history)
-        self._ext.start_at(start - h)
-        t_lo = max(self._ext.end, start - h)
-        t_hi = start + n
-        if t_hi > t_lo:
-            chans = self._chan.window(t_lo - h, t_hi + h)
-            views = sliding_window_view(chans, 2 * h + 1, axis=0)
-            self._ext.append(np.concatenate([views.min(axis=-1), views.max(axis=-1)], axis=1))
-        ext = self._ext.window(start - h, start + n)
-        width = ext.shape[1] // 2
-        if self.base == "min":
-            e = ext[:, :width]
-        elif self.base == "max":
-            e = ext[:, width:]
-        else:
-            e = 0.5 * (ext[:, :width] + ext[:, width:])
-        self._chan.trim(start + n - 2 * h)
-        self._ext.trim(start + n - h)
-        return fir(np.ascontiguousarray(e), self._box)
+        def rows(x: Any, width: int) -> F64:
+            return np.ascontiguousarray(np.broadcast_to(x, (n, width))[:m], dtype=np.float64)
+
+        amount = np.broadcast_to(self.ramps["amount"].take(n), (n,))
+        root_gain = np.broadcast_to(self.ramps["root"].take(n), (n,))
+        max_deg = np.broadcast_to(self.ramps["max_angle_deg"].take(n), (n,))
+        yaw_w = np.broadcast_to(self.ramps["root_yaw"].take(n), (n,))
+        wj, wc = self.take_weights(n)
+        a1 = amount[:, None] - 1.0
+        aj = rows(1.0 + np.broadcast_to(wj, (n, lay.n_joints)) * a1, lay.n_joints)
+        identity = bool(np.all(amount == 1.0) and np.all(root_gain == 1.0))
+        h = self.heading
+        wh = np.broadcast_to(wj, (n, lay.n_joints))[:, h]
+        a_tilt = rows(1.0 + wh * a1, len(h))
+        a_yaw = rows(1.0 + wh * yaw_w[:, None] * a1, len(h))
+        split = bool(len(h)) and not (np.all(a_tilt == 1.0) and np.all(a_yaw == 1.0))
+        gl = np.empty((m, len(self.lin_cols)))  # the gain on each linear column
+        gl[:, :3] = root_gain[:m, None]
+        gl[:, 3 : 3 + self.n_curves] = np.broadcast_to(1.0 + wc * a1, (n, self.n_curves))[:m]
+        if self.touch_pos:
+            gl[:, 3 + self.n_curves :] = np.repeat(aj[:, 1:], 3, axis=1)
+        lin_on = bool(self.n_curves or self.touch_pos or np.any(root_gain != 1.0))
+        cap = np.ascontiguousarray(np.radians(max_deg[:m]) * 0.5)
+        return _Gains(identity, aj, cap, a_tilt, a_yaw, split, gl, lin_on)
 
     # -- the filter ----------------------------------------------------------------------------------------
     def process(self, data: F64, start: int, n: int) -> F64:
-        g = self._enter(data, start, n)
-        if g is None:
-            return self.center(data, n)
-        return self._finish(data, start, n, g)
-
-    def _enter(self, data: F64, start: int, n: int) -> _Gains | None:
-        """The bookkeeping every call does (latches, caches, gains); ``None`` when the gains are the
-        identity (the output is then the input rows)."""
         if self._first is None:
             self._first = data[self.history - start].copy() if start <= 0 else self.center(data, 1)[0].copy()
         if self.base == "neutral" and self.neutral is None:
             self.neutral = self._first.copy()
-        if self.base == "mean":
-            self._inc.update(data, start - self.history)
         g = self._gains(n)
-        if g.identity:
-            if self.base == "neutral":
-                self._neutral_rows(n)  # a recalibration keeps ramping in while the filter idles
-            if self.base == "mean":
-                self._inc.trim(start + n - self.half)
-            elif self.base in WINDOWED:
-                self._extreme_bases(data, start, n)  # keep the windows current
-            return None
-        return g
-
-    def _finish(self, data: F64, start: int, n: int, g: _Gains) -> F64:
+        a = start - self.history
         lay = self.ctx.layout
-        root_gain, aj = g.root, g.aj
-
-        x = self.center(data, n)
-        out = x.copy()
-        rot = lay.rot_view(x)
-        j = lay.n_joints
-
-        ext = self._extreme_bases(data, start, n) if self.base in ("min", "max", "center") else None
-        neutral = self._neutral_rows(n) if self.base == "neutral" else None
-
-        if not (isinstance(aj, float) and aj == 1.0):
-            out[:, lay.rot] = self._rotations(start, n, rot, g, ext, neutral).reshape(n, 4 * j)
+        kind, qbase, lbase, ring, taps, mask = IDENTITY, self._none, self._none, self._no_ring, self._none[0], \
+            self._none[0]
         if self.base == "mean":
-            self._inc.trim(start + n - self.half)
-        if root_gain == 1.0 and not self.n_curves and not self.touch_pos:
-            return out  # root gain 1 about any base is the identity on the root
-        self._linear(out, x, self._linear_base(data, start, n, ext, neutral), g)
+            kind, ring, taps, mask = MEAN, self._ring, self._ctaps, self._mask
+        elif self.base in EXTREMES:
+            ext = self._ext.bases(data, a, start, n, EXTREMES[self.base])  # kept current when idle too
+            kind, qbase, lbase = POSE, ext, ext
+        elif self.base == "neutral":
+            rows = self._neutral_rows(n)  # a recalibration keeps ramping in while the filter idles
+            kind, qbase, lbase = POSE, rows, rows
+        elif self.base == "first":
+            assert self._first is not None
+            kind, qbase, lbase = POSE, self._first[None], self._first[None]
+        if g.identity:
+            if kind == MEAN:
+                ring.clear()  # idle: rebuilt from the window when the filter works again
+            return self.center(data, n)
+        if lbase is self._none:
+            lbase = self._fixed_linear_base()
+        out = np.empty((n, data.shape[1]))
+        ring.end = _exaggerate(data, a, n, self.history, kind, np.ascontiguousarray(qbase), ring.rows, ring.end,
+                               taps, mask, lay.n_joints, g.aj, g.cap, self.heading, g.a_tilt, g.a_yaw, g.split,
+                               self._up, self.lin_cols, np.ascontiguousarray(lbase), g.gl, g.lin_on, self.n_curves,
+                               lay.curves.start, out)
         return out
 
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One frame of many performers (see :meth:`Filter.process_rows`): the base rotations, the
-        saturated power about them and the curves as one computation over ``[P, 1, J, …]``.
-
-        Per row it is :meth:`process` exactly: the latches, caches, ramps and gains are each row's own
-        (:meth:`_enter`, per row); the mean base's FIR is per row the ``(K,) @ (K, 3J)`` product; the
-        quaternion products keep their per-row ``(J, 4) @ (4, 16)`` shape; everything else is
-        elementwise, and a row's float gains broadcast to the same bits as its arrays. The heading split
-        (``root_yaw``, rare) and the root and position channels of rows whose root gain is not 1 run per
-        row on that row's slices. Idle rows (identity gains) cost their bookkeeping only."""
-        rows: list[F64 | None] = [None] * len(filters)
-        busy: list[int] = []
-        gains: list[_Gains] = []
-        for p, f in enumerate(filters):
-            assert isinstance(f, Exaggerate)
-            g = f._enter(windows[p], starts[p], 1)
-            if g is None:
-                rows[p] = windows[p][f.history : f.history + 1]
-            else:
-                busy.append(p)
-                gains.append(g)
-        if len(busy) < 2:
-            for p, g in zip(busy, gains, strict=True):
-                f = filters[p]
-                assert isinstance(f, Exaggerate)
-                rows[p] = f._finish(windows[p], starts[p], 1, g)
-            return rows  # type: ignore[return-value]
-        f0 = filters[busy[0]]
-        assert isinstance(f0, Exaggerate)
-        lay = f0.ctx.layout
-        j = lay.n_joints
-        hist = f0.history
-        base = f0.base
-        b = len(busy)
-        x = np.empty((b, 1, windows[busy[0]].shape[1]))
-        aj = np.empty((b, 1, j))
-        cap = np.empty((b, 1))
-        exts: list[F64 | None] = [None] * b
-        neutrals: list[F64 | None] = [None] * b
-        qb: F64 | None = None if base in ("rest", "none") else np.empty((b, 1, j, 4))
-        v: F64 | None = None
-        if base == "mean":
-            incs = np.empty((b, 2 * f0.half, 3 * j))
-        for r, p in enumerate(busy):
-            f = filters[p]
-            assert isinstance(f, Exaggerate)
-            g = gains[r]
-            start = starts[p]
-            x[r] = windows[p][hist]
-            aj[r] = g.aj
-            cap[r] = g.cap_half
-            if base == "neutral":
-                neutrals[r] = nr = f._neutral_rows(1)
-                assert qb is not None
-                qb[r] = lay.rot_view(nr)
-            elif base == "first":
-                assert qb is not None and f._first is not None
-                qb[r] = lay.rot_view(f._first[None])
-            elif base == "mean":
-                incs[r] = f._inc.window(start - f.half, start + f.half)
-            elif base in WINDOWED:
-                exts[r] = f._extreme_bases(windows[p], start, 1)
-        rot = x[..., lay.rot].reshape(b, 1, j, 4)
-        out = x.copy()
-        k = aj - 1.0
-        if base == "mean":
-            v = (f0._ctaps @ incs).reshape(b, 1, j, 3)  # per row the (K,) @ (K, 3J) product process() does
-            qb = Q.mul(rot, Q.exp(v))
-            q = Q.mul(qb, Q.exp(saturate(-v, k, cap)))
-        else:
-            if base in ("min", "max", "center"):
-                e = np.stack([ext for ext in exts if ext is not None])[..., : 3 * j]
-                qb = Q.exp(0.5 * e.reshape(b, 1, j, 3))
-            if qb is None:
-                q = saturated_power(rot, k, cap)
-            else:
-                q = Q.mul(qb, saturated_power(Q.mul_conj(qb, rot), k, cap))
-        q = np.where((aj == 1.0)[..., None], rot, q)  # weight 0 (or a gain of 1): the input, bit for bit
-        for r, p in enumerate(busy):
-            g = gains[r]
-            if g.split:
-                f = filters[p]
-                assert isinstance(f, Exaggerate)
-                q[r][:, f.heading] = f._heading(rot[r], None if qb is None else qb[r], g)
-        out[..., lay.rot] = q.reshape(b, 1, 4 * j)
-        nc = f0.n_curves
-        if base == "mean":
-            for p in busy:
-                f = filters[p]
-                assert isinstance(f, Exaggerate)
-                f._inc.trim(starts[p] + 1 - f.half)
-        if nc or f0.touch_pos or any(g.root != 1.0 for g in gains):
-            lbs: list[F64] = []
-            for r, p in enumerate(busy):
-                f = filters[p]
-                assert isinstance(f, Exaggerate)
-                lb = f._linear_base(windows[p], starts[p], 1, exts[r], neutrals[r])
-                lbs.append(lb)
-                if gains[r].root != 1.0 or f.touch_pos:
-                    f._linear(out[r], x[r], lb, gains[r], curves=False)
-            if nc:
-                curves = lay.curves
-                bc = np.empty((b, 1, nc))
-                gc = np.empty((b, 1, nc))
-                for r in range(b):
-                    bc[r] = lbs[r][..., 3 : 3 + nc]
-                    gc[r] = gains[r].gc
-                cur = bc + gc * (x[..., curves] - bc)
-                np.maximum(cur, 0.0, out=cur)
-                np.minimum(cur, 1.0, out=out[..., curves])
-        for r, p in enumerate(busy):
-            rows[p] = out[r]
-        return rows  # type: ignore[return-value]
-
-    def _rotations(self, start: int, n: int, rot: F64, g: _Gains, ext: F64 | None, neutral: F64 | None) -> F64:
-        """``q' = q_b · exp(saturate(log(q_b⁻¹ q)))`` about the base: ``(n, J, 4)``. Joints at weight 0 keep
-        their input bit for bit; the heading joints split yaw from tilt."""
-        k = g.aj - 1.0
-        q_b: F64 | None
-        if self.base == "mean":
-            j = self.ctx.layout.n_joints
-            v = fir(self._inc.window(start - self.half, start + n + self.half - 1), self._ctaps)
-            v = v.reshape(n, j, 3)  # q_b = q · exp(v): the deviation from the base is exp(−v)
-            q_b = Q.mul(rot, Q.exp(v))
-            q = Q.mul(q_b, Q.exp(saturate(-v, k, g.cap_half)))
-        else:
-            q_b = self._fixed_base(n, ext, neutral)
-            if q_b is None:
-                q = saturated_power(rot, k, g.cap_half)
-            else:
-                q = Q.mul(q_b, saturated_power(Q.mul_conj(q_b, rot), k, g.cap_half))
-        if not isinstance(g.aj, float):
-            q = np.where((g.aj == 1.0)[..., None], rot, q)  # weight 0: the input, bit for bit
-        if g.split:
-            q[:, self.heading] = self._heading(rot, q_b, g)
-        return q
-
-    def _fixed_base(self, n: int, ext: F64 | None, neutral: F64 | None) -> F64 | None:
-        """The base rotations of a base that is a pose, not a trend: ``(n, J, 4)`` or ``(1, J, 4)``, or
-        ``None`` for identity rotations (``rest``, ``none``)."""
-        lay = self.ctx.layout
-        if ext is not None:  # min, max, center
-            return Q.exp(0.5 * ext[:, : 3 * lay.n_joints].reshape(n, lay.n_joints, 3))
-        if self.base == "neutral":
-            assert neutral is not None
-            return lay.rot_view(neutral)
-        if self.base == "first":
-            assert self._first is not None
-            return lay.rot_view(self._first[None])
-        return None
-
-    def _linear(self, out: F64, x: F64, b: F64, g: _Gains, curves: bool = True) -> None:
-        """Root translation, curves (clamped to [0, 1]; unless ``curves`` is false) and optional positions
-        about their base ``b``."""
-        lay = self.ctx.layout
-        n, j = len(x), lay.n_joints
-        if g.root != 1.0:
-            br = b[..., :3]
-            out[:, 0:3] = br + column(g.root) * (x[:, 0:3] - br)
-        if self.n_curves and curves:
-            bc = b[..., 3 : 3 + self.n_curves]
-            cur = bc + g.gc * (x[:, lay.curves] - bc)
-            np.maximum(cur, 0.0, out=cur)
-            np.minimum(cur, 1.0, out=out[:, lay.curves])
-        if self.touch_pos:
-            assert lay.pos is not None
-            bp = b[..., 3 + self.n_curves :]
-            gp = np.repeat(np.broadcast_to(g.aj, (n, j))[:, 1:], 3, axis=1)
-            out[:, lay.pos.start + 3 : lay.pos.stop] = bp + gp * (x[:, lay.pos.start + 3 : lay.pos.stop] - bp)
-
-    def _heading(self, rot: F64, q_b: F64 | None, g: _Gains) -> F64:
-        """``(n, H, 4)`` rotations of the heading joints: yaw and tilt exaggerated apart, recomposed as the
-        exaggerated yaw times the swing of the exaggerated tilt (module docstring)."""
-        h = self.heading
-        q = rot[:, h]
-        yaw, tilt = _split(q, self._up)
-        if q_b is None:
-            tilt_x = Q.exp(saturate(Q.log_canonical(tilt), g.a_tilt - 1.0, g.cap_half))
-            yaw_b = None
-        else:
-            yaw_b, tilt_b = _split(np.broadcast_to(q_b[:, h], q.shape), self._up)
-            tilt_x = Q.mul(tilt_b, Q.exp(saturate(Q.log_canonical(Q.mul_conj(tilt_b, tilt)), g.a_tilt - 1.0,
-                                                  g.cap_half)))
-        if np.any(g.a_yaw != 1.0):
-            dev = Q.log_canonical(yaw if yaw_b is None else Q.mul_conj(yaw_b, yaw))
-            yaw_x = Q.exp(saturate(dev, g.a_yaw - 1.0, g.cap_half))
-            yaw = yaw_x if yaw_b is None else Q.mul(yaw_b, yaw_x)
-        _, swing = _split(tilt_x, self._up)
-        out = Q.mul(yaw, swing)
-        same = (g.a_tilt == 1.0) & (g.a_yaw == 1.0)
-        return np.where(same[..., None], q, out)
-
-    def _linear_base(self, data: F64, start: int, n: int, ext: F64 | None, neutral: F64 | None) -> F64:
-        """Base of the linear channels (root, curves, positions): ``(n, L)`` or ``(L,)`` when fixed."""
-        if self.base == "mean":
-            return fir(data[:, self.lin_cols], self._mask)
-        if ext is not None:
-            return ext[:, 3 * self.ctx.layout.n_joints :]
-        if neutral is not None:
-            return neutral[:, self.lin_cols]
+    def _fixed_linear_base(self) -> F64:
+        """The linear channels' base of ``first``/``rest``/``none`` as a ``(1, D)`` row: the first frame's
+        root (``rest``; the origin for ``none``) and, for positions, the rest offsets."""
         if self._lin_base is None:
             assert self._first is not None
-            if self.base == "first":
-                b = self._first[self.lin_cols].copy()
-            else:
-                b = np.zeros(len(self.lin_cols))
-                if self.base == "rest":
-                    b[:3] = self._first[:3]
-                    if self.touch_pos:
-                        b[3 + self.n_curves :] = self.ctx.skeleton.offsets[1:].ravel()
+            b = np.zeros((1, len(self._first)))
+            if self.base == "rest":
+                b[0, :3] = self._first[:3]
+                lay = self.ctx.layout
+                if self.touch_pos and lay.pos is not None:
+                    b[0, lay.pos] = self.ctx.skeleton.offsets.ravel()
             self._lin_base = b
         return self._lin_base
 
 
-def _split(q: F64, up: int) -> tuple[F64, F64]:
-    """``q = yaw ⊗ tilt``: the twist of ``q`` about the ``up`` axis (the swing–twist decomposition the
-    heading measure uses) and the remaining swing, whose own twist about ``up`` is zero."""
-    t = np.zeros_like(q)
-    t[..., up] = q[..., up]
-    t[..., 3] = q[..., 3]
-    norm = np.sqrt(np.vecdot(t, t))
-    ok = norm > 1e-12
-    t = np.where(ok[..., None], t / np.where(ok, norm, 1.0)[..., None], Q.IDENTITY)
-    return t, Q.mul_conj(t, q)
-
-
 class _Gains(NamedTuple):
-    """What one call of :meth:`Exaggerate.process` scales by (floats, ``(J,)`` or per-frame arrays)."""
+    """What one call of :meth:`Exaggerate.process` scales by: ``(m, …)`` arrays, ``m = 1`` or ``n``."""
 
-    identity: bool
-    root: Any
-    aj: Any  # per-joint amount
-    cap_half: Any  # half of the largest angle the exaggeration may create, radians
-    gc: Any  # curve gains
-    a_tilt: F64  # (H,) or (n, H) gains of the heading joints' tilt
-    a_yaw: F64  # ... and of their yaw
+    identity: bool  # amount and root gain 1 throughout: the output is the input
+    aj: F64  # (m, J) per-joint amount
+    cap: F64  # (m,) half of the largest angle the exaggeration may create, radians
+    a_tilt: F64  # (m, H) gains of the heading joints' tilt
+    a_yaw: F64  # (m, H) ... and of their yaw
     split: bool  # whether the heading joints need the split at all (else their own gain, 1, applies)
+    gl: F64  # (m, L) gain on each linear column (root, curves, positions)
+    lin_on: bool  # whether any linear column changes
+
+
+@inline
+def saturated_scale(h: float, k: float, c: float) -> float:
+    """The factor the smooth cap scales a half angle ``h`` by, for the extra gain ``k = A − 1`` and the cap
+    ``c`` (half of the largest angle the exaggeration may create). With the room ``u = max(c − h, 0)² / 2c``
+    the added angle is a smooth minimum (a 4-norm) of the plain gain ``k·h`` and ``u``::
+
+        g = k·h·u / ((k·h)⁴ + u⁴)^¼
+
+    so ``g ≈ k·h`` far below the cap, ``h + g < c`` below it and ``g = 0`` from it on: the exaggeration never
+    pushes an angle past the cap, and deviations the input already has beyond it pass unchanged (the cap is
+    on what the filter *adds*). ``g`` is C¹ in ``h`` (``u`` and ``u'`` vanish at ``c``), the output angle is
+    monotone, and at 180° (where the log map's axis flips) nothing is added. ``k = 0`` adds exactly nothing;
+    ``k < 0`` (damping) is the plain gain ``1 + k``."""
+    if k <= 0.0:
+        return 1.0 + k
+    room = max(c - h, 0.0)
+    room = room * room / (2.0 * c)
+    a = k * h
+    a = a * a
+    a = a * a
+    r2 = room * room
+    return 1.0 + k * room / max(math.sqrt(math.sqrt(a + r2 * r2)), 1e-300)
+
+
+@inline
+def _saturate(vx: float, vy: float, vz: float, k: float, c: float) -> tuple[float, float, float]:
+    """The half-angle vector ``v`` exaggerated by ``1 + k`` under the smooth cap."""
+    s = saturated_scale(math.sqrt(vx * vx + vy * vy + vz * vz), k, c)
+    return (vx * s, vy * s, vz * s)
+
+
+@inline
+def _saturated_power(x: float, y: float, z: float, w: float, k: float, c: float) -> K.Quat:
+    """``exp(saturate(log_canonical(r)))`` fused: the rotation ``r`` raised to its saturated gain."""
+    n = math.sqrt(x * x + y * y + z * z)
+    half = math.atan2(n, abs(w))
+    new = half * saturated_scale(half, k, c)
+    f = math.copysign(math.sin(new) / (n + 1e-300), w)
+    return (x * f, y * f, z * f, math.cos(new))
+
+
+@inline
+def _split(x: float, y: float, z: float, w: float, up: int) -> tuple[K.Quat, K.Quat]:
+    """``q = yaw ⊗ tilt``: the twist of ``q`` about the ``up`` axis (the swing–twist decomposition the heading
+    measure uses) and the remaining swing, whose own twist about ``up`` is zero."""
+    u = x if up == 0 else y if up == 1 else z
+    norm = math.sqrt(u * u + w * w)
+    if norm > 1e-12:
+        u /= norm
+        tw = w / norm
+    else:
+        u, tw = 0.0, 1.0
+    tx, ty, tz = (u, 0.0, 0.0) if up == 0 else (0.0, u, 0.0) if up == 1 else (0.0, 0.0, u)
+    return (tx, ty, tz, tw), K.mul_conj(tx, ty, tz, tw, x, y, z, w)
+
+
+@inline
+def _heading_joint(q: K.Quat, qb: K.Quat, has_base: bool, kt: float, ky: float, c: float, up: int) -> K.Quat:
+    """A heading joint's rotation with its yaw and tilt exaggerated apart (``kt``, ``ky`` the extra gains)
+    and recomposed as the exaggerated yaw times the swing of the exaggerated tilt."""
+    yaw, tilt = _split(q[0], q[1], q[2], q[3], up)
+    if has_base:
+        yaw_b, tilt_b = _split(qb[0], qb[1], qb[2], qb[3], up)
+        r = K.mul_conj(tilt_b[0], tilt_b[1], tilt_b[2], tilt_b[3], tilt[0], tilt[1], tilt[2], tilt[3])
+        vx, vy, vz = K.log_canonical(r[0], r[1], r[2], r[3])
+        vx, vy, vz = _saturate(vx, vy, vz, kt, c)
+        e = K.exp(vx, vy, vz)
+        tilt_x = K.mul(tilt_b[0], tilt_b[1], tilt_b[2], tilt_b[3], e[0], e[1], e[2], e[3])
+    else:
+        vx, vy, vz = K.log_canonical(tilt[0], tilt[1], tilt[2], tilt[3])
+        vx, vy, vz = _saturate(vx, vy, vz, kt, c)
+        tilt_x = K.exp(vx, vy, vz)
+    if ky != 0.0:
+        dev = K.mul_conj(yaw_b[0], yaw_b[1], yaw_b[2], yaw_b[3], yaw[0], yaw[1], yaw[2], yaw[3]) if has_base else yaw
+        vx, vy, vz = K.log_canonical(dev[0], dev[1], dev[2], dev[3])
+        vx, vy, vz = _saturate(vx, vy, vz, ky, c)
+        yx = K.exp(vx, vy, vz)
+        yaw = K.mul(yaw_b[0], yaw_b[1], yaw_b[2], yaw_b[3], yx[0], yx[1], yx[2], yx[3]) if has_base else yx
+    _, swing = _split(tilt_x[0], tilt_x[1], tilt_x[2], tilt_x[3], up)
+    return K.mul(yaw[0], yaw[1], yaw[2], yaw[3], swing[0], swing[1], swing[2], swing[3])
+
+
+@kernel("int64(float64[:, ::1], int64, int64, int64, int64, float64[:, ::1], float64[:, ::1], int64, float64[::1],"
+        " float64[::1], int64, float64[:, ::1], float64[::1], int64[::1], float64[:, ::1], float64[:, ::1], boolean,"
+        " int64, int64[::1], float64[:, ::1], float64[:, ::1], boolean, int64, int64, float64[:, ::1])")
+def _exaggerate(data: F64, a: int, n: int, hist: int, kind: int, qbase: F64, rows: F64, end: int, taps: F64,
+                mask: F64, nj: int, aj: F64, cap: F64, heading: I64, a_tilt: F64, a_yaw: F64, split: bool, up: int,
+                lin: I64, lbase: F64, gl: F64, lin_on: bool, n_curves: int, c0: int, out: F64) -> int:
+    """Output rows for frames ``[a + hist, a + hist + n)`` of the window ``data`` (module docstring): each
+    rotation about its base (``kind``: the increments' trend, a pose row of ``qbase``, or the identity), the
+    heading joints split into yaw and tilt, then the linear columns about ``lbase`` (the mean base: the
+    window through ``mask``). Returns the increment ring's new end."""
+    v = np.zeros(3 * nj if kind == MEAN else 0)
+    n_lin = lin.shape[0]
+    for i in range(n):
+        t = a + hist + i
+        x = data[hist + i]
+        o = out[i]
+        o[:] = x
+        g = aj[min(i, aj.shape[0] - 1)]
+        c = cap[min(i, cap.shape[0] - 1)]
+        if kind == MEAN:
+            end = fill_increments(data, a, t - hist + taps.shape[0], rows, end, nj, lin[:0])
+            fir_increments(rows, t - hist, taps, v)
+        qb = qbase[min(i, qbase.shape[0] - 1)]
+        for j in range(nj):
+            if g[j] == 1.0:
+                continue  # weight 0 (or a gain of 1): the input, bit for bit
+            col = 3 + 4 * j
+            qx, qy, qz, qw = x[col], x[col + 1], x[col + 2], x[col + 3]
+            if kind == MEAN:
+                vx, vy, vz = v[3 * j], v[3 * j + 1], v[3 * j + 2]
+                e = K.exp(vx, vy, vz)
+                bq = K.mul(qx, qy, qz, qw, e[0], e[1], e[2], e[3])  # q_b = q·exp(v): the deviation is exp(−v)
+                sx, sy, sz = _saturate(-vx, -vy, -vz, g[j] - 1.0, c)
+                d = K.exp(sx, sy, sz)
+                r = K.mul(bq[0], bq[1], bq[2], bq[3], d[0], d[1], d[2], d[3])
+            elif kind == POSE:
+                bx, by, bz, bw = qb[col], qb[col + 1], qb[col + 2], qb[col + 3]
+                rel = K.mul_conj(bx, by, bz, bw, qx, qy, qz, qw)
+                d = _saturated_power(rel[0], rel[1], rel[2], rel[3], g[j] - 1.0, c)
+                r = K.mul(bx, by, bz, bw, d[0], d[1], d[2], d[3])
+            else:
+                r = _saturated_power(qx, qy, qz, qw, g[j] - 1.0, c)
+            K.store(o, col, r[0], r[1], r[2], r[3])
+        if split:
+            kt = a_tilt[min(i, a_tilt.shape[0] - 1)]
+            ky = a_yaw[min(i, a_yaw.shape[0] - 1)]
+            for h in range(heading.shape[0]):
+                j = heading[h]
+                col = 3 + 4 * j
+                if kt[h] == 1.0 and ky[h] == 1.0:
+                    K.store(o, col, x[col], x[col + 1], x[col + 2], x[col + 3])
+                    continue
+                q = (x[col], x[col + 1], x[col + 2], x[col + 3])
+                if kind == MEAN:
+                    e = K.exp(v[3 * j], v[3 * j + 1], v[3 * j + 2])
+                    bq = K.mul(q[0], q[1], q[2], q[3], e[0], e[1], e[2], e[3])
+                elif kind == POSE:
+                    bq = (qb[col], qb[col + 1], qb[col + 2], qb[col + 3])
+                else:
+                    bq = (0.0, 0.0, 0.0, 1.0)
+                r = _heading_joint(q, bq, kind != IDENTITY, kt[h] - 1.0, ky[h] - 1.0, c, up)
+                K.store(o, col, r[0], r[1], r[2], r[3])
+        if not lin_on:
+            continue
+        gg = gl[min(i, gl.shape[0] - 1)]
+        lb = lbase[min(i, lbase.shape[0] - 1)]
+        for m in range(n_lin):
+            if gg[m] == 1.0 and m >= 3 + n_curves:
+                continue
+            col = lin[m]
+            if kind == MEAN:
+                b = 0.0
+                for k in range(mask.shape[0]):
+                    b += mask[k] * data[i + k, col]
+            else:
+                b = lb[col]
+            val = b + gg[m] * (x[col] - b)
+            if 3 <= m < 3 + n_curves:
+                val = min(max(val, 0.0), 1.0)
+            if m >= 3 or gg[m] != 1.0:
+                o[col] = val
+    return end
+
+
+class _ExtremeState:
+    """The running state of the ``min``/``max``/``center`` bases: per-frame channels (rotation vectors of the
+    continuous rotations, then the linear columns) and their extremes over ``[t − h, t + h]``, in rings by
+    absolute frame index, and the last rotation the channels were made continuous against."""
+
+    def __init__(self, n_joints: int, lin_cols: I64, half: int) -> None:
+        self.h = half
+        self.lin = lin_cols
+        width = 3 * n_joints + len(lin_cols)
+        self.chan = np.zeros((3 * half + 2, width))
+        self.ext = np.zeros((2 * half + 2, 2 * width))
+        self.prev = np.zeros((n_joints, 4))
+        self.marks = np.array([EMPTY, EMPTY, 0], dtype=np.int64)  # channels' end, extremes' end, prev valid
+        self.box = np.full(half + 1, 1.0 / (half + 1))
+
+    def bases(self, data: F64, a: int, start: int, n: int, which: int) -> F64:
+        """Base rows ``(n, D)`` (a data row each: rotations as quaternions, linear columns in place) for
+        frames ``[start, start + n)``."""
+        out = np.empty((n, data.shape[1]))
+        _extremes(data, a, start, n, self.h, which, self.chan, self.ext, self.prev, self.marks, self.box, self.lin,
+                  out)
+        return out
+
+
+@kernel("void(float64[:, ::1], int64, int64, int64, int64, int64, float64[:, ::1], float64[:, ::1], float64[:, ::1],"
+        " int64[::1], float64[::1], int64[::1], float64[:, ::1])")
+def _extremes(data: F64, a: int, start: int, n: int, h: int, which: int, chan: F64, ext: F64, prev: F64,
+              marks: I64, box: F64, lin: I64, out: F64) -> None:
+    """Frame by frame: the channels up to ``t + h`` (as their rows arrive), the extremes of frame ``t`` over
+    ``[t − h, t + h]``, and the chosen extreme averaged over ``[t − h, t]`` — interleaved, so the rings
+    need to hold one window, whatever the block length."""
+    nj = prev.shape[0]
+    width = chan.shape[1]
+    cc = chan.shape[0]
+    ce = ext.shape[0]
+    sel = np.empty(width)
+    f = marks[0] if marks[0] >= a else a  # next channel row
+    t = marks[1] if marks[1] >= start - h else start - h  # next extremes
+    for i in range(n):
+        tt = start + i
+        while t <= tt:
+            while f <= t + h:
+                row = data[f - a]
+                dst = chan[f % cc]
+                for j in range(nj):
+                    c = 3 + 4 * j
+                    qx, qy, qz, qw = row[c], row[c + 1], row[c + 2], row[c + 3]
+                    if marks[2] and K.dot(qx, qy, qz, qw, prev[j, 0], prev[j, 1], prev[j, 2], prev[j, 3]) < 0.0:
+                        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+                    prev[j, 0], prev[j, 1], prev[j, 2], prev[j, 3] = qx, qy, qz, qw
+                    nv = math.sqrt(qx * qx + qy * qy + qz * qz)
+                    s = 2.0 * math.atan2(nv, qw) / max(nv, 1e-300)  # 2·log q of the continuous rotation
+                    dst[3 * j] = qx * s
+                    dst[3 * j + 1] = qy * s
+                    dst[3 * j + 2] = qz * s
+                for m in range(lin.shape[0]):
+                    dst[3 * nj + m] = row[lin[m]]
+                marks[2] = 1
+                f += 1
+            e = ext[t % ce]
+            for c in range(width):
+                lo = chan[(t - h) % cc, c]
+                hi = lo
+                for k in range(t - h + 1, t + h + 1):
+                    val = chan[k % cc, c]
+                    lo = min(lo, val)
+                    hi = max(hi, val)
+                e[c] = lo
+                e[width + c] = hi
+            t += 1
+        o = out[i]
+        o[:] = data[tt - a]
+        for c in range(width):
+            sel[c] = 0.0
+        for k in range(box.shape[0]):
+            e = ext[(tt - h + k) % ce]
+            for c in range(width):
+                val = e[c] if which == 0 else e[width + c] if which == 1 else 0.5 * (e[c] + e[width + c])
+                sel[c] += box[k] * val
+        for j in range(nj):
+            q = K.exp(0.5 * sel[3 * j], 0.5 * sel[3 * j + 1], 0.5 * sel[3 * j + 2])
+            K.store(o, 3 + 4 * j, q[0], q[1], q[2], q[3])
+        for m in range(lin.shape[0]):
+            o[lin[m]] = sel[3 * nj + m]
+    marks[0] = f
+    marks[1] = t

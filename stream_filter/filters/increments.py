@@ -8,7 +8,7 @@ cartoon filter and exaggeration's ``mean`` base apply FIR taps to them (``increm
 ring instead, each increment is computed once, as the frame it needs arrives.
 
 A ring row ``i % cap`` holds ``w(i)``: ``3J`` values, then the linear columns in the order given. ``end``
-(the first increment not yet computed) travels with the ring; ``-1`` means empty (the filter was idle:
+(the first increment not yet computed) travels with the ring; :data:`EMPTY` means empty (the filter was idle:
 the window rebuilds it, and since an increment is a function of two input rows only, a rebuilt one has
 the bits of the one it replaces).
 """
@@ -21,10 +21,12 @@ from numpy.typing import NDArray
 from stream_filter import kquat as K
 from stream_filter.jit import inline, kernel
 
-__all__ = ["IncrementRing", "fill_increments", "fir_increments"]
+__all__ = ["EMPTY", "IncrementRing", "fill_increments", "fir_increments"]
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
+#: "nothing computed yet": before any frame index a stream can have (frames before the first are negative)
+EMPTY = -(2**62)
 
 
 class IncrementRing:
@@ -36,16 +38,16 @@ class IncrementRing:
         self.lin = np.ascontiguousarray(lin_cols, dtype=np.int64)
         self.cap = int(cap)
         self.rows: F64 = np.zeros((self.cap, 3 * n_joints + len(self.lin)))
-        self.end = -1  # empty
+        self.end = EMPTY
 
     def clear(self) -> None:
-        self.end = -1
+        self.end = EMPTY
 
 
 @inline
 def fill_increments(data: F64, a: int, upto: int, rows: F64, end: int, nj: int, lin: I64) -> int:
     """Compute ``w(i)`` for ``i`` in ``[end, upto)`` from the window ``data`` (row 0 is frame ``a``) into
-    ``rows``; returns the new end. ``end < a`` (or ``-1``) starts at the window's first row."""
+    ``rows``; returns the new end. ``end < a`` (:data:`EMPTY` among others) starts at the window's first row."""
     cap = rows.shape[0]
     if end < a:
         end = a
