@@ -132,23 +132,25 @@ def registered() -> list[tuple[str, tuple[str, ...]]]:
     return [(e.name, e.signatures) for e in _REGISTRY]
 
 
-def warm(progress: Callable[[int, int, str], None] | None = None) -> float:
+def warm(progress: Callable[[int, int, str], None] | None = None, only: str | None = None) -> float:
     """Compile or load every declared signature of every kernel; returns the seconds it took. Idempotent
-    (a second call costs nothing). ``progress(done, total, name)`` is called after each kernel."""
+    (a second call costs nothing). ``progress(done, total, name)`` is called after each kernel; ``only``
+    (a substring of kernel names) warms just those, for a tool or a test that needs one."""
     global _warmed
     _import_kernel_modules()
     if _warmed:
         return 0.0
     t0 = time.monotonic()
-    total = len(_REGISTRY)
-    for k, entry in enumerate(_REGISTRY, 1):
+    todo = [e for e in _REGISTRY if only is None or only in e.name]
+    for k, entry in enumerate(todo, 1):
         for sig in entry.signatures:
             entry.dispatcher.compile(sig)
         entry.compiled = frozenset(entry.dispatcher.signatures)
         if progress is not None:
-            progress(k, total, entry.name)
-    _warmed = True
-    _prune()
+            progress(k, len(todo), entry.name)
+    if only is None:
+        _warmed = True
+        _prune()
     return time.monotonic() - t0
 
 
