@@ -23,7 +23,6 @@ import numpy as np
 
 from protocols.osc.udp import UdpListener, UdpSender
 from protocols.vmc.codec import FrameAssembler, VmcDecoder, VmcEncoder
-from stream_filter import hub as hub_module
 from stream_filter.app.bridges.vmc import VmcSink, VmcSource
 from stream_filter.hub import Hub
 from stream_filter.performer import Performer
@@ -46,8 +45,6 @@ _POINTS: tuple[tuple[Any, str, str], ...] = (
     (Hub, "ingest", "hub"),
     (Hub, "tick", "hub"),
     (Performer, "ingest", "hub"),
-    (Hub, "flush_batch", "hub"),  # live, the chains run batched at the end of a loop turn
-    (hub_module, "run_batch", "chain"),
     (Pipeline, "push_block", "chain"),
     (Pipeline, "flush", "chain"),
     (VmcSink, "frames", "hub"),  # the sink's glue around encode and send

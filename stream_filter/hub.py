@@ -17,16 +17,6 @@ Frames that drain a pipeline that ended (the performer went quiet, its sender re
 changed) are not sent in one burst: :meth:`tick` releases them at the stream's rate, and any live output
 of the performer first releases what is still waiting, so order is kept.
 
-Batching (issue 12): with :meth:`Hub.batch_with` (the service does it), a frame for a performer already
-streaming is validated and queued by :meth:`ingest`, which returns at once; :meth:`flush_batch`, scheduled
-by the first such frame of an event-loop turn to run at the end of that turn, pushes every queued frame
-through :func:`~stream_filter.batch.run_batch` — the performers of one layout and chain structure as rows
-of one vectorised call per stage — and delivers to the sinks. Nothing waits for a tick. Anything that
-changes a performer's pipeline while it has frames queued (a live change, bypass, a rebuild, the clock)
-first runs them alone (:attr:`Performer.settle <stream_filter.performer.Performer.settle>`), so frames and
-changes keep their order. Without :meth:`batch_with`, :meth:`ingest` runs the pipeline itself and the
-frames go out before it returns (tests, tools).
-
 Live parameters are :class:`~stream_filter.live.LiveParams`: one per performer, one for "every performer"
 (:attr:`Hub.global_live`, which performers that connect later also get) and one per performer that is not
 here yet (:attr:`Hub.pending`, from a retained MQTT config message), all validated by the same rules.
@@ -39,7 +29,6 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Final, Protocol
 
-from .batch import run_batch
 from .config import ChainConfig, Config
 from .errors import FrameError
 from .faults import Faults
@@ -120,19 +109,6 @@ class Hub:
         self.stale_s = float(svc["stale_ms"]) / 1000.0
         self.gone_s = float(svc["gone_ms"]) / 1000.0
         self._paced: dict[str, deque[tuple[float, Frame, int]]] = {}
-        #: batching (see the module docstring): how to run a callback at the end of this loop turn
-        self._schedule: Callable[[Callable[[], Any]], Any] | None = None
-        self._due: dict[str, Performer] = {}  # performers with frames queued, in order of their first
-        self._flush_scheduled = False
-        self.batches_run = 0  # flushes that ran
-        self.batch_rows = 0  # performer-frames they pushed
-
-    def batch_with(self, schedule: Callable[[Callable[[], Any]], Any] | None) -> None:
-        """Batch frames completed in one loop turn: ``schedule(fn)`` must call ``fn`` once at the end of
-        the current turn (``loop.call_soon``). ``None`` turns batching off (after settling what waits)."""
-        if schedule is None:
-            self.flush_batch()
-        self._schedule = schedule
 
     # -- performers ------------------------------------------------------------------------------------
     def chain_for(self, pid: str) -> ChainConfig:
@@ -154,7 +130,6 @@ class Hub:
                           last_input=self.clock() if now is None else now)
             p.preset = self.global_preset if (self.global_chain or pid not in self.config.performers) else None
             p.on_rebuild = self._announce
-            p.settle = self._settle
             if self.global_bypass or pid in self.bypass_next:
                 p.set_bypass(True)
             self.performers[pid] = p
@@ -195,20 +170,14 @@ class Hub:
         p = self.performer(pid, source, fps, arrival)
         if extras:
             p.extras.update(extras)
-        defer = self._schedule is not None
         try:
-            out = p.ingest(frame, arrival, new_layout, seq, restart, defer)
+            out = p.ingest(frame, arrival, new_layout, seq, restart)
         except FrameError:
             return 0  # counted by the performer
         except Exception as e:
             self.faults.record("performer", e, f"performer {pid}")
             p.reset()
             return 0
-        if p.queue and pid not in self._due:
-            self._due[pid] = p
-            if not self._flush_scheduled and self._schedule is not None:
-                self._flush_scheduled = True
-                self._schedule(self.flush_batch)
         if p.tail or pid in self._paced:
             self._pace(p, p.take_tail(), arrival, now_all=bool(out))
         for cb in self.on_input:
@@ -231,64 +200,6 @@ class Hub:
         stats.add(lat)
         if self.observe_latency is not None:
             self.observe_latency(p.pid, lat)
-
-    def _pushed(self, p: Performer, got: Any, arrival: float) -> None:
-        """A queued frame's push came back (its frames, or what it raised): book and deliver it."""
-        if isinstance(got, Exception):
-            self.faults.record("performer", got, f"performer {p.pid}")
-            p.reset()
-            return
-        p.out_seqs = []
-        out = p.pushed(got)
-        seqs, p.out_seqs = p.out_seqs, []
-        if out:
-            if p.pid in self._paced:  # drained frames still waiting go first
-                self._pace(p, [], arrival, now_all=True)
-            self._emit(p, out, seqs, arrival)
-
-    def _settle(self, p: Performer) -> None:
-        """Run ``p``'s queued frames now, alone (before a change to its pipeline)."""
-        self._due.pop(p.pid, None)
-        while p.queue and p.pipeline is not None:
-            block, arrival = p.queue.popleft()
-            try:
-                got: Any = p.pipeline.push_block(block, checked=True)
-            except Exception as e:
-                got = e
-            self._pushed(p, got, arrival)
-        p.queue.clear()
-
-    def flush_batch(self) -> int:
-        """Push every queued frame, batched (:func:`~stream_filter.batch.run_batch`: per layout and chain
-        structure, one vectorised call per stage), and deliver what comes out. A performer with several
-        frames queued gives one to each of several batched runs, in order. Returns the frames pushed."""
-        self._flush_scheduled = False
-        due = [p for p in self._due.values() if p.queue]
-        self._due.clear()
-        pushed = 0
-        while due:
-            owners = []
-            items = []
-            for p in due:
-                if p.pipeline is not None:  # (a change settles the queue first, a reset clears it)
-                    owners.append((p, p.queue.popleft()))
-                    items.append((p.pipeline, owners[-1][1][0]))
-            try:
-                results = run_batch(items, checked=True)
-            except Exception as e:  # a bug the batch runner did not isolate: a fault boundary, not the loop's
-                self.faults.record("performer", e, "batch")
-                results = [e] * len(items)
-            self.batches_run += 1
-            pushed += len(items)
-            for (p, (_, arrival)), got in zip(owners, results, strict=True):
-                try:
-                    self._pushed(p, got, arrival)
-                except Exception as e:
-                    self.faults.record("performer", e, f"performer {p.pid} (batch)")
-                    p.reset()
-            due = [p for p in due if p.queue and p.pipeline is not None]
-        self.batch_rows += pushed
-        return pushed
 
     def _sink_failed(self, s: Sink, p: Performer, e: Exception) -> None:
         self.faults.record(f"sink:{getattr(s, 'name', type(s).__name__)}", e, f"performer {p.pid}")
@@ -338,8 +249,6 @@ class Hub:
     def tick(self) -> None:
         """Lifecycle on the clock: stale performers drain (paced), gone ones are removed; paced frames that
         are due go out."""
-        if self._due:
-            self.flush_batch()
         now = self.clock()
         for pid, p in list(self.performers.items()):
             try:

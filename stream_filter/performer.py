@@ -143,12 +143,6 @@ class Performer:
     tail_fps: float | None = None  # the rate of the epoch the tail ended
     #: the pose the operator recalibrated to (a data row), given to every pipeline built for this performer
     neutral_row: NDArray[np.float64] | None = None
-    #: frames validated and waiting for the hub's batched run (:meth:`Hub.flush_batch`), with their arrival
-    queue: deque[tuple[FrameBlock, float]] = field(default_factory=deque)
-    #: called with this performer before anything that changes its pipeline while frames wait in
-    #: :attr:`queue` (a live change, bypass, a rebuild, the clock): the hub runs them first, so the order
-    #: of frames and changes is what it would have been without batching
-    settle: Callable[[Performer], None] | None = None
 
     def __post_init__(self) -> None:
         if self.declared_fps is None:
@@ -176,35 +170,14 @@ class Performer:
 
     # -- frames ----------------------------------------------------------------------------------------
     def ingest(self, frame: Frame, now: float, new_layout: bool = False, seq: int | None = None,
-               restart: bool = False, defer: bool = False) -> list[Frame]:
+               restart: bool = False) -> list[Frame]:
         """One frame in (arrived at ``now``, the source's ``seq`` if it numbers its frames); the frames
         that come out, whose source numbers are then in :attr:`out_seqs`. ``restart``: the source says a
         new epoch begins with this frame (the sender restarted, see :mod:`stream_filter.epoch`): what the
         pipeline holds is drained into :attr:`tail` and the rate is measured again. Raises
-        :class:`FrameError` for a frame the pipeline refuses (counted here as ``dropped``).
-
-        ``defer``: a frame for a pipeline already streaming, that neither restarts nor changes the layout,
-        is validated now (a bad one raises here, counted as ever) and put in :attr:`queue` for the hub's
-        batched run instead of being pushed; anything else first settles the queue and runs as usual."""
+        :class:`FrameError` for a frame the pipeline refuses (counted here as ``dropped``)."""
         out: list[Frame] = []
         self.out_seqs = []
-        if defer and self.pipeline is not None and self.state is not State.STALE and not restart \
-                and not new_layout and self.layout is not None and frame.layout.width == self.layout.width:
-            self.last_input = now
-            self.counters.frames_in += 1
-            block = frame.as_block()
-            try:
-                check_block(block, self.pipeline.layout)
-            except FrameError:
-                self.counters.dropped += 1
-                raise
-            self.layout = frame.layout
-            self._seqs.append(self._next_seq if seq is None else seq)
-            self._next_seq = (self._next_seq if seq is None else seq) + 1
-            self.queue.append((block, now))
-            return out
-        if self.queue:
-            self._settle()
         if self.state is State.STALE:
             self._go("input")
             self.fps = self.declared_fps  # a new epoch: its rate is measured again
@@ -270,11 +243,6 @@ class Performer:
                         "of unit length) for %s: the input's values went out instead (counted as nonfinite; "
                         "said once)", self.pid, ", ".join(names))
 
-    def _settle(self) -> None:
-        if self.settle is not None:
-            self.settle(self)
-        self.queue.clear()  # (the hub ran them; without a hub nothing could have queued them)
-
     def _push(self, block: FrameBlock) -> list[Frame]:
         assert self.pipeline is not None
         try:
@@ -287,7 +255,7 @@ class Performer:
         return self.pushed(got)
 
     def pushed(self, got: FrameBlock) -> list[Frame]:
-        """Book the frames a push of this performer's pipeline gave (alone or in a batch): the lifecycle,
+        """Book the frames a push of this performer's pipeline gave: the lifecycle,
         the counters and the source sequence numbers in :attr:`out_seqs`."""
         if len(got) and self.state is State.WARMING:
             self._go("output")
@@ -319,7 +287,6 @@ class Performer:
         take's sidecar records for ``apply --take``): pressing record must not re-latch the look on
         whatever pose the performer holds at that moment."""
         if self.pipeline is not None:
-            self._settle()  # frames queued for this turn's batch belong to the old epoch
             pose = self.pipeline.neutral_pose()
             if pose is not None:
                 self.neutral_row = pose
@@ -331,7 +298,6 @@ class Performer:
 
     def reset(self) -> None:
         """After an internal error: drop the pipeline and what it holds (no output), warm up again."""
-        self.queue.clear()
         self.pipeline = None
         self._held = []
         self._seqs.clear()
@@ -344,8 +310,6 @@ class Performer:
         """Advance the lifecycle on the clock: stale after ``stale_s`` of silence (draining what the
         look-ahead still holds into :attr:`tail`), gone after ``gone_s``. A performer that never sent a
         frame (a WebSocket hello and nothing else) ages the same way from when it was announced."""
-        if self.queue:
-            self._settle()
         idle = now - self.last_input
         if self.state in (State.WARMING, State.STREAMING) and idle >= self.stale_s:
             self._end_epoch("silence")
@@ -354,8 +318,6 @@ class Performer:
 
     # -- control ---------------------------------------------------------------------------------------
     def set_bypass(self, on: bool) -> None:
-        if self.queue:
-            self._settle()
         self.bypass = on
         if self.pipeline is not None:
             self.pipeline.bypass = on
@@ -370,8 +332,6 @@ class Performer:
     def commit(self, live: LiveParams, clean: dict[str, dict[str, Any]]) -> None:
         """Take a validated :class:`LiveParams` (from ``self.live.with_changes``): the second half of an
         all-or-nothing change across several performers."""
-        if self.queue:
-            self._settle()
         self.live = live
         if self.pipeline is not None:
             self.pipeline.apply(clean)
@@ -380,8 +340,6 @@ class Performer:
         """Switch to another chain (a preset). With ``live`` — the new chain has the same structure — its
         live values ramp in; otherwise the pipeline is rebuilt from the next frame (its look-ahead is
         dropped: a visible hitch of that length, the price of a new structure)."""
-        if self.queue:
-            self._settle()
         self.live = LiveParams(chain)
         if live is not None and self.pipeline is not None:
             self.pipeline.apply(live)
@@ -397,8 +355,6 @@ class Performer:
         """Take the latest input pose as the performer's neutral pose: the base of exaggeration's
         ``neutral`` base (it slerps in over ``ramp_ms``), kept across pipeline rebuilds. False when there is
         no pose yet or no filter in the chain takes one."""
-        if self.queue:
-            self._settle()
         if self.pipeline is None or self.pipeline._last is None:
             return False
         last = self.pipeline._last

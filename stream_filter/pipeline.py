@@ -13,33 +13,34 @@ window from the start. Stages are chained, so output ``i`` of the pipeline appea
 ``i + L`` arrives, ``L = Σ L_f`` — exactly ``L`` frames behind, the budget shown to the operator. At the end
 of a stream ``flush`` pushes ``L`` copies of the last frame to drain the stages; only real frames come out.
 
-On ingest, quaternions are made hemisphere-continuous (filters assume neighbouring frames are close); on
-output each rotation is put back in the sender's own hemisphere, so a chain of neutral filters returns
-the input bit for bit. ``bypass`` swaps the filtered output for the raw input of the same frame (the
-stages keep running, so switching back is seamless).
+The two ends are kernels (:mod:`stream_filter.ends`): ingest admits only poses and makes quaternions
+hemisphere-continuous (filters assume neighbouring frames are close); output puts each rotation back in
+the sender's own hemisphere, so a chain of neutral filters returns the input bit for bit, and holds what
+leaves to the contract the input was admitted under — **what leaves is a pose**: a joint a stage left as
+something else goes out as the input's value of that frame, counted (:attr:`Pipeline.nonfinite`) and said
+once. ``bypass`` swaps the filtered output for the raw input of the same frame (the stages keep running, so
+switching back is seamless).
 
-**What leaves is a pose.** Ingest admits only poses (:func:`check_block`: finite values, unit
-quaternions); the last step of a push holds the output to the same contract (:func:`is_pose`: the same
-two reductions over the rows that leave, whatever the batch). Where a stage gave something else — a NaN
-from arithmetic on a body it could not measure, a quaternion grown off unit length — each joint that is
-not a pose (its rotation, its position, and for joint 0 the root translation; each blend-shape value) is
-replaced by the input's value of that frame, counted (:attr:`Pipeline.nonfinite`, the performer's
-``nonfinite`` counter) and said once. Only that rare path looks at joints one by one.
+**A quiet chain is a copy.** A filter at rest that keeps no state its next frames depend on says so
+(:meth:`Filter.quiescent <stream_filter.filters.base.Filter.quiescent>`). Once every stage has been quiescent
+for as long as a frame takes to cross the whole chain (:attr:`Pipeline.settle_frames`), every row in every
+stage's buffer is a copy of the ingested input, so the stages are skipped: output frame ``i`` is the input
+of frame ``i``, ``L`` frames later, and a frame costs its two ends. A live change wakes the chain first:
+each stage's buffer is refilled from the ingested input it would have held — the same rows, so what comes
+out is what the stages would have given, bit for bit, whatever the chunking.
 """
 
 from __future__ import annotations
 
-import math
-import weakref
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any, Final
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from stream_filter.filters.base import frames_for_ms
 
-from . import quat as Q
+from . import ends
 from .config import ChainConfig
 from .errors import FrameError
 from .filters import FILTERS, Filter, FilterContext
@@ -48,12 +49,11 @@ from .logs import get_logger
 from .pose import Frame, FrameBlock, Layout, Skeleton
 from .ring import RollingArray
 
-__all__ = ["Pipeline", "StageRunner", "batch_key", "check_block", "is_pose", "UNIT_NORM2"]
+__all__ = ["Pipeline", "StageRunner", "check_block", "UNIT_NORM2"]
 
 F64 = NDArray[np.float64]
 log = get_logger("pipeline")
-#: the squared norms a quaternion may have to count as a rotation, in and out: |q| in [0.95, 1.05]
-UNIT_NORM2: Final = (0.9025, 1.1025)
+UNIT_NORM2 = ends.UNIT_NORM2
 
 
 class StageRunner:
@@ -75,19 +75,10 @@ class StageRunner:
 
     def push(self, data: F64) -> F64 | None:
         """Take input rows; return the output rows that became ready (or ``None``)."""
-        got = self.take(data)
-        if got is None:
-            return None
-        return self.filter.process(*got)
-
-    def take(self, data: F64) -> tuple[F64, int, int] | None:
-        """The buffering half of :meth:`push`: take input rows and return the filter's arguments
-        ``(window, start, n)`` for the outputs that became ready, or ``None``. The batch runner
-        (:mod:`stream_filter.batch`) calls this per row and then the filter once for many rows."""
         start = self.next_out
         if self._direct:
             self.next_out = start + len(data)
-            return data, start, len(data)
+            return self.filter.process(data, start, len(data))
         if not self.started:
             if self._hist:
                 self.buf.append(np.repeat(data[:1], self._hist, axis=0))
@@ -100,80 +91,34 @@ class StageRunner:
         self.next_out = end
         hist = self._hist
         # the rows before end - hist are not needed again once this window is taken
-        return buf.window_then_trim(start - hist, buf.end, end - hist), start, end - start
+        return self.filter.process(buf.window_then_trim(start - hist, buf.end, end - hist), start, end - start)
+
+    def refill(self, rows: Callable[[int, int], F64], end: int) -> None:
+        """Hold what this stage would hold had it been fed frames up to ``end`` (exclusive) of the stream
+        ``rows(a, b)`` (frames before the first: copies of it) and output every frame it could."""
+        self.next_out = max(end - self._ahead, 0)
+        self.started = end > 0
+        if self._direct or not self.started:
+            return
+        a = self.next_out - self._hist
+        self.buf = RollingArray(self.buf._store.shape[1:], keep=self._hist + self._ahead + 1, origin=a)
+        self.buf.append(rows(a, end))
 
 
 def check_block(block: FrameBlock, layout: Layout) -> None:
-    """Raise :class:`FrameError` unless ``block`` fits ``layout`` and holds only finite values and unit
-    quaternions. One reduction each answers "any NaN or infinity?" (a sum is finite only if every term is,
-    barring an overflow that only absurd values reach) and "any non-unit quaternion?"."""
+    """Raise :class:`FrameError` unless ``block`` fits ``layout`` and holds only poses: finite values and
+    unit quaternions (:func:`stream_filter.ends.validate`)."""
     lay = block.layout
     if lay.width != layout.width or lay.meta_width != layout.meta_width:
         raise FrameError("frame layout does not match this performer's skeleton")
-    meta = block.meta
-    finite_meta = math.isfinite(float(meta[0, 0])) if meta.size == 1 else math.isfinite(float(meta.sum()))
-    if not (finite_meta and math.isfinite(float(block.data.sum()))):
+    _raise_for(ends.validate(block.data, block.meta, lay.n_joints))
+
+
+def _raise_for(status: int) -> None:
+    if status == ends.NOT_FINITE:
         raise FrameError("frame holds NaN or infinite values")
-    rot = lay.rot_view(block.data)
-    norms = np.vecdot(rot, rot)
-    if norms.min() < UNIT_NORM2[0] or norms.max() > UNIT_NORM2[1]:  # |q| outside [0.95, 1.05]
+    if status == ends.NOT_UNIT:
         raise FrameError("rotation is not a unit quaternion")
-
-
-def is_pose(data: F64, layout: Layout) -> bool:
-    """Are the rows ``data`` ``(n, D)`` poses — every value finite, every quaternion of unit length (as
-    :func:`check_block` admits them)? Two reductions whatever ``n``: a sum (finite only if every term is),
-    and the range of the quaternions' squared norms (a NaN among them fails both comparisons)."""
-    if not math.isfinite(float(data.sum())):
-        return False
-    rot = layout.rot_view(data)
-    norms = np.vecdot(rot, rot)
-    return bool(norms.min() >= UNIT_NORM2[0] and norms.max() <= UNIT_NORM2[1])
-
-
-def _live_names(cls: type[Filter]) -> frozenset[str]:
-    return frozenset(p.name for p in cls.PARAMS if p.live)
-
-
-class BatchKey:
-    """A :func:`batch_key` tuple with its hash computed once, interned: pipelines of equal keys share one
-    object, so grouping rows by key costs a pointer comparison per row, not a hash of the whole skeleton."""
-
-    __slots__ = ("__weakref__", "_hash", "key")
-
-    def __init__(self, key: tuple[Any, ...]) -> None:
-        self.key = key
-        self._hash = hash(key)
-
-    def __hash__(self) -> int:
-        return self._hash
-
-    def __eq__(self, other: object) -> bool:
-        return self is other or (isinstance(other, BatchKey) and self._hash == other._hash and self.key == other.key)
-
-
-_KEYS: weakref.WeakValueDictionary[tuple[Any, ...], BatchKey] = weakref.WeakValueDictionary()
-
-
-def _interned(key: tuple[Any, ...]) -> BatchKey:
-    got = _KEYS.get(key)
-    if got is None:
-        got = _KEYS[key] = BatchKey(key)
-    return got
-
-
-def batch_key(pipe: Pipeline) -> tuple[Any, ...]:
-    """What must be equal for two pipelines to share a batch: the skeleton and layout (joint names,
-    parents, offsets, curves, aux columns), the rate and ramp length, and each stage's filter, look-ahead,
-    history, use of the source and structural parameters. Live parameters may differ: they are per row."""
-    sk = pipe.layout.skeleton
-    stages = tuple(
-        (f.name, type(f), f.history, f.lookahead, f.wants_source,
-         tuple(sorted((k, repr(v)) for k, v in f.params.items() if k not in _live_names(type(f)))))
-        for f in pipe.filters
-    )
-    return (sk.names, sk.parents, sk.offsets.tobytes(), sk.curve_names, sk.has_positions, sk.unit_m, sk.up_axis,
-            sk.convention, pipe.layout.aux_size, pipe.fps, pipe.ctx.ramp_frames, stages)
 
 
 class Pipeline:
@@ -191,35 +136,45 @@ class Pipeline:
         self.performer = performer
         self.chain = chain
         self.fps = float(fps or chain.fps)
-        self.layout = Layout(skeleton, aux_size)
+        self.layout = lay = Layout(skeleton, aux_size)
         self.ctx = FilterContext(skeleton, self.layout, self.fps, frames_for_ms(chain.ramp_ms, self.fps))
         registry = FILTERS if registry is None else registry
         self.filters: list[Filter] = [registry[name](self.ctx, chain.filters[name]) for name in chain.order]
-        self.runners = [StageRunner(f, self.layout.width) for f in self.filters]
+        self.runners = [StageRunner(f, lay.width) for f in self.filters]
         self.lookahead = sum(f.lookahead for f in self.filters)
-        self._held = RollingArray((self.layout.meta_width + self.layout.width,), self.lookahead + 1)
-        # the ingested input, for stages that compare their input with the pipeline's (the safety pass):
-        # rows [i − history, i + look-ahead so far] of every frame i such a stage outputs
+        #: frames a frame takes to cross every stage's buffer: after this many quiescent frames in a row,
+        #: every buffered row is a copy of the input (module docstring)
+        self.settle_frames = sum(f.history + f.lookahead for f in self.filters) + 1
+        self._held = RollingArray((lay.meta_width + lay.width,), self.lookahead + 1)
+        # the ingested input, for stages that compare their input with the pipeline's (the safety pass) and
+        # for waking a quiet chain: rows [i − history, i + look-ahead so far] of every frame i a stage outputs
         ahead = 0
-        src_keep = 0
         for f in self.filters:
             f.times = self._times
             ahead += f.lookahead
             if f.wants_source:
                 f.source = self._source
                 f.source_ahead = ahead
-                src_keep = max(src_keep, f.history + ahead + 1)
-        self._src = RollingArray((self.layout.width,), src_keep) if src_keep else None
-        self._src_users = [(r, r.filter.history) for r in self.runners if r.filter.wants_source]
-        #: pipelines with equal keys can run as rows of one batch (:mod:`stream_filter.batch`): same
-        #: layout, rate and chain structure (every structural parameter, so every look-ahead and history)
-        self.batch_key = _interned(batch_key(self))
+        # how far back the ingested input is read: a stage's window of the source (the safety pass), or the
+        # rows a stage's buffer holds when a quiet chain wakes — the same span, H_k + L_1 + … + L_k
+        depth, ahead = 0, 0
+        for f in self.filters:
+            ahead += f.lookahead
+            depth = max(depth, f.history + ahead)
+        self._src_depth = depth
+        self._src = RollingArray((lay.width,), depth + 1)
+        self._busy = 0  # the stage found not quiescent last (checked first)
+        self._prev = np.zeros(4 * lay.n_joints)
+        self._repaired = np.zeros(lay.n_joints + lay.n_curves, dtype=np.bool_)
+        self._pos_col = -1 if lay.pos is None else lay.pos.start
         self.bypass = False
         self.n_in = 0
         self.n_out = 0
         self.closed = False
-        self._prev_rot: F64 | None = None
         self._last: FrameBlock | None = None
+        #: every stage skipped (module docstring); ``_calm`` counts the quiescent frames in a row before it
+        self.quiet = False
+        self._calm = 0
         #: joint values that were not a pose and left as the input's (see the module docstring)
         self.nonfinite = 0
         #: told of each repair (how many, and which joints and curves); ``None``: this pipeline says it once
@@ -247,9 +202,23 @@ class Pipeline:
 
     def apply(self, clean: Mapping[str, Mapping[str, Any]]) -> None:
         """Apply a change set already validated against this pipeline's chain (it cannot fail)."""
+        if any(clean.values()):
+            self.wake()
         for fname, params in clean.items():
             if params:
                 self.filter(fname).update(params)
+
+    def wake(self) -> None:
+        """Leave the quiet state before something changes a filter: each stage's buffer gets the rows it would
+        hold (the ingested input, which every quiescent stage passed through unchanged)."""
+        self._calm = 0
+        if not self.quiet:
+            return
+        self.quiet = False
+        end = self.n_in
+        for runner in self.runners:
+            runner.refill(self._source, end)
+            end -= runner.filter.lookahead
 
     # -- streaming -------------------------------------------------------------------------------------------
     def _times(self, a: int, b: int) -> F64:
@@ -258,7 +227,6 @@ class Pipeline:
     def _source(self, a: int, b: int) -> F64:
         """Ingested input rows of frames ``[a, b)``; frames before the first are copies of it (as every
         stage sees its own input)."""
-        assert self._src is not None
         if a >= 0:
             return self._src.window(a, b)
         return np.concatenate([np.repeat(self._src.window(0, 1), -a, axis=0), self._src.window(0, b)])
@@ -270,6 +238,8 @@ class Pipeline:
         for f in self.filters:
             cal = getattr(f, "calibrate", None)
             if cal is not None:
+                if not done:
+                    self.wake()
                 cal(np.asarray(row, dtype=np.float64))
                 done += 1
         return done
@@ -284,164 +254,75 @@ class Pipeline:
                 return np.array(pose, dtype=np.float64)
         return None
 
-    def _ingest(self, block: FrameBlock, checked: bool = False) -> F64:
-        """Validated (:func:`check_block`, unless the caller already did), hemisphere-continuous copy of the
-        block's data rows."""
-        if not checked:
-            check_block(block, self.layout)
-        lay = block.layout
-        data = block.data.copy()
-        rot = lay.rot_view(data)
-        prev = self._prev_rot
-        if len(data) == 1 and prev is not None:
-            dots = np.vecdot(rot[0], prev)
-            if dots.min() < 0.0:
-                rot[0, dots < 0.0] *= -1.0
-        else:
-            rot[:], _ = Q.continuous(rot, prev)
-        self._prev_rot = rot[-1].copy()
-        return data
-
-    def _run(self, block: FrameBlock, checked: bool = False) -> FrameBlock:
-        data: F64 | None = self.begin(block, checked)
+    def _run(self, block: FrameBlock) -> FrameBlock:
+        n = len(block)
+        lay = self.layout
+        fresh = self._src.extend(n)
+        held = self._held.extend(n)
+        status = ends.ingest(np.ascontiguousarray(block.data), np.ascontiguousarray(block.meta), lay.n_joints,
+                             self._prev, self.n_in > 0, fresh, held)
+        if status != ends.OK:
+            self._src.end -= n  # nothing of a refused block stays
+            self._held.end -= n
+            _raise_for(status)
+        self.n_in += n
+        self._last = block
+        if self.quiet:
+            self._src.trim(self.n_in - self._src_depth)
+            return self._emit(None, self.n_in - self.lookahead - self.n_out)
+        data: F64 | None = fresh
         for runner in self.runners:
             assert data is not None
             data = runner.push(data)
             if data is None:
                 break
-        return self.end(data)
+        out = self._emit(data, 0 if data is None else len(data))
+        self._settle(n)
+        return out
 
-    def begin(self, block: FrameBlock, checked: bool = False) -> F64:
-        """First half of a push: validate and ingest ``block`` (the data rows the first stage takes are
-        returned) and hold its meta and raw rows until they are output. The batch runner calls
-        :meth:`begin`, then the stages, then :meth:`end`: exactly what :meth:`push_block` does alone."""
-        data = self._ingest(block, checked)
-        if self._src is not None:
-            self._src.append(data)
-        m = self.layout.meta_width
-        held = self._held.extend(len(block))  # meta and raw data of each frame until it is output
-        held[:, :m] = block.meta
-        held[:, m:] = block.data
-        return data
+    def _settle(self, n: int) -> None:
+        """Count the frames every stage was quiescent for; once they cover the chain, go quiet."""
+        self._src.trim(self.n_in - self._src_depth)
+        filters = self.filters
+        if filters and not filters[self._busy].quiescent():  # the usual answer, from one call
+            self._calm = 0
+            return
+        for k, f in enumerate(filters):
+            if not f.quiescent():
+                self._busy = k
+                self._calm = 0
+                return
+        self._calm += n
+        if self._calm >= self.settle_frames:
+            self.quiet = True
 
-    @staticmethod
-    def begin_rows(pipes: Sequence[Pipeline], blocks: Sequence[FrameBlock], checked: bool = False) -> F64:
-        """:meth:`begin` of one frame for each of several pipelines of one layout: the rows ``(P, D)`` the
-        first stage takes (row ``p`` is what ``pipes[p].begin(blocks[p])`` returns, bit for bit: the
-        hemisphere flips are the same sign changes, found for every row in one call). Every block must
-        have passed :func:`check_block` (``checked``) or is checked here first, raising for the first bad
-        one before any pipeline changes."""
-        lay = pipes[0].layout
-        if not checked:
-            for pipe, block in zip(pipes, blocks, strict=True):
-                check_block(block, pipe.layout)
-        b = len(pipes)
-        data = np.concatenate([block.data for block in blocks])
-        rot = lay.rot_view(data)
-        prev = np.empty_like(rot)
-        for r, pipe in enumerate(pipes):
-            prev[r] = rot[r] if pipe._prev_rot is None else pipe._prev_rot
-        flip = np.vecdot(rot, prev) < 0.0
-        if flip.any():
-            rot[flip] *= -1.0
+    def _emit(self, data: F64 | None, k: int) -> FrameBlock:
+        """The frames that leave: ``data`` (the last stage's rows; ``None`` on a quiet chain: the input) for
+        the next ``k`` frames out, through :func:`stream_filter.ends.emit`."""
+        lay = self.layout
+        if k <= 0:
+            return FrameBlock.empty(lay, 0)
         m = lay.meta_width
-        for r, (pipe, block) in enumerate(zip(pipes, blocks, strict=True)):
-            pipe._prev_rot = rot[r].copy()
-            row = data[r : r + 1]
-            if pipe._src is not None:
-                pipe._src.append(row)
-            held = pipe._held.extend(1)
-            held[:, :m] = block.meta
-            held[:, m:] = block.data
-        assert data.shape[0] == b
-        return data
-
-    @staticmethod
-    def end_rows(pipes: Sequence[Pipeline], datas: Sequence[F64]) -> list[FrameBlock]:
-        """:meth:`end` of one output row for each of several pipelines of one layout (``datas[p]`` is
-        ``(1, D)``): the hemisphere restored for every row in one call, bypass per row."""
-        lay = pipes[0].layout
-        m = lay.meta_width
-        b = len(pipes)
-        out = np.empty((b, lay.width))
-        raw = np.empty((b, lay.width))
-        metas = []
-        for r, (pipe, data) in enumerate(zip(pipes, datas, strict=True)):
-            if pipe._src is not None:
-                pipe._src.trim(min(rr.next_out - h for rr, h in pipe._src_users))
-            a = pipe.n_out
-            row = pipe._held.window(a, a + 1)
-            raw[r] = row[0, m:]
-            out[r] = data[0]
-            metas.append(row[:, :m].copy())
-            pipe._held.trim(a + 1)
-            pipe.n_out = a + 1
-        if not is_pose(out, lay):  # (rare) the rows that are not, joint by joint
-            for r, pipe in enumerate(pipes):
-                if not pipe.bypass:
-                    pipe._repair(out[r : r + 1], raw[r : r + 1])
-        rot = lay.rot_view(out)
-        rot *= np.copysign(1.0, np.vecdot(rot, lay.rot_view(raw)))[..., None]
-        res = []
-        for r, pipe in enumerate(pipes):
-            res.append(FrameBlock(pipe.layout, metas[r], raw[r : r + 1] if pipe.bypass else out[r : r + 1]))
-        return res
-
-    def end(self, data: F64 | None) -> FrameBlock:
-        """Last half of a push: the last stage's output rows (``None``: none yet) become frames."""
-        if data is None:
-            return FrameBlock.empty(self.layout, 0)
-        m = self.layout.meta_width
-        if self._src is not None:  # what the source users will not read again
-            self._src.trim(min(r.next_out - h for r, h in self._src_users))
-        k = len(data)
         a = self.n_out
         rows = self._held.window(a, a + k)
-        raw = rows[:, m:]
-        if self.bypass:
-            out = raw.copy()
-        else:
-            out = data.copy()
-            if not is_pose(out, self.layout):  # (rare) joint by joint, from the input of the same frames
-                self._repair(out, raw)
-            rot = self.layout.rot_view(out)
-            # back into the sender's hemisphere: multiplying by ±1 is exact, and cheaper than finding the
-            # flipped joints first (on most frames some are)
-            rot *= np.copysign(1.0, np.vecdot(rot, self.layout.rot_view(raw)))[..., None]
+        out = np.empty((k, lay.width))
+        styled = rows[:, m:] if data is None else data
+        bypass = self.bypass or data is None
+        repaired = ends.emit(np.ascontiguousarray(styled), rows, m, lay.n_joints, self._pos_col, lay.curves.start,
+                             lay.n_curves, bypass, out, self._repaired)
+        if repaired:
+            self._tell_repair(repaired)
         meta = rows[:, :m].copy()
         self._held.trim(a + k)
         self.n_out = a + k
-        return FrameBlock(self.layout, meta, out)
+        return FrameBlock(lay, meta, out)
 
-    def _repair(self, out: F64, raw: F64) -> None:
-        """Put the input's values (``raw``, the same frames) where the output rows ``out`` are not a pose:
-        per joint its rotation and position together (joint 0 with the root translation), per curve its
-        value. Counts them and says so (:attr:`on_repair`, else once for this pipeline)."""
-        lay = self.layout
-        rot, raw_rot = lay.rot_view(out), lay.rot_view(raw)
-        norms = np.vecdot(rot, rot)
-        joints = ~((norms >= UNIT_NORM2[0]) & (norms <= UNIT_NORM2[1]))  # (n, J); a NaN norm is outside too
-        joints |= ~np.isfinite(rot).all(axis=-1)
-        pos, raw_pos = lay.pos_view(out), lay.pos_view(raw)
-        if pos is not None:
-            joints |= ~np.isfinite(pos).all(axis=-1)
-        joints[:, 0] |= ~np.isfinite(out[:, 0:3]).all(axis=-1)
-        curves = ~np.isfinite(out[:, lay.curves])
-        rot[joints] = raw_rot[joints]
-        out[:, lay.rot] = rot.reshape(len(out), -1)  # (the views are views: this only makes sure of it)
-        if pos is not None and raw_pos is not None and lay.pos is not None:
-            pos[joints] = raw_pos[joints]
-            out[:, lay.pos] = pos.reshape(len(out), -1)
-        root = joints[:, 0]
-        out[root, 0:3] = raw[root, 0:3]
-        np.copyto(out[:, lay.curves], raw[:, lay.curves], where=curves)
-        k = int(np.count_nonzero(joints)) + int(np.count_nonzero(curves))
-        if not k:
-            return
+    def _tell_repair(self, k: int) -> None:
         self.nonfinite += k
-        sk = lay.skeleton
-        names = [sk.names[j] for j in np.flatnonzero(joints.any(axis=0))]
-        names += [sk.curve_names[c] for c in np.flatnonzero(curves.any(axis=0))]
+        sk = self.layout.skeleton
+        marks = np.flatnonzero(self._repaired)
+        names = [sk.names[j] if j < sk.n_joints else sk.curve_names[j - sk.n_joints] for j in marks]
+        self._repaired[:] = False
         if self.on_repair is not None:
             self.on_repair(self, k, names)
         elif self.nonfinite == k:  # the first: said once
@@ -449,21 +330,17 @@ class Pipeline:
                         "not of unit length) for %s: the input's values went out instead (counted; said once)",
                         self.performer or "-", ", ".join(names))
 
-    def pushed(self, block: FrameBlock) -> None:
-        """Book a block whose push went through (:meth:`push_block`'s own bookkeeping)."""
-        self.n_in += len(block)
-        self._last = block
-
     def push_block(self, block: FrameBlock, checked: bool = False) -> FrameBlock:
-        """Feed ``n`` frames; returns the frames that became ready (possibly none). ``checked``: the caller
-        has validated the block against this pipeline's layout (:func:`check_block`) already."""
+        """Feed ``n`` frames; returns the frames that became ready (possibly none). The block is validated
+        (a :class:`FrameError` leaves the pipeline as it was); ``checked`` is kept for callers that validated
+        it already (:func:`check_block`), which costs nothing twice."""
         if self.closed:
             raise FrameError("pipeline already flushed")
         if len(block) == 0:
             return FrameBlock.empty(self.layout, 0)
-        out = self._run(block, checked)
-        self.pushed(block)
-        return out
+        if block.layout.width != self.layout.width or block.layout.meta_width != self.layout.meta_width:
+            raise FrameError("frame layout does not match this performer's skeleton")
+        return self._run(block)
 
     def push(self, frame: Frame) -> list[Frame]:
         """Feed one frame; returns the frames that became ready (0 while warming up, then 1)."""
@@ -483,4 +360,6 @@ class Pipeline:
                          np.repeat(last.data, self.lookahead, axis=0))
         pad.meta[:, 0] = last.meta[0, 0] + np.arange(1, self.lookahead + 1) / self.fps
         out = self._run(pad)
+        self.n_in -= len(pad)  # the padding is not input
+        self.n_out = self.n_in
         return out[:remaining]

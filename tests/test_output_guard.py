@@ -26,7 +26,6 @@ from rigs import blender_rig
 from protocols.vmc.codec import BLEND_APPLY, BONE, TIME, FrameAssembler, VmcDecoder
 from stream_filter import quat as Q
 from stream_filter.app.telemetry import Telemetry
-from stream_filter.batch import run_batch
 from stream_filter.config import load_config
 from stream_filter.filters import FILTERS, Filter
 from stream_filter.filters.base import FilterContext
@@ -149,28 +148,6 @@ def test_bypass_and_clean_chains_are_left_alone() -> None:
     spoilt.bypass = True
     out = FrameBlock.concat(frames.layout, [spoilt.push_block(frames), spoilt.flush()])
     assert np.array_equal(out.data, frames.data) and spoilt.nonfinite == 0
-
-
-def test_the_batched_end_guards_each_row_as_its_solo_run() -> None:
-    frames = _spoilable()
-    other = SyntheticPerformer(60.0, seed=3, has_positions=True, with_curves=True).frames(0, 200)
-    rows = [(frames, True), (other, False), (other, True), (frames, False)]
-    pipes = [Pipeline(f.layout.skeleton, chain(), 60.0, performer=f"p{k}", registry=_registry() if bad else None)
-             for k, (f, bad) in enumerate(rows)]
-    outs: list[list[FrameBlock]] = [[] for _ in rows]
-    for i in range(len(frames)):
-        got = run_batch([(pipe, f[i : i + 1]) for pipe, (f, _) in zip(pipes, rows, strict=True)])
-        for k, r in enumerate(got):
-            assert isinstance(r, FrameBlock), r
-            outs[k].append(r)
-    for k, (f, bad) in enumerate(rows):
-        out = FrameBlock.concat(f.layout, [*outs[k], pipes[k].flush()])
-        assert np.isfinite(out.data).all()
-        if bad:
-            assert _same_pose(out, _expected(f))
-            assert pipes[k].nonfinite == pipes[k].filter("overlap").spoiled * _units_per_spoiled_frame(f.layout)  # type: ignore[attr-defined]
-        else:
-            assert np.array_equal(out.data, f.data) and pipes[k].nonfinite == 0
 
 
 class _Clock:

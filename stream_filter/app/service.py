@@ -300,8 +300,6 @@ class Service:
         except BaseException:
             await self._close()
             raise
-        # frames completed in one loop turn go through their chains batched, at the end of that turn
-        self.hub.batch_with(asyncio.get_running_loop().call_soon)
         settled = False
         try:
             async with asyncio.TaskGroup() as tg:
@@ -332,10 +330,6 @@ class Service:
                 gcpolicy.release()
 
     async def _close(self) -> None:
-        try:
-            self.hub.batch_with(None)  # what is queued goes out while the sinks (and the recorder) are open
-        except Exception as e:
-            self.faults.record("hub", e, "close")
         with contextlib.suppress(Exception):
             await self.recorder.close()
         self.vmc_source.close()

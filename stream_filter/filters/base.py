@@ -14,7 +14,7 @@ time and pass-through values) of frame ``i`` to output ``i`` unchanged.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
@@ -246,24 +246,16 @@ class Filter(ABC):
                 return True
         return False
 
+    def quiescent(self) -> bool:
+        """At rest, with no state its next frames depend on: it passes its input through unchanged, and
+        nothing would change had it not seen these frames. A pipeline whose stages are all quiescent skips
+        them (:mod:`stream_filter.pipeline`); a filter that keeps running statistics, or is ramping, is not."""
+        return False
+
     @abstractmethod
     def process(self, data: F64, start: int, n: int) -> F64:
         """Rows ``(n, D)`` for frames ``[start, start + n)``; ``data`` holds input rows
         ``[start - history, start + n + lookahead)``. May return a view of ``data``."""
-
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One output frame for each of many performers: row ``p`` is ``filters[p].process(windows[p],
-        starts[p], 1)``, bit for bit (the batch runner, :mod:`stream_filter.batch`, calls this once per
-        stage for every performer of a batch). The filters are instances of this class built for the same
-        layout and structure; their live parameters, ramps and state are their own.
-
-        This default runs the rows one by one, so it is right for every filter; a filter overrides it with
-        one vectorised computation over arrays ``[P, …]`` where that saves the per-call numpy dispatch. An
-        override must do per row exactly the arithmetic :meth:`process` does (elementwise operations, and
-        reductions or products over the same axis lengths), so a row's output never depends on the others.
-        It may return one ``[P, 1, D]`` array."""
-        return [f.process(w, s, 1) for f, w, s in zip(filters, windows, starts, strict=True)]
 
     def center(self, data: F64, n: int) -> F64:
         """The input rows of the frames being output (a view)."""

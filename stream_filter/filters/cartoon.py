@@ -87,6 +87,9 @@ class Cartoon(Filter):
     def idle(self) -> bool:
         return not self.ramping() and self.ramps["strength"].current == 0.0
 
+    def quiescent(self) -> bool:
+        return self.idle()  # its increments are rebuilt from the window when it works again
+
     def _gains(self, n: int) -> F64:
         """Gain on each increment column (``−A`` times the joint, root or curve weight): ``(1, W)`` while
         nothing ramps (kept, :meth:`Filter.steady`), ``(n, W)`` during a ramp."""

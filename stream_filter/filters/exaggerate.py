@@ -163,6 +163,15 @@ class Exaggerate(Filter):
             self._lin_base = None
         return rows
 
+    def quiescent(self) -> bool:
+        """Identity gains, nothing ramping (a new neutral pose slerping in included), and no windowed
+        extremes to keep current; the latches (first frame, neutral pose) are taken by then."""
+        if self._first is None or self.ramping() or self.base in EXTREMES:
+            return False
+        if self._neutral_ramp is not None and self._neutral_ramp.remaining:
+            return False
+        return self.ramps["amount"].current == 1.0 and self.ramps["root"].current == 1.0
+
     def _gains(self, n: int) -> _Gains:
         """The per-frame gains for the next ``n`` frames (advancing the ramps), as ``(m, …)`` arrays with
         ``m = 1`` while nothing ramps — then computed once and kept until the next :meth:`update`

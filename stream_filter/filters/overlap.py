@@ -65,6 +65,9 @@ class Overlap(Filter):
     def idle(self) -> bool:
         return not self.ramping() and self.ramps["delay_ms"].current == 0.0
 
+    def quiescent(self) -> bool:
+        return self.idle()
+
     def _level_factor(self, falloff: F64) -> F64:
         """``1 + f + … + f^(d−1)`` per frame and joint: ``(n, J)``."""
         f = falloff[:, None]

@@ -731,6 +731,9 @@ class Safety(Filter):
         self._cache = RowCache(None, max(at, 1), self.history + self.spread + self.lookahead + 512)
         self._floor: F64 | None = None
 
+    def quiescent(self) -> bool:
+        return not self.enabled
+
     def describe(self) -> dict[str, Any]:
         """What is on, and what is off on this rig and why (the flag the operator sees)."""
         parts = ("heading", "hinges", "feet", "self_contact")

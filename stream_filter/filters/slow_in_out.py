@@ -78,6 +78,9 @@ class SlowInOut(Filter):
     def _is_idle(self) -> bool:
         return not self.ramping() and self.ramps["amount"].current == 0.0
 
+    def quiescent(self) -> bool:
+        return self._is_idle()  # switched on, it starts a fresh key detector on the window
+
     def process(self, data: F64, start: int, n: int) -> F64:
         if self._is_idle():
             # idle: no key detection; switching on starts a fresh detector on the buffered window

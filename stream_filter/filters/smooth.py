@@ -72,6 +72,9 @@ class Smooth(Filter):
     def idle(self) -> bool:
         return not self.mix.ramping and self.mix.current == 0.0 and not self.ramping()
 
+    def quiescent(self) -> bool:
+        return self.idle()  # switched on, it starts from the live input
+
     def _weights(self, n: int) -> tuple[F64, F64]:
         """Per frame: the mix times each joint's weight ``(m, J)``, and times each linear column's ``(m, L)``
         (the root at full weight), ``m = 1`` unless something ramps."""

@@ -110,6 +110,9 @@ class Timing(Filter):
         if "min_segment_ms" in changes and self.tracker is not None:
             self.tracker.detector.min_segment = frames_for_ms(changes["min_segment_ms"], self.ctx.fps)
 
+    def quiescent(self) -> bool:
+        return self.params["mode"] == "off" and self.tracker is None  # with a tracker: key detection runs
+
     def _steps_sources(self, start: int, n: int) -> F64:
         """Offsets (frames, <= 0) from each output frame to the pose it holds."""
         src = np.empty(n)
