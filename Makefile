@@ -58,7 +58,9 @@ deps:
 	if [ -n "$$need" ]; then echo "installing$$need"; \
 	    ($(SUDO) apt-get update -qq && DEBIAN_FRONTEND=noninteractive $(SUDO) apt-get install -y -qq $$need) >/dev/null; fi
 
+# the kernels are compiled into the cache once (a minute cold), not inside the first test that needs them
 test: lint deps
+	$(BIN)/stream-filter warm
 	$(BIN)/pytest
 
 # 10 minutes: 8 performers and 4 subscribers; memory slope and frames in = frames out (not part of make test)

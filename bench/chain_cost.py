@@ -1,5 +1,8 @@
-"""Chain cost: per-frame cost of the ``cartoony`` chain (31-joint CMU and 55-joint humanoid skeletons)
-against the per-joint Python loop of the same chain, and offline ``apply`` of the 25-second take."""
+"""Chain cost: per-frame cost of the ``cartoony`` and ``neutral`` chains (31-joint CMU and 55-joint humanoid
+skeletons), each as a ratio to python-osc's parse of one 55-bone VMC frame measured in the same run (so
+that the machine's speed cancels out; issue 17's goals, stated at the issue's 560 us parse: cartoony
+<= 30 us at 31 joints and <= 45 us at 55, neutral <= 5 us), against the per-joint Python loop of the same
+chain, and offline ``apply`` of the 25-second take."""
 
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ from stream_filter.pose import FrameBlock, Layout, Skeleton
 from stream_filter.synthetic import SyntheticPerformer
 
 from .baseline import loop_filters
+from .codec import NAMES, best_us, vmc_frame
 from .harness import Context, Row, median_us, suite, temp_path
 
 LONG_CLIP = "cmu_13_26_direct_traffic_wave.bvh"
@@ -65,9 +69,33 @@ def _frames_for(name: str, ctx: Context, n: int) -> tuple[FrameBlock, float]:
     return perf.frames(0, n), perf.fps
 
 
+#: issue 17's goals as ratios to the python-osc parse it measured (560 us): cartoony at 31 and 55 joints,
+#: neutral (the per-frame cost goals of 30, 45 and 5 us)
+PARSE_US_THEN = 560.0
+GOAL_X = {"cmu31": PARSE_US_THEN / 30.0, "human55": PARSE_US_THEN / 45.0, "neutral": PARSE_US_THEN / 5.0}
+
+
+def python_osc_parse_us(ctx: Context) -> float:
+    """python-osc's ``OscPacket`` over the chunked datagrams of one 55-bone frame (the baseline)."""
+    from pythonosc.osc_packet import OscPacket
+
+    from protocols.vmc.codec import EncoderOptions, VmcEncoder
+
+    enc = VmcEncoder(EncoderOptions(bundling="chunked", ok_every=0))
+    dgs = [bytes(d) for d in enc.encode(vmc_frame(), np.ones(55, dtype=bool), NAMES, 0.5)]
+
+    def parse() -> None:
+        for d in dgs:
+            OscPacket(d)
+
+    return best_us(parse, 20 if ctx.quick else 100, 3 if ctx.quick else 7)
+
+
 @suite("chain")
 def chain_cost(ctx: Context) -> list[Row]:
-    rows: list[Row] = []
+    parse_us = python_osc_parse_us(ctx)
+    rows: list[Row] = [Row("chain", "python-osc parse of one 55-bone frame (the baseline)", parse_us, "us",
+                           note="OscPacket over the chunked datagrams, median of rounds")]
     cfg = load_config(preset="cartoony")
     previous = load_config(preset="neutral", sets=PREVIOUS_CARTOONY)
     unsafe = load_config(preset="cartoony", sets=["safety.enabled=false"])
@@ -84,10 +112,12 @@ def chain_cost(ctx: Context) -> list[Row]:
                 ns, _ = _per_frame_ns(Pipeline(sk, c.chain, fps), frames, warm, count)
                 meds[key].append(median_us(ns))
         vec_us, prev_us, unsafe_us = min(meds["new"]), min(meds["previous"]), min(meds["unsafe"])
-        rows.append(Row("chain", f"cartoony chain per frame, {label}", vec_us, "us",
-                        goal="<= 100 us", ok=vec_us <= 100.0,
+        x = parse_us / vec_us
+        rows.append(Row("chain", f"cartoony chain per frame, {label}", vec_us, "us", baseline="python-osc parse",
+                        baseline_value=parse_us, ratio=x, goal=f">= {GOAL_X[skel]:.1f}x", ok=x >= GOAL_X[skel],
                         note=f"median of {count} single-frame pushes, best of {len(meds['new'])} passes: "
-                             + ", ".join(f"{m:.1f}" for m in meds["new"])))
+                             + ", ".join(f"{m:.1f}" for m in meds["new"])
+                             + f"; goal {PARSE_US_THEN / GOAL_X[skel]:.0f} us at a {PARSE_US_THEN:.0f} us parse"))
         ratio = vec_us / prev_us
         rows.append(Row("chain", "  vs the previous cartoony (about the rest pose, no safety pass)", ratio, "x",
                         baseline="previous cartoony", baseline_value=prev_us, ratio=ratio, goal="<= 1.5x",
@@ -111,8 +141,12 @@ def chain_cost(ctx: Context) -> list[Row]:
                             note=f"loop median {loop_us:.0f} us over {n_loop} frames; same output: {same}"))
         neutral = load_config(preset="neutral")
         ns, _ = _per_frame_ns(Pipeline(sk, neutral.chain, fps), frames, warm, count // 2)
-        rows.append(Row("chain", f"neutral chain per frame, {label}", median_us(ns), "us",
-                        note="pipeline and buffering overhead with every filter idle"))
+        neutral_us = median_us(ns)
+        x = parse_us / neutral_us
+        rows.append(Row("chain", f"neutral chain per frame, {label}", neutral_us, "us", baseline="python-osc parse",
+                        baseline_value=parse_us, ratio=x, goal=f">= {GOAL_X['neutral']:.0f}x",
+                        ok=x >= GOAL_X["neutral"],
+                        note="every filter idle: the chain is quiet (a copy through the ends' kernels)"))
     # the floor: what a frame costs whatever the skeleton (numpy calls and interpreter work per stage)
     tiny = _tiny_frames(warm + count)
     tiny_meds = [median_us(_per_frame_ns(Pipeline(tiny.layout.skeleton, cfg.chain, 120.0), tiny, warm, count)[0])
@@ -142,5 +176,5 @@ def offline_apply(ctx: Context) -> list[Row]:
         os.unlink(out_path)
     t = statistics.median(times)
     return [Row("offline", f"apply cartoony to {LONG_CLIP[:-4]} ({duration:.1f} s)", duration / t, "x rt",
-                baseline="real time", baseline_value=1.0, ratio=duration / t, goal=">= 50x", ok=duration / t >= 50,
+                baseline="real time", baseline_value=1.0, ratio=duration / t, goal=">= 500x", ok=duration / t >= 500,
                 note=f"read + filter + write, median of {len(times)}: {t * 1000:.0f} ms")]

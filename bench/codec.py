@@ -22,7 +22,7 @@ from .harness import Context, Row, suite
 NAMES = list(HUMAN_BONES)
 
 
-def _frame(i: int = 7):  # type: ignore[no-untyped-def]
+def vmc_frame(i: int = 7):  # type: ignore[no-untyped-def]
     src = SyntheticPerformer(fps=120.0).frames(i, 1)
     lay = Layout(vmc_skeleton(("Blink", "A")), ROOT_AUX)
     b = FrameBlock.empty(lay, 1)
@@ -35,7 +35,7 @@ def _frame(i: int = 7):  # type: ignore[no-untyped-def]
     return b.frame(0)
 
 
-def _best_us(fn: Callable[[], object], reps: int, rounds: int) -> float:
+def best_us(fn: Callable[[], object], reps: int, rounds: int) -> float:
     times = []
     for _ in range(rounds):
         t0 = time.perf_counter()
@@ -78,7 +78,7 @@ def _python_osc_build(frame: Any, names: list[str]) -> list[bytes]:
 @suite("codec")
 def codec(ctx: Context) -> list[Row]:
     rows: list[Row] = []
-    frame = _frame()
+    frame = vmc_frame()
     sent = np.ones(55, dtype=bool)
     reps = 200 if ctx.quick else 2000
     rounds = 3 if ctx.quick else 7
@@ -102,16 +102,16 @@ def codec(ctx: Context) -> list[Row]:
             for d in dgs:
                 OscPacket(d)
 
-        ours = _best_us(ours_decode, reps, rounds)
-        both = _best_us(ours_assemble, reps, rounds)
-        theirs = _best_us(theirs_decode, max(reps // 20, 10), rounds)
+        ours = best_us(ours_decode, reps, rounds)
+        both = best_us(ours_assemble, reps, rounds)
+        theirs = best_us(theirs_decode, max(reps // 20, 10), rounds)
         rows.append(Row("codec", f"decode 55-bone frame, {label}", ours, "us", baseline="python-osc parse",
                         baseline_value=theirs, ratio=theirs / ours, goal=">= 30x", ok=theirs / ours >= 30,
                         note=f"{len(dgs)} datagram(s), {sum(map(len, dgs))} B; with frame assembly "
                              f"{both:.1f} us ({theirs / both:.0f}x)"))
     enc = VmcEncoder(EncoderOptions(bundling="chunked", ok_every=0))
-    ours = _best_us(lambda: enc.encode(frame, sent, NAMES, 0.5), reps, rounds)
-    theirs = _best_us(lambda: _python_osc_build(frame, NAMES), max(reps // 40, 5), rounds)
+    ours = best_us(lambda: enc.encode(frame, sent, NAMES, 0.5), reps, rounds)
+    theirs = best_us(lambda: _python_osc_build(frame, NAMES), max(reps // 40, 5), rounds)
     rows.append(Row("codec", "encode 55-bone frame, chunked bundles", ours, "us", baseline="python-osc builders",
                     baseline_value=theirs, ratio=theirs / ours, goal=">= 30x", ok=theirs / ours >= 30,
                     note="template encoder: one numpy assignment fills every float"))

@@ -35,7 +35,7 @@ from stream_filter.app.service import Service
 from stream_filter.config import load_config
 from stream_filter.humanoid import HUMAN_BONES
 
-from .codec import _frame
+from .codec import vmc_frame as _frame
 from .harness import Context, Row, suite
 from .probe import CATEGORIES, Probe
 

@@ -26,7 +26,6 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +33,7 @@ from typing import Any, TypeVar, cast
 
 from .logs import get_logger
 
-__all__ = ["kernel", "inline", "warm", "warmed", "cache_dir", "undeclared", "registered"]
+__all__ = ["kernel", "inline", "warm", "warmed", "progress_line", "cache_dir", "undeclared", "registered"]
 
 log = get_logger("kernels")
 F = TypeVar("F", bound=Callable[..., Any])
@@ -125,22 +124,22 @@ def kernel(*signatures: str) -> Callable[[F], F]:
 def inline(fn: F) -> F:
     """A helper that kernels call (quaternion algebra and the like): compiled into each caller, never
     called from Python on a hot path."""
-    return cast(F, numba.njit(inline="always", nogil=True, fastmath=False, error_model="numpy")(fn))
+    return cast(F, numba.njit(nogil=True, fastmath=False, error_model="numpy")(fn))
 
 
 def registered() -> list[tuple[str, tuple[str, ...]]]:
     return [(e.name, e.signatures) for e in _REGISTRY]
 
 
-def warm(progress: Callable[[int, int, str], None] | None = None, only: str | None = None) -> float:
-    """Compile or load every declared signature of every kernel; returns the seconds it took. Idempotent
-    (a second call costs nothing). ``progress(done, total, name)`` is called after each kernel; ``only``
-    (a substring of kernel names) warms just those, for a tool or a test that needs one."""
+def warm(progress: Callable[[int, int, str], None] | None = None, only: str | None = None) -> int:
+    """Compile or load every declared signature of every kernel; returns how many kernels it warmed (the
+    caller times it: the core reads no clock). Idempotent: a second call costs nothing and returns 0.
+    ``progress(done, total, name)`` is called after each kernel; ``only`` (a substring of kernel names)
+    warms just those, for a tool or a test that needs one."""
     global _warmed
     _import_kernel_modules()
     if _warmed:
-        return 0.0
-    t0 = time.monotonic()
+        return 0
     todo = [e for e in _REGISTRY if only is None or only in e.name]
     for k, entry in enumerate(todo, 1):
         for sig in entry.signatures:
@@ -151,15 +150,35 @@ def warm(progress: Callable[[int, int, str], None] | None = None, only: str | No
     if only is None:
         _warmed = True
         _prune()
-    return time.monotonic() - t0
+    return len(todo)
+
+
+def progress_line(stream: Any) -> Callable[[int, int, str], None]:
+    """A ``warm`` progress callback that keeps one console line up to date: rewritten in place on a
+    terminal; on a log file or pipe, one line at the start and one at the end, never one per kernel."""
+    tty = bool(getattr(stream, "isatty", lambda: False)())
+
+    def show(done: int, total: int, name: str) -> None:
+        if tty:
+            end = "\n" if done == total else ""
+            stream.write(f"\rcompiling filters {done}/{total} {name.rsplit('.', 1)[-1][:40]:<40}{end}")
+        elif done == 1 or done == total:
+            stream.write(f"compiling filters {done}/{total}\n")
+        stream.flush()
+
+    return show
 
 
 def _prune() -> None:
-    """Remove the cache folders of other source versions that nobody has used for a week."""
+    """Remove the cache folders of other source versions that nobody has used for a week (this folder's
+    time stamp, set to now, is the clock: the core reads none)."""
     if _CACHE is None:
         return
-    now = time.time()
-    os.utime(_CACHE)
+    try:
+        os.utime(_CACHE)
+        now = _CACHE.stat().st_mtime
+    except OSError:
+        return
     for other in _CACHE.parent.glob("kernels-*"):
         try:
             if other != _CACHE and now - other.stat().st_mtime > _STALE_S:

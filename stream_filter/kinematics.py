@@ -83,7 +83,7 @@ def forward_kinematics(frames: FrameBlock, scale: float = 1.0) -> tuple[F64, F64
     wq = np.empty((n, j, 4))
     wp = np.empty((n, j, 3))
     _fk_block(np.ascontiguousarray(frames.data), np.arange(j, dtype=np.int64), np.asarray(sk.parents, dtype=np.int64),
-              np.ascontiguousarray(sk.offsets), -1 if lay.pos is None else lay.pos.start, float(scale), wq, wp)
+              np.array(sk.offsets, dtype=np.float64), -1 if lay.pos is None else lay.pos.start, float(scale), wq, wp)
     return wp, wq
 
 

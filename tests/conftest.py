@@ -33,6 +33,14 @@ if not CLIP_FILES:  # pragma: no cover - a broken checkout, not a skipped test
     raise RuntimeError(f"no BVH clips found in {MOCAP}; tests read the shared CMU data")
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile (or load from the cache) every kernel once, before any test: as the service does before it
+    is ready, so that no test's timing holds a compiler (``make test`` warmed the cache already)."""
+    from stream_filter import jit
+
+    jit.warm()
+
+
 @cache
 def clip(name: str) -> BvhClip:
     """A CMU clip by file name (read once per test session)."""

@@ -175,6 +175,19 @@ def test_every_declared_signature_compiles_and_presets_compile_nothing_more() ->
     for frames, fps in _rig_takes().values():
         for preset in PRESETS:
             _streamed(frames, fps, preset=preset)
+    # every filter and mode on, live, with ramps in flight (per-frame gains and weights), one frame a call
+    from test_pipeline import FILTER_SETTINGS
+
+    frames, fps = _take(WAVE, 120)
+    change = {"exaggerate": {"amount": 1.2, "joints": {"@arms": 0.5}}, "smooth": {"beta": 0.3},
+              "overlap": {"delay_ms": 8.0}, "cartoon": {"strength": 0.5}, "slow_in_out": {"amount": 0.5}}
+    for sets in FILTER_SETTINGS.values():
+        pipe = Pipeline(frames.layout.skeleton, load_config(sets=sets).chain, fps)
+        for i in range(len(frames)):
+            if i == 40:
+                pipe.update(change)
+            pipe.push_block(frames[i : i + 1])
+        pipe.flush()
     assert jit.undeclared() == []
 
 

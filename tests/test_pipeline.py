@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from conftest import PRESETS, clip
@@ -200,3 +202,51 @@ def test_parameter_changes_ramp_without_steps() -> None:
     steps = np.diff([1.0, *amounts])
     assert np.allclose(steps[:20], 2.0 / 20)  # 200 ms at 100 fps = 20 frames of (3 - 1) / 20
     assert amounts[19] == 3.0 and np.all(steps[20:] == 0.0)
+
+
+# a chain that goes quiet and wakes: every filter at rest, then switched on mid-stream, then off again
+_WAKERS = [{"exaggerate": {"amount": 1.5}}, {"cartoon": {"strength": 1.0}}, {"overlap": {"delay_ms": 12.0}},
+           {"slow_in_out": {"amount": 0.7}}, {"smooth": {"enabled": True}}, {"exaggerate": {"amount": 1.0}},
+           {"cartoon": {"strength": 0.0}}, {"overlap": {"delay_ms": 0.0}}, {"slow_in_out": {"amount": 0.0}}]
+
+
+# chains whose filters are at rest: neutral's, and subtle's with every amount at rest — whose stages keep
+# their look-ahead and history (121 frames to settle), which a wake must refill
+_AT_REST = {"neutral": [], "subtle": ["exaggerate.amount=1.0", "cartoon.strength=0.0", "overlap.delay_ms=0.0",
+                                      "slow_in_out.amount=0.0", "safety.enabled=false", "smooth.enabled=false"]}
+
+
+@settings(max_examples=25, deadline=None)
+@given(changes=st.lists(st.tuples(st.integers(0, 259), st.sampled_from(range(len(_WAKERS)))), max_size=5),
+       cuts=st.lists(st.integers(1, 259), max_size=8), at_rest=st.sampled_from(list(_AT_REST)))
+def test_a_quiet_chain_that_wakes_equals_one_that_never_slept(changes: list[tuple[int, int]], cuts: list[int],
+                                                              at_rest: str) -> None:
+    """Issue 17: an idle chain skips its stages (a copy); any change wakes it, refilling each stage's buffer
+    from the ingested input. That must give the same bits as a chain that never went quiet (one whose
+    ``settle_frames`` no stream reaches), whatever the changes, when they land, and the chunking."""
+    frames, fps = _walk_frames(260)
+    cfg = chain(*_AT_REST[at_rest], preset=at_rest)
+    at = sorted(changes)
+    bounds = sorted({0, len(frames), *cuts, *(f for f, _ in at)})
+
+    def play(never_quiet: bool) -> tuple[FrameBlock, bool]:
+        pipe = Pipeline(frames.layout.skeleton, cfg, fps)
+        if never_quiet:
+            pipe.settle_frames = 10**9
+        outs, slept = [], False
+        for a, b in itertools.pairwise(bounds):
+            for f, k in at:
+                if f == a:
+                    pipe.update(_WAKERS[k])
+            outs.append(pipe.push_block(frames[a:b]))
+            slept |= pipe.quiet
+        outs.append(pipe.flush())
+        return FrameBlock.concat(frames.layout, outs), slept
+
+    quiet, slept = play(False)
+    awake, never = play(True)
+    assert not never
+    assert np.array_equal(quiet.data, awake.data)
+    assert np.array_equal(quiet.meta, awake.meta)
+    if not at:
+        assert slept and np.array_equal(quiet.data, frames.data)  # it did go quiet: a copy

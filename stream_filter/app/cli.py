@@ -143,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--fps", type=float, default=60.0, help="rate of the synthetic performer")
     _add_config_args(dp)
 
+    wp = sub.add_parser("warm", help="compile the filters' kernels into the cache now (the service does it at start)")
+    wp.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
     pp = sub.add_parser("replay", help="play a BVH take as a live performer, paced in real time")
     pp.add_argument("input", metavar="IN.bvh")
     pp.add_argument("--to", required=True, metavar="URL", help="vmc://HOST:PORT or ws://HOST:PORT/ws/ingest")
@@ -302,6 +305,19 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return int(bench_main(quick=args.quick, json_path=args.json, only=args.only))
 
 
+def _cmd_warm(args: argparse.Namespace) -> int:
+    """Compile (or load) every kernel once, so that the next start, test run or container starts warm."""
+    from .. import jit
+
+    t0 = time.monotonic()
+    jit.warm(None if args.quiet else jit.progress_line(sys.stderr))
+    secs = time.monotonic() - t0
+    if not args.quiet:
+        where = jit.cache_dir()
+        print(f"{len(jit.registered())} kernels ready in {secs:.1f} s; cache {where or 'none (in memory only)'}")
+    return 0
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from .service import Service, run_service
 
@@ -407,7 +423,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"apply": _cmd_apply, "check-config": _cmd_check, "bench": _cmd_bench, "demo": _cmd_demo,
-                "run": _cmd_run, "replay": _cmd_replay}
+                "run": _cmd_run, "replay": _cmd_replay, "warm": _cmd_warm}
     try:
         return handlers[args.command](args)
     except ConfigError as e:

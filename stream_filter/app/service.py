@@ -14,6 +14,8 @@ import asyncio
 import contextlib
 import logging
 import signal
+import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,6 +24,7 @@ from typing import Any
 import orjson
 
 from protocols.ws.adapter import HttpResult, HttpWsServer
+from stream_filter import jit
 from stream_filter.app.bridges.mqtt import MqttBridge
 from stream_filter.app.bridges.osc_control import OscControl
 from stream_filter.app.bridges.vmc import VmcSink, VmcSource
@@ -122,6 +125,8 @@ class Service:
         self.hub.on_gone.append(self.telemetry.forget)
         self.page = StaticFiles()
         self.ready = asyncio.Event()
+        #: ``(done, total)`` kernels while the filters compile (or load from the cache) at start; then ``None``
+        self.compiling: tuple[int, int] | None = None
         self._stop = asyncio.Event()
         self.started_at = clock()
         self.extra_tasks: list[Callable[[asyncio.TaskGroup], None]] = []
@@ -147,6 +152,9 @@ class Service:
         now = self.clock()
         performers = [p.describe() for p in self.hub.performers.values()]
         reasons: list[str] = []
+        if self.compiling is not None:
+            done, total = self.compiling
+            reasons.append(f"compiling filters ({done}/{total} kernels): input is read once they are ready")
         if not any(p.state is State.STREAMING for p in self.hub.performers.values()):
             if not self.hub.performers:
                 reasons.append("no input: no performer has sent a frame")
@@ -194,6 +202,9 @@ class Service:
                                  local[0] if local else None)
 
     def _authorize(self, connection: Any, request: Any, query: Any) -> tuple[int, str] | None:
+        if self.compiling is not None and request.path.split("?", 1)[0] == "/ws/ingest":
+            # no frame is taken before the filters are compiled (it would wait for the compiler)
+            return 503, "compiling filters: connect again once /healthz is ready"
         return self.access.check(self._source(connection), request.path.split("?", 1)[0], request.headers, query)
 
     def _session(self, request: Any, query: Any) -> HttpResult:
@@ -300,6 +311,14 @@ class Service:
         except BaseException:
             await self._close()
             raise
+        try:
+            warm = await self._warm_kernels()
+        except BaseException:
+            await self._close()
+            raise
+        if not warm:  # stopped while compiling
+            await self._close()
+            return
         settled = False
         try:
             async with asyncio.TaskGroup() as tg:
@@ -328,6 +347,55 @@ class Service:
             await self._close()
             if settled:
                 gcpolicy.release()
+
+    async def _warm_kernels(self) -> bool:
+        """Compile the filters' kernels, or load them from the cache, before any input is read: the ports
+        are bound and ``/healthz`` answers 503 "compiling filters" meanwhile, one console line shows the
+        progress, and no frame ever waits for a compiler. A daemon thread does it (numba compiles without
+        the event loop), so a stop during a cold compile ends the service at once. ``False``: stopped."""
+        if jit.warmed():
+            return True
+        loop = asyncio.get_running_loop()
+        finished: asyncio.Future[Any] = loop.create_future()
+        show = jit.progress_line(sys.stderr)
+        self.compiling = (0, len(jit.registered()))
+
+        def progress(done: int, total: int, name: str) -> None:
+            self.compiling = (done, total)
+            show(done, total, name)
+
+        def settle(secs: float | None, error: BaseException | None) -> None:
+            if finished.done():
+                return
+            if error is not None:
+                finished.set_exception(error)
+            else:
+                finished.set_result(secs or 0.0)
+
+        def work() -> None:
+            try:
+                t0 = time.monotonic()
+                jit.warm(progress)
+                secs = time.monotonic() - t0
+            except BaseException as e:  # handed to the loop: start-up fails with it, named
+                loop.call_soon_threadsafe(settle, None, e)
+            else:
+                loop.call_soon_threadsafe(settle, secs, None)
+
+        threading.Thread(target=work, name="compile-filters", daemon=True).start()
+        stopped: asyncio.Future[Any] = asyncio.ensure_future(self._stop.wait())
+        try:
+            await asyncio.wait({finished, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+        if not finished.done():
+            return False
+        secs = finished.result()
+        self.compiling = None
+        where = jit.cache_dir()
+        log.info("filters ready in %.1f s (%s)", secs,
+                 f"kernel cache {where}" if where is not None else "compiled in memory: no writable cache folder")
+        return True
 
     async def _close(self) -> None:
         with contextlib.suppress(Exception):

@@ -183,8 +183,8 @@ class Exaggerate(Filter):
         m = n if ramping else 1
         lay = self.ctx.layout
 
-        def rows(x: Any, width: int) -> F64:
-            return np.ascontiguousarray(np.broadcast_to(x, (n, width))[:m], dtype=np.float64)
+        def rows(x: Any, width: int) -> F64:  # a copy: a broadcast view is read-only, which no kernel declares
+            return np.array(np.broadcast_to(x, (n, width))[:m], dtype=np.float64, order="C")
 
         amount = np.broadcast_to(self.ramps["amount"].take(n), (n,))
         root_gain = np.broadcast_to(self.ramps["root"].take(n), (n,))

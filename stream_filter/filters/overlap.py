@@ -89,7 +89,7 @@ class Overlap(Filter):
         falloff = np.broadcast_to(self.ramps["falloff"].take(n), (n,))
         wj, _ = self.take_weights(n)
         lag = np.minimum(delay * self._level_factor(falloff) * wj, self.max_delay)  # (n, J) frames
-        lag = np.ascontiguousarray(np.broadcast_to(lag, (n, self.ctx.layout.n_joints))[:m])
+        lag = np.array(np.broadcast_to(lag, (n, self.ctx.layout.n_joints))[:m], dtype=np.float64, order="C")  # writable
         whole = np.ceil(lag)
         return whole.astype(np.int64), whole - lag
 

@@ -86,7 +86,7 @@ class Smooth(Filter):
         lay = self.ctx.layout
         mix = np.broadcast_to(np.asarray(self.mix.take(n), dtype=np.float64), (n,))[:m, None]
         wj, wc = self.take_weights(n)
-        kj = np.ascontiguousarray(np.broadcast_to(np.broadcast_to(wj, (n, lay.n_joints))[:m] * mix, (m, lay.n_joints)))
+        kj = np.array(np.broadcast_to(np.broadcast_to(wj, (n, lay.n_joints))[:m] * mix, (m, lay.n_joints)), order="C")
         klin = np.empty((m, len(self._lin)))
         klin[:, :3] = mix
         if lay.n_curves:
@@ -107,8 +107,9 @@ class Smooth(Filter):
         cut = self._cutoffs(n)
         kj, klin = self._weights(n)
         out = np.empty((n, data.shape[1]))
-        _smooth(data, self.times(start, start + n), n, cut, kj, klin, self._lin, self.ctx.layout.n_joints,
-                self._q, self._rs, self._x, self._ls, self._clock, out)
+        times = np.ascontiguousarray(self.times(start, start + n))  # a column of the held rows: strided
+        _smooth(data, times, n, cut, kj, klin, self._lin, self.ctx.layout.n_joints, self._q, self._rs, self._x,
+                self._ls, self._clock, out)
         return out
 
 

@@ -1,0 +1,75 @@
+"""Start-up: seconds from launch to ready with an empty kernel cache and with a filled one, and the
+resident memory of a ready service (issue 17's goals: <= 20 s cold, <= 2 s cached, <= 250 MiB)."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from .harness import Context, Row, suite
+
+_READY = re.compile(r"operator page http://127\.0\.0\.1:(\d+)/")
+
+
+def _exe() -> str:
+    return str(Path(sys.executable).parent / "stream-filter")
+
+
+def _rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _launch_to_ready(cache: str, timeout: float = 600.0) -> tuple[float, float]:
+    """``stream-filter demo`` (the built-in performer, so it becomes ready by itself) on ephemeral loopback
+    ports: seconds until its startup line (printed once ready), and its RSS a second later."""
+    env = {**os.environ, "STREAM_FILTER_CACHE": cache}
+    t0 = time.monotonic()
+    proc = subprocess.Popen([_exe(), "demo", "--http", "127.0.0.1:0", "--vmc-out", "127.0.0.1:9",
+                             "--set", 'vmc.listen=["127.0.0.1:0"]', "--set", "control.osc_listen=127.0.0.1:0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        while time.monotonic() - t0 < timeout:
+            line = proc.stdout.readline()
+            if not line and proc.poll() is not None:
+                raise RuntimeError(f"stream-filter demo exited with {proc.returncode} before it was ready")
+            if _READY.search(line):
+                ready = time.monotonic() - t0
+                time.sleep(1.0)
+                return ready, _rss_mib(proc.pid)
+        raise RuntimeError(f"stream-filter demo was not ready after {timeout:g} s")
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@suite("startup")
+def startup(ctx: Context) -> list[Row]:
+    cache = tempfile.mkdtemp(prefix="sf-bench-cache-")
+    try:
+        cold, _ = _launch_to_ready(cache)
+        warm = [_launch_to_ready(cache) for _ in range(1 if ctx.quick else 3)]
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    cached = min(t for t, _ in warm)
+    rss = max(r for _, r in warm)
+    return [
+        Row("startup", "launch to ready, empty kernel cache", cold, "s", goal="<= 20 s", ok=cold <= 20.0,
+            note="stream-filter demo: imports, compiles every kernel, binds, first performer streaming"),
+        Row("startup", "launch to ready, kernels cached", cached, "s", goal="<= 2 s", ok=cached <= 2.0,
+            note=f"best of {len(warm)}: " + ", ".join(f"{t:.2f}" for t, _ in warm)),
+        Row("startup", "resident memory of a ready service", rss, "MiB", goal="<= 250 MiB", ok=rss <= 250.0,
+            note="VmRSS one second after ready (numpy, numba and the kernels loaded)"),
+    ]
