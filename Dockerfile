@@ -20,7 +20,12 @@ COPY configs ./configs
 # the README's install without make, verbatim: the locked versions, the locked build backend
 RUN python3 -m venv /app/.venv && /app/.venv/bin/pip install -c requirements.lock pip hatchling && /app/.venv/bin/pip install --no-build-isolation -c requirements.lock .
 ENV PATH="/app/.venv/bin:${PATH}" \
+    STREAM_FILTER_CACHE=/app/kernel-cache \
     STREAM_FILTER_SET="http.listen='0.0.0.0:8765';vmc.listen=['0.0.0.0:39541']"
+
+# the filters' kernels compiled into the image (a minute), so that a container is ready in about a second;
+# the cache stays the service user's (numba needs its folder writable to use it)
+RUN stream-filter warm --quiet && chown -R 10001 /app/kernel-cache
 
 USER 10001
 EXPOSE 8765/tcp 39541/udp
