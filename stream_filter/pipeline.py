@@ -305,13 +305,14 @@ class Pipeline:
         m = lay.meta_width
         a = self.n_out
         rows = self._held.window(a, a + k)
-        out = np.empty((k, lay.width))
-        styled = rows[:, m:] if data is None else data
-        bypass = self.bypass or data is None
-        repaired = ends.emit(np.ascontiguousarray(styled), rows, m, lay.n_joints, self._pos_col, lay.curves.start,
-                             lay.n_curves, bypass, out, self._repaired)
-        if repaired:
-            self._tell_repair(repaired)
+        if data is None:  # a quiet chain: the raw rows, admitted as poses on the way in
+            out = rows[:, m:].copy()
+        else:
+            out = np.empty((k, lay.width))
+            repaired = ends.emit(np.ascontiguousarray(data), rows, m, lay.n_joints, self._pos_col, lay.curves.start,
+                                 lay.n_curves, self.bypass, out, self._repaired)
+            if repaired:
+                self._tell_repair(repaired)
         meta = rows[:, :m].copy()
         self._held.trim(a + k)
         self.n_out = a + k
