@@ -1,5 +1,6 @@
 """The body-safety pass: feet pinned by IK on a walk with known contacts, hinges in range, arms out of the
-body, the heading kept, rigs it cannot map, and the primitives it is built from."""
+body, the heading kept, rigs it cannot map, and the primitives its numpy oracle (tests/oracle_safety.py) is
+built from."""
 
 from __future__ import annotations
 
@@ -9,10 +10,10 @@ import numpy as np
 import pytest
 from conftest import clip
 from helpers import chain, chain_skeleton, frames_from_angles, rotation_only, run
+from oracle_safety import FkPlan, cross, fk_transforms, quat_of, rotmats
 from scipy.spatial.transform import Rotation
 
 from stream_filter import quat as Q
-from stream_filter.filters.safety import FkPlan, cross, fk_transforms, quat_of, rotmats, two_bone_ik
 from stream_filter.offline.measures import body_reference, bone_length_error, forward_kinematics
 from stream_filter.pipeline import Pipeline
 from stream_filter.pose import FrameBlock, Layout
@@ -40,23 +41,6 @@ def test_pointer_doubling_kinematics_equals_the_level_walk() -> None:
     sk = frames.layout.skeleton
     m = fk_transforms(frames.rot, frames.root, FkPlan(sk.parents, sk.offsets, sk.unit_m))
     assert np.allclose(m[..., :3, 3], pos * sk.unit_m, atol=1e-9)
-
-
-def test_two_bone_ik_reaches_with_the_bone_lengths_and_bends_about_the_axis() -> None:
-    rng = np.random.default_rng(4)
-    hip = rng.normal(size=(100, 3))
-    target = hip + rng.normal(size=(100, 3)) * 0.3
-    bend = np.cross(target - hip, rng.normal(size=(100, 3)))
-    bend /= np.linalg.norm(bend, axis=-1, keepdims=True)
-    a, b = np.full(100, 0.45), np.full(100, 0.42)
-    knee, ankle = two_bone_ik(hip, a, b, target, bend)
-    reach = np.linalg.norm(target - hip, axis=-1)
-    ok = (reach < 0.87 - 1e-6) & (reach > 0.03 + 1e-6)
-    assert np.allclose(ankle[ok], target[ok], atol=1e-9)
-    assert np.allclose(np.linalg.norm(knee - hip, axis=-1), a)
-    assert np.allclose(np.linalg.norm(ankle - knee, axis=-1), b)
-    flex = np.vecdot(np.cross(knee - hip, ankle - knee), bend)  # positive about the hinge axis
-    assert np.all(flex[ok] > 0)
 
 
 # -- a synthetic walk with known contacts -------------------------------------------------------------------

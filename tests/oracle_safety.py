@@ -1,4 +1,11 @@
-"""The body-safety pass: the last stage, which keeps a stylised pose a body the input could have made.
+"""The body-safety pass as it was in numpy, before its port to kernels (issue 17): the independent oracle
+the kernels of :mod:`stream_filter.filters.safety` are held to (tests/test_safety_kernels.py, within 1e-12).
+
+Kept as written then — whole-block numpy over the frame axis, pointer-doubling 4×4 kinematics, rotation
+matrices — so that it shares no arithmetic with the kernels (quaternions, per frame, one joint at a time).
+The module docstring of the port explains what each part does; the original text follows.
+
+The body-safety pass: the last stage, which keeps a stylised pose a body the input could have made.
 
 Theory of operation
 -------------------
@@ -59,7 +66,7 @@ has no guards for it. Lengths scale with the leg length (``s`` of the measures).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any, Final
 
 import numpy as np
@@ -67,17 +74,16 @@ from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
 from stream_filter import quat as Q
+from stream_filter.filters.base import Filter, FilterContext, RowCache, frames_for_ms
+from stream_filter.filters.params import Param
 from stream_filter.logs import get_logger
 from stream_filter.rig import SIDES, EndPoint, Rig, rig_of
 
-from .base import Filter, FilterContext, RowCache, frames_for_ms
-from .params import Param
-
-__all__ = ["Safety", "fk_transforms", "FkPlan", "two_bone_ik", "cross", "rotmats", "quat_of", "rotate"]
+__all__ = ["OracleSafety", "fk_transforms", "FkPlan", "cross", "rotmats", "quat_of", "rotate"]
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.intp]
-log = get_logger("safety")
+log = get_logger("safety-oracle")
 
 TORSO_M: Final = 0.12  # QUALITY-MEASURES.md: self-contact, torso
 THIGH_M: Final = 0.07  # ... opposite thigh
@@ -287,22 +293,6 @@ def _in_frame(q: F64, r_frame: F64) -> F64:
     return out
 
 
-def two_bone_ik(hip: F64, a: F64, b: F64, target: F64, bend: F64) -> tuple[F64, F64]:
-    """Analytic two-bone IK of a hip → knee → ankle chain with bone lengths ``a`` and ``b``: the new knee
-    and ankle positions reaching for ``target`` (``(..., 3)``). The knee lies in the plane normal to
-    ``bend`` (the unit hinge axis), on the side where its flexion about it is positive:
-    ``upper × lower = d·a·sin α·(m × along)``, so the knee goes along ``m = along × bend``. Out of reach the
-    chain points at the target, straight (too near: folded)."""
-    to = target - hip
-    dist = np.sqrt(np.vecdot(to, to))
-    d = _clip(dist, np.abs(a - b) + 1e-9, a + b - 1e-9)
-    along = to / np.maximum(dist, 1e-12)[..., None]
-    side = _unit(cross(along, bend))
-    cos_a = _clip((a * a + d * d - b * b) / (2.0 * a * d), -1.0, 1.0)
-    knee = hip + a[..., None] * (cos_a[..., None] * along + np.sqrt(1.0 - cos_a * cos_a)[..., None] * side)
-    return knee, hip + d[..., None] * along
-
-
 def _twist(q: F64, up: int) -> F64:
     """The twist of ``q`` about axis ``up`` (swing–twist, as the heading measure takes it)."""
     t = np.zeros_like(q)
@@ -439,7 +429,7 @@ def _seg_min_d2(pts: F64, a: F64, ab: F64, inv_len2: F64 | None) -> F64:
     return d2.min(axis=(-1, -2))
 
 
-class Safety(Filter):
+class OracleSafety(Filter):
     name = "safety"
     WANTS_SOURCE = True
     PARAMS = (
@@ -1207,395 +1197,4 @@ class Safety(Filter):
         dd2 = _seg_min_d2(pts, a, sg[:, :, :, 1] - a, inv)  # (P, K, 2)
         ok = (dd2[..., 0] >= (goal_t[:, None] - 1e-9) ** 2) & (dd2[..., 1] >= (goal_h[:, None] - 1e-9) ** 2)
         ok[:, -1] = True  # the input's own arm: as far as this pass goes
-        rot[f[:, None], chain] = q_t[rows, np.argmax(ok, axis=1)]
-
-    # -- the batched form ------------------------------------------------------------------------------------
-    def _row_key(self, start: int) -> tuple[bool, ...] | None:
-        """What this row's frame shares with others of a batch (the live switches and the look-ahead of the
-        source), or ``None`` when it runs alone: switched off, no source, the first frames (the cache and
-        the running ranges not started, several input frames arriving at once), or a rig whose hinges need
-        the kinematics."""
-        rc = self._cache
-        if not self.enabled or self.source is None or rc is None:  # (None: not set up yet)
-            return None
-        p = self.params
-        has = self._has
-        key = (bool(p["heading"] and has["heading"]), bool(p["hinges"] and has["hinges"]),
-               bool(p["feet"] and has["feet"]), bool(p["self_contact"] and has["self_contact"]))
-        if not any(key):
-            return None
-        ahead = self.source_ahead
-        if rc._rows is None or rc.end != start + ahead:  # not exactly one new input frame
-            return None
-        if has["hinges"] and (not self.hinge_local or self._flex_lo is None or self._flex_hi is None):
-            return None
-        if has["feet"] and self._floor is None:
-            return None
-        # the parts the rows have (the cache's columns, what their input is read for), as well as the ones on:
-        # one skeleton may have parts that one sender's positions measure and another's do not
-        return (*key, *has.values())
-
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One frame of many performers (see :meth:`Filter.process_rows`) as one computation: the rows of a
-        batch that share their live switches are stacked along the frame axis — their new input frames,
-        their styled frames, their cache rows — and the pass runs once over them.
-
-        Per row it is :meth:`process` exactly. Every step of the pass is per frame (elementwise operations,
-        and products, reductions and gathers over the same per-frame axes), except what carries state or
-        decides for a whole block, which is done per row here: the running hinge axis sums, flexion ranges
-        and floors (each row's own, added to its new frame), the pin weights' window over time (each row's
-        own cache rows), and every "does any frame need it" branch of :meth:`process`, which at one frame
-        per call is a per-frame decision and is taken per frame (the rows that need a correction get it,
-        on exactly the frames :meth:`process` would give it to). Rows that cannot share (see
-        :meth:`_row_key`) run :meth:`process`."""
-        rows: list[F64 | None] = [None] * len(filters)
-        groups: dict[tuple[bool, ...], list[int]] = {}
-        for p, f in enumerate(filters):
-            assert isinstance(f, Safety)
-            key = f._row_key(starts[p])
-            if key is None:
-                rows[p] = f.process(windows[p], starts[p], 1)
-            else:
-                groups.setdefault(key, []).append(p)
-        for key, idx in groups.items():
-            if len(idx) == 1:
-                p = idx[0]
-                rows[p] = filters[p].process(windows[p], starts[p], 1)
-                continue
-            fs = [filters[p] for p in idx]
-            outs = cls._pass_rows(fs, [windows[p] for p in idx], [starts[p] for p in idx], key)  # type: ignore[arg-type]
-            for r, p in enumerate(idx):
-                rows[p] = outs[r : r + 1]
-        return rows  # type: ignore[return-value]
-
-    @staticmethod
-    def _pass_rows(fs: list[Safety], windows: list[F64], starts: list[int], key: tuple[bool, ...]) -> F64:
-        """The pass over ``P`` rows of one frame each (all :meth:`_row_key` ``key``): ``(P, D)``."""
-        do_head, do_hinge, do_feet, do_guard = key[:4]
-        f0 = fs[0]
-        n = len(fs)
-        lay = f0.ctx.layout
-        col = f0._col
-        has = f0._has
-        hist = f0.history
-        ahead = f0.source_ahead
-        # per row: the styled frame, the source frame (the input of the output frame) and the new input frame
-        srcs = []
-        for f, st in zip(fs, starts, strict=True):
-            assert f.source is not None
-            srcs.append(f.source(st - hist, st + 1 + ahead))
-        out = np.stack([w[hist] for w in windows])
-        raw = np.stack([s[hist] for s in srcs])
-        fresh = np.stack([s[-1] for s in srcs])
-        new = np.empty((n, f0._width))
-        rot = lay.rot_view(out)
-        root = out[:, 0:3]
-        rot_f = lay.rot_view(fresh)
-        raw_rot = lay.rot_view(raw)
-        fk = f0._fk
-
-        # what the new input frames alone decide, into their cache rows (read back below as the rows' `here`)
-        if has["heading"] or has["feet"]:
-            f0._input_heading(rot_f, new)
-        pos_f = lay.pos_view(fresh)
-        a0f = fk.local(np.take(rot_f, fk.joints, axis=1), fresh[:, 0:3], None if pos_f is None else pos_f[:, fk.joints])
-        if has["hinges"]:
-            low_f = np.matmul(a0f[:, f0.s_mid, :3, :3], f0._l_rest_col)[..., 0]
-            f0._input_hinges_rows(fs, low_f, new)
-        wf = fk.world(a0f)
-        if has["feet"]:
-            f0._input_feet_rows(fs, wf, new)
-        if has["self_contact"]:
-            new[:, col["darm"]] = f0._arm_d2(wf).reshape(n, 4)
-        kn = len(f0._taper(ahead)) if do_feet else 0
-        here = np.empty((n, f0._width))
-        hw = np.empty((n, kn, 6)) if do_feet else None
-        for r, f in enumerate(fs):
-            rc = f._cache
-            assert rc is not None
-            st = starts[r]
-            rc.extend(1)[0] = new[r]
-            win = rc.window(st - hist, st + 1 + ahead)
-            here[r] = win[hist]
-            if hw is not None:
-                hw[r] = win[:kn, col["h"]]
-            rc.trim(st + 1 - hist)
-
-        # the styled frames
-        if do_head:
-            f0._keep_heading(rot, here[:, col["kb"]])
-        pos = lay.pos_view(out)
-        a0 = fk.local(np.take(rot, fk.joints, axis=1), root, None if pos is None else pos[:, fk.joints])
-        if do_hinge:
-            low = np.matmul(a0[:, f0.s_mid, :3, :3], f0._l_rest_col)[..., 0]
-            margin = np.array([[math.radians(f.params["hinge_margin_deg"])] for f in fs])
-            f0._limit_hinges_rows(rot, here, low, a0, margin)
-        lts = a0[:, f0.s_thsh, :3, :3] if do_feet else None
-        ws = fk.world(a0)
-        if do_feet:
-            assert lts is not None and hw is not None
-            pin = f0._pin_weights_rows(fs, hw, new[:, col["floor"]], ahead)  # the floor as known now
-            f0._feet_rows(rot, root, pos, ws, lts, here, pin, raw_rot, do_guard)
-        if do_guard:
-            f0._guard_arms_rows(fs, ws, rot, raw_rot, here, f0._arm_d2(ws))
-        return out
-
-    def _input_hinges_rows(self, fs: list[Safety], low: F64, new: F64) -> None:
-        """:meth:`_input_hinges` for one new frame of each row ``fs`` (row ``r``'s running state is
-        ``fs[r]``'s; local hinges)."""
-        col = self._col
-        m = len(low)
-        c = np.matmul(self._ux, low[..., None])[..., 0]
-        acc = np.stack([f._axis_sum for f in fs]) + c
-        axis = new[:, col["axis"]].reshape(m, 4, 3)
-        np.divide(acc, np.maximum(np.sqrt(np.vecdot(acc, acc)), 1e-12)[..., None], out=axis)
-        flex = new[:, col["flex"]]
-        np.arctan2(np.vecdot(c, axis), np.vecdot(np.broadcast_to(self.u_rest, low.shape), low), out=flex)
-        lo, hi = new[:, col["lo"]], new[:, col["hi"]]
-        np.minimum(flex, np.stack([f._flex_lo for f in fs]), out=lo)  # type: ignore[misc]
-        np.maximum(flex, np.stack([f._flex_hi for f in fs]), out=hi)  # type: ignore[misc]
-        for r, f in enumerate(fs):
-            f._axis_sum = acc[r]
-            f._flex_lo, f._flex_hi = lo[r].copy(), hi[r].copy()
-        if self._has["feet"]:
-            k = axis[:, :2]
-            ku = np.vecdot(k, self.u_knee)
-            np.multiply(ku, 2.0, out=new[:, col["ku2"]])
-            n9 = new[:, col["n9"]].reshape(m, 2, 9, 3)
-            n9[:, :, 0] = k
-            np.subtract(self.u_knee, ku[..., None] * k, out=n9[:, :, 1])
-            np.matmul(self._ux_knee, k[..., None], out=n9[:, :, 2, :, None])
-            np.matmul(k[:, :, None, :], _SKEW9, out=n9[:, :, 3:6].reshape(m, 2, 1, 9))
-            np.subtract(k[..., :, None] * k[..., None, :], _EYE3, out=n9[:, :, 6:9])
-
-    def _input_feet_rows(self, fs: list[Safety], w: F64, new: F64) -> None:
-        """:meth:`_input_feet` for one new frame of each row ``fs`` (each row's own running floor)."""
-        col = self._col
-        m = len(w)
-        ain = new[:, col["ain"]].reshape(m, 2, 3)
-        ain[:] = w[..., :3, 3][:, self.s_ft]
-        new[:, col["wq"]] = quat_of(w[:, self.s_ft, :3, :3]).reshape(m, 8)
-        h = new[:, col["h"]]
-        np.vecdot(w[:, self.s_fp, self.up_axis, :], self.foot_off1, out=h.reshape(m, 2, 3))
-        fl = new[:, col["floor"]]
-        np.minimum(h, np.stack([f._floor for f in fs]), out=fl)  # type: ignore[misc]
-        for r, f in enumerate(fs):
-            f._floor = fl[r].copy()
-        sep = np.vecdot(ain[:, 0] - ain[:, 1], new[:, col["left"]])
-        new[:, col["goal"].start] = np.where(sep >= 0.0, np.minimum(UNCROSS_M * self.s, sep), -np.inf)
-
-    def _limit_hinges_rows(self, rot: F64, here: F64, low: F64, a0: F64, margin: F64) -> None:
-        """:meth:`_limit_hinges_local` per frame: the frames with a flexion out of bounds get the correction
-        (of all four hinges, as :meth:`process` gives a frame of its own)."""
-        n = len(low)
-        axis = here[:, self._col["axis"]].reshape(n, 4, 3)
-        c = np.matmul(self._ux, low[..., None])[..., 0]
-        delta = self._flex_delta(np.arctan2(np.vecdot(c, axis), np.vecdot(self.u_rest, low)), here, margin)
-        g = np.flatnonzero(np.any(delta != 0.0, axis=1))
-        if not len(g):
-            return
-        mids = self.hinge[:, 1]
-        if len(g) == n:
-            q = Q.mul(_axis_angle_quat(axis, delta), rot[:, mids])
-            rot[:, mids] = q
-            r = np.empty((n, 4, 3, 3))
-            _rotmats_fast(q, r)
-            a0[:, self.s_mid, :3, :3] = r
-            return
-        q = Q.mul(_axis_angle_quat(axis[g], delta[g]), rot[g][:, mids])
-        rot[g[:, None], mids] = q
-        r = np.empty((len(g), 4, 3, 3))
-        _rotmats_fast(q, r)
-        a0[g[:, None], self.s_mid, :3, :3] = r
-
-    def _pin_weights_rows(self, fs: list[Safety], hw: F64, floor: F64, ahead: int) -> F64:
-        """:meth:`_pin_weights` of one frame per row: ``hw`` ``(P, K, 6)`` each row's foot-point heights over
-        the taper's frames, ``floor`` ``(P, 6)`` each row's floor; each row's own contact and release."""
-        n = len(hw)
-        taper = self._taper(ahead)
-        kn = len(taper)
-        s = self.s
-        c0 = np.empty((n, 1, 1))
-        inv = np.empty((n, 1, 1))
-        for r, f in enumerate(fs):
-            a = f.params["contact_m"] * s
-            b = max(f.params["release_m"], f.params["contact_m"] + 1e-3) * s
-            c0[r] = a
-            inv[r] = 1.0 / (b - a)
-        u = (hw - floor[:, None]).reshape(n, kn, 2, 3).min(axis=3)
-        u -= c0
-        u *= inv
-        np.maximum(u, 0.0, out=u)
-        np.minimum(u, 1.0, out=u)
-        w = u * u * (3.0 - 2.0 * u)
-        np.subtract(1.0, w, out=w)
-        w *= taper
-        return w.max(axis=1)
-
-    def _feet_rows(self, rot: F64, root: F64, pos: F64 | None, ws: F64, lts: F64, here: F64, pin: F64,
-                   raw_rot: F64, guard: bool) -> None:
-        """:meth:`_feet` per frame: the uncrossing is already per frame; the IK runs on the frames with a
-        pinned foot (as :meth:`process` runs it on a frame of its own)."""
-        col = self._col
-        n = len(here)
-        ain = here[:, col["ain"]].reshape(n, 2, 3)
-        left = here[:, col["left"]]
-        goal = here[:, col["goal"]][:, 0]
-        pin3 = pin[..., None]
-        ank = ws[..., :3, 3][:, self.s_ft]
-        tgt = ank + pin3 * (ain - ank)
-        for full in (False, True):
-            sep = np.vecdot(tgt[:, 0] - tgt[:, 1], left)
-            need = sep < goal
-            if not np.count_nonzero(need):
-                break
-            f = np.flatnonzero(need)
-            sep_i = np.vecdot(ain[f, 0] - ain[f, 1], left[f])
-            share = np.ones(len(f)) if full else \
-                _clip(1.2 * (goal[f] - sep[f]) / np.maximum(sep_i - sep[f], 1e-9), 0.0, 1.0)
-            joints = self.legs.reshape(-1)
-            rot[f[:, None], joints] = Q.slerp(rot[f[:, None], joints], raw_rot[f[:, None], joints], share[:, None])
-            self._refresh(rot, root, pos, f, ws, lts)
-            ank = ws[..., :3, 3][:, self.s_ft]
-            tgt = ank + pin3 * (ain - ank)
-        g = np.flatnonzero(np.any(pin != 0.0, axis=1))
-        if len(g) == n:
-            self._pin_feet_rows(rot, root, ws, lts, here, pin, tgt, raw_rot, guard)
-        elif len(g):
-            rot_g, root_g, ws_g = rot[g], root[g], ws[g]
-            self._pin_feet_rows(rot_g, root_g, ws_g, lts[g], here[g], pin[g], tgt[g], raw_rot[g], guard)
-            rot[g], root[g], ws[g] = rot_g, root_g, ws_g
-
-    def _pin_feet_rows(self, rot: F64, root: F64, ws: F64, lts: F64, here: F64, pin: F64, tgt: F64,
-                       raw_rot: F64, guard: bool) -> None:
-        """:meth:`_pin_feet` over frames that each have a pinned foot, every choice :meth:`_pin_feet` makes
-        for a whole call made per frame: the root shift on the frames with a hip out of reach, and the
-        blends of partial pins in the form that gives the full and the unpinned cases their own values."""
-        col = self._col
-        n = len(pin)
-        g = ws[:, self.s_legx]
-        r_par = g[:, :, 0, :3, :3]
-        hip = g[:, :, 1, :3, 3]
-        to = tgt - hip
-        dist = np.sqrt(np.vecdot(to, to))
-        far = np.flatnonzero(np.any(dist > self._reach, axis=1))
-        if len(far):
-            hip = hip.copy()
-            sd, st, sp = dist[far], to[far], pin[far]
-            short = np.maximum(sd - self._reach, 0.0) * sp
-            shift = (st * (short / np.maximum(sd, 1e-12))[..., None]).sum(axis=1)
-            root[far] += shift / self._plan.scale
-            ws[far, : self._fk.k, :3, 3] += shift[:, None]
-            hip[far] = hip[far] + shift[:, None]
-            to[far] = tgt[far] - hip[far]
-            dist[far] = np.sqrt(np.vecdot(to[far], to[far]))
-        d = np.minimum(np.maximum(dist, self._dmin), self._dmax)
-        tau = np.matmul(to[:, :, None, :], r_par)[:, :, 0]
-        n9 = here[:, col["n9"]].reshape(n, 2, 9, 3)
-        shin = np.matmul(lts[:, :, 1], self._shin_col)
-        y = np.matmul(n9, shin)[..., 0]
-        pp, qq = y[..., 1], y[..., 2]
-        num = d * d - self._ab2 - y[..., 0] * here[:, col["ku2"]]
-        r = num / np.maximum(2.0 * np.hypot(pp, qq), 1e-12)
-        np.maximum(r, -1.0, out=r)
-        np.minimum(r, 1.0, out=r)
-        psi = np.arctan2(qq, pp)
-        phi = psi + np.arccos(r)
-        coef = np.empty((n, 2, 1, 2))
-        np.sin(phi, out=coef[..., 0, 0])
-        np.cos(phi, out=coef[..., 0, 1])
-        np.subtract(1.0, coef[..., 0, 1], out=coef[..., 0, 1])
-        e = shin[..., 0] + self.u_knee + np.matmul(coef, y[..., 3:9].reshape(n, 2, 2, 3))[..., 0, :]
-        l_th = lts[:, :, 0]
-        e_par = np.matmul(l_th, e[..., None])[..., 0]
-        lq = np.empty((n, 2, 2, 4))
-        lq[:, :, 0, :3] = cross(e_par, tau)
-        lq[:, :, 0, 3] = np.sqrt(np.vecdot(e_par, e_par)) * dist + np.vecdot(e_par, tau)
-        sw = lq[:, :, 0]
-        sw /= np.sqrt(np.vecdot(sw, sw))[..., None]
-        half = phi * 0.5
-        np.multiply(n9[:, :, 0], np.sin(half)[..., None], out=lq[:, :, 1, :3])
-        np.cos(half, out=lq[:, :, 1, 3])
-        legs = self.legs
-        old = rot[:, legs]
-        new = np.empty((n, 2, 3, 4))
-        Q.mul(lq, old[:, :, :2], out=new[:, :, :2])
-        wq_in = here[:, col["wq"]].reshape(n, 2, 4)
-        wpar = self._par_world(rot, r_par)
-        w_sh = Q.mul(Q.mul(wpar, new[:, :, 0]), new[:, :, 1])
-        full = pin >= 1.0
-        if np.count_nonzero(pin < 1.0):  # a foot not fully pinned somewhere: its target blends
-            w_ft = Q.mul(Q.mul(Q.mul(wpar, old[:, :, 0]), old[:, :, 1]), old[:, :, 2])
-            target = np.where(full[..., None], wq_in, Q.slerp(w_ft, wq_in, pin))
-        else:
-            target = wq_in
-        Q.mul_conj(w_sh, target, out=new[:, :, 2])
-        pinned = (pin > 0.0)[..., None]
-        rot[:, legs] = np.where(pinned[..., None], new, old)
-        if len(self.toes):
-            ct = pin[:, self.toe_of]
-            raw_toe = raw_rot[:, self.toes]
-            q_toe = rot[:, self.toes]
-            rot[:, self.toes] = np.where((ct >= 1.0)[..., None], raw_toe,
-                                         np.where((ct > 0.0)[..., None], Q.slerp(q_toe, raw_toe, ct), q_toe))
-        if guard:
-            r_sw = np.empty((n, 2, 3, 3))
-            _rotmats_fast(sw, r_sw)
-            knee = hip + np.matmul(r_par, np.matmul(r_sw, np.matmul(l_th, self._thigh_col)))[..., 0]
-            kn = self.s_kn
-            pw = ws[..., :3, 3]
-            pw[:, kn] = np.where(pinned, knee, pw[:, kn])
-
-    def _guard_arms_rows(self, fs: list[Safety], ws: F64, rot: F64, raw_rot: F64, here: F64, d2: F64) -> None:
-        """:meth:`_guard_arms` of one frame per row, each row with its own clearance (the arms to guard are
-        found per frame and arm there already)."""
-        s = self.s
-        r_t, r_h = TORSO_M * s, THIGH_M * s
-        n = len(here)
-        lim = np.empty((n, 4))  # per row: r_t + cl, r_h + cl and their squares (as process computes them)
-        for r, row in enumerate(fs):
-            cl = row.params["clearance_m"] * s
-            lim[r] = (r_t + cl, r_h + cl, (r_t + cl) ** 2, (r_h + cl) ** 2)
-        close_t, close_h = d2[:, :, 0] < lim[:, 2:3], d2[:, :, 1] < lim[:, 3:4]
-        if not (np.count_nonzero(close_t) or np.count_nonzero(close_h)):
-            return
-        di2 = here[:, self._col["darm"]].reshape(n, 2, 2)
-        need = (close_t & (di2[:, :, 0] >= r_t * r_t)) | (close_h & (di2[:, :, 1] >= r_h * r_h))
-        if not np.count_nonzero(need):
-            return
-        f, arm = np.nonzero(need)
-        goal_t = np.minimum(lim[f, 0], np.sqrt(di2[f, arm, 0]))
-        goal_h = np.minimum(lim[f, 1], np.sqrt(di2[f, arm, 1]))
-        chain = self.arm_chain[arm]
-        q_s = rot[f[:, None], chain]
-        t = np.arange(1, CANDIDATES + 1) / CANDIDATES
-        q_t = Q.slerp(q_s[:, None], raw_rot[f[:, None], chain][:, None], t[None, :, None])
-        par = ws[f, self.s_arm_top_parent[arm]]
-        k_n = len(t)
-        r_w = np.broadcast_to(par[:, None, :3, :3], (len(f), k_n, 3, 3))
-        p_w = np.broadcast_to(par[:, None, :3, 3], (len(f), k_n, 3))
-        offs = self._plan.offsets[chain]
-        mats = rotmats(q_t)
-        pos_d = []
-        for dd in range(chain.shape[1]):
-            p_w = p_w + (r_w @ offs[:, None, dd, :, None])[..., 0]
-            r_w = r_w @ mats[:, :, dd]
-            pos_d.append(p_w)
-        pos_all = np.stack(pos_d, axis=2)
-        rows = np.arange(len(f))
-        elbow = pos_all[rows, :, self.elbow_at[arm]]
-        wrist = p_w
-        rel = self._hand_end(ws[f])
-        rel = (rel if rel.ndim == 4 else np.broadcast_to(rel, (len(f), 2, 4, 1)))[rows, arm, :3]
-        end = wrist + (r_w @ rel[:, None])[..., 0]
-        pe = np.stack([elbow, wrist, end], axis=-2)
-        pts = np.matmul(_SLOT_POINTS, pe[:, :, None])
-        pos_f = ws[f, :, :3, 3]
-        sg = pos_f[rows[:, None, None, None, None], self.s_seg[arm][:, None]]
-        a = sg[:, :, :, 0]
-        inv = None if self._inv_len2 is None else self._inv_len2[arm][:, None]
-        dd2 = _seg_min_d2(pts, a, sg[:, :, :, 1] - a, inv)
-        ok = (dd2[..., 0] >= (goal_t[:, None] - 1e-9) ** 2) & (dd2[..., 1] >= (goal_h[:, None] - 1e-9) ** 2)
-        ok[:, -1] = True
         rot[f[:, None], chain] = q_t[rows, np.argmax(ok, axis=1)]

@@ -1,0 +1,96 @@
+"""The safety pass's kernel against its numpy oracle (tests/oracle_safety.py: the pass as it was written in
+numpy before the port, whole-block 4×4 matrix kinematics), through the cartoony chain, on every CMU take,
+on the test rigs (other names, units, rest poses, roots; hinges that are not plain chains), on a sender with
+bone positions and with parts off, block by block and frame by frame.
+
+Agreement is float rounding: within 1e-12 (relative, per value) on at least 97% of frames, and within 1e-10
+on every frame. The few frames between the two are where the geometry amplifies a difference in the last
+bit, as both implementations do: a hinge axis still made mostly of the faint prior (the walk starts with
+its left knee straight, flexion 4e-6°: the axis is ``(1e-6·left + Σ upper × lower)/|…|`` with the sum near
+1e-7, so a 1e-17 difference in a bone is 1e-11 in the axis; its first four frames), or the knee IK at a
+near-straight leg (``acos`` near 1). The looks tests and the quality table hold the result to the same
+figures as before.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import oracle_safety as OS
+import pytest
+from conftest import CLIP_FILES, clip
+from helpers import rotation_only
+from rigs import RIG_STYLES, rig_clip
+
+from stream_filter import jit
+from stream_filter.config import load_config
+from stream_filter.filters import FILTERS
+from stream_filter.pipeline import Pipeline
+from stream_filter.pose import FrameBlock
+from stream_filter.synthetic import SyntheticPerformer
+
+TOL = 1e-12
+WORST = 1e-10
+ORACLE = {**FILTERS, "safety": OS.OracleSafety}
+
+
+def _run(frames: FrameBlock, fps: float, registry: object = None, sets: tuple[str, ...] = (),
+         one_at_a_time: bool = False) -> tuple[np.ndarray, Pipeline]:
+    pipe = Pipeline(frames.layout.skeleton, load_config(preset="cartoony", sets=list(sets)).chain, fps,
+                    registry=registry)  # type: ignore[arg-type]
+    if one_at_a_time:
+        rows = [pipe.push_block(frames[i : i + 1]).data for i in range(len(frames))]
+    else:
+        rows = [pipe.push_block(frames).data]
+    rows.append(pipe.flush().data)
+    return np.concatenate(rows), pipe
+
+
+def _agree(frames: FrameBlock, fps: float, sets: tuple[str, ...] = (), one_at_a_time: bool = False) -> None:
+    got, _ = _run(frames, fps, None, sets, one_at_a_time)
+    want, _ = _run(frames, fps, ORACLE, sets)
+    assert got.shape == want.shape
+    err = (np.abs(got - want) / np.maximum(1.0, np.abs(want))).max(axis=1)
+    assert err.max() <= WORST, (float(err.max()), int(err.argmax()))
+    assert np.count_nonzero(err > TOL) <= 0.03 * len(err), np.flatnonzero(err > TOL)
+    # the pass did something to compare: the chain without it differs
+    plain, _ = _run(frames, fps, None, (*sets, "safety.enabled=false"))
+    assert np.abs(plain - want).max() > 1e-3
+
+
+@pytest.mark.parametrize("path", CLIP_FILES, ids=[p.stem for p in CLIP_FILES])
+def test_the_kernel_equals_the_oracle_on_every_take(path: object) -> None:
+    c = clip(path.name)  # type: ignore[attr-defined]
+    _agree(c.frames[1:601], c.fps)
+
+
+@pytest.mark.parametrize("style", RIG_STYLES)
+@pytest.mark.parametrize("name", ["cmu_07_01_walk.bvh", "cmu_13_26_direct_traffic_wave.bvh"])
+def test_the_kernel_equals_the_oracle_on_the_test_rigs(style: str, name: str) -> None:
+    c = rig_clip(clip(name), style)
+    _agree(c.frames[1:601], c.fps)
+
+
+def test_frame_at_a_time_equals_the_oracle_and_each_part_alone() -> None:
+    c = clip("cmu_07_01_walk.bvh")
+    _agree(c.frames[1:401], c.fps, one_at_a_time=True)
+    parts = ("heading", "hinges", "feet", "self_contact")
+    for part in parts:
+        _agree(c.frames[1:401], c.fps, tuple(f"safety.{p}={'true' if p == part else 'false'}" for p in parts))
+
+
+def test_a_sender_with_positions_and_one_without_equal_the_oracle() -> None:
+    perf = SyntheticPerformer(60.0, has_positions=True, with_curves=False)
+    _agree(perf.frames(0, 300), 60.0, one_at_a_time=True)
+    frames = rotation_only(300)  # every bone at 0: only the heading is on
+    got, _ = _run(frames, 60.0, None, (), True)
+    want, _ = _run(frames, 60.0, ORACLE)
+    assert np.abs(got - want).max() <= TOL
+
+
+def test_the_pass_compiles_nothing_beyond_its_declared_signatures() -> None:
+    jit.warm(only="safety")
+    c = clip("cmu_13_26_direct_traffic_wave.bvh")
+    _run(c.frames[1:50], c.fps, None, (), True)
+    _run(rig_clip(c, "blender").frames[1:50], c.fps, None, (), True)
+    _run(SyntheticPerformer(60.0, has_positions=True, with_curves=False).frames(0, 50), 60.0, None, (), True)
+    assert [k for k in jit.undeclared() if "safety" in k[0]] == []
