@@ -16,7 +16,7 @@ from ..base import Filter, FilterContext, RowCache, frames_for_ms
 from ..params import Param
 from .contact import THIGH_M, TORSO_M
 from .feet import SPREAD_MS, UNCROSS_M
-from .kernel import F_NAMES, P_NAMES, safety_pass
+from .kernel import F_NAMES, FLOATS, H_FLOATS, H_INTS, INTS, P_NAMES, safety_pass
 from .plan import PARTS, S_AXIS, S_FLOOR, S_HI, S_LO, STATE, WIDTH, Plan
 
 __all__ = ["Safety"]
@@ -62,7 +62,9 @@ class Safety(Filter):
         sk = ctx.skeleton
         self.rig: Rig = rig_of(sk)
         self.plan: Plan | None = None  # decided once (for a skeleton with positions, on the first frame)
-        self._taper_for: tuple[int, F64] | None = None
+        self._taper_for = -1
+        self._key: tuple[Any, ...] | None = None
+        self._any_on = False
         if self.enabled and not sk.has_positions:
             self._setup(None)
 
@@ -75,14 +77,48 @@ class Safety(Filter):
         plan = Plan(sk, self.rig, positions)
         self.plan = plan
         self._cache = RowCache(None, WIDTH, self.history + self.spread + self.lookahead + 512)
+        lay = self.ctx.layout
+        # every array the kernel reads, packed into one int64 and one float64 array (see kernel.py): the flags
+        # and then the plan's index arrays; the parameters, running state, scratch and the plan's tables
+        ints: dict[str, Any] = {name: getattr(plan, name) for name in INTS}
         st = np.empty(STATE)
         st[S_AXIS : S_AXIS + 12] = np.tile(plan.left, 4) * 1e-6  # running Σ upper × lower, a faint prior
         st[S_LO : S_LO + 4] = np.inf
         st[S_HI : S_HI + 4] = -np.inf
         st[S_FLOOR : S_FLOOR + 6] = np.inf
-        self._state = st
-        lay = self.ctx.layout
-        fl = np.zeros(len(F_NAMES), dtype=np.int64)
+        floats: dict[str, Any] = {
+            "prm": np.zeros(len(P_NAMES)), "st": st, "tmp": np.zeros(8), "taper": np.zeros(2 * self.spread + 1),
+            "offsets": plan.offsets, "off_m": plan.off_m, "footoff": plan.footoff, "legf": plan.legf, "fv": plan.fv,
+            "endoff": plan.endoff, "invl": plan.invl, "wq": np.zeros((sk.n_joints, 4)),
+            "wp": np.zeros((sk.n_joints, 3)), "cq": np.zeros((max(plan.arm.shape[1], 1), 4)),
+        }
+        head = H_FLOATS + 4 * len(FLOATS)
+        at = head
+        table: list[int] = []
+        for name in INTS:
+            a = ints[name]
+            table += [at, *a.shape, *[1] * (3 - a.ndim)]
+            at += a.size
+        pi = np.zeros(at, dtype=np.int64)
+        fat = 0
+        for name in FLOATS:
+            a = floats[name]
+            table += [fat, *a.shape, *[1] * (3 - a.ndim)]
+            fat += a.size
+        pi[H_INTS:head] = table
+        for k, name in enumerate(INTS):
+            start = pi[H_INTS + 4 * k]
+            pi[start : start + ints[name].size] = ints[name].ravel()
+        pf = np.zeros(fat)
+        self._views: dict[str, F64] = {}
+        for k, name in enumerate(FLOATS):
+            start = pi[H_FLOATS + 4 * k]
+            v = pf[start : start + floats[name].size]
+            v[:] = floats[name].ravel()
+            self._views[name] = v
+        self._pi, self._pf = pi, pf
+        self._taper_at = H_FLOATS + 4 * FLOATS.index("taper")
+        fl = pi[: len(F_NAMES)]  # a view: the flags
         for part, key in zip(PARTS, ("has_heading", "has_hinges", "has_feet", "has_contact"), strict=True):
             fl[_F[key]] = plan.has[part]
         fl[_F["hinge_local"]] = plan.hinge_local
@@ -92,13 +128,9 @@ class Safety(Filter):
         fl[_F["pos_col"]] = -1 if lay.pos is None else lay.pos.start
         fl[_F["need_heading"]] = plan.has["heading"] or plan.has["feet"]
         self._flags = fl
-        self._prm = np.zeros(len(P_NAMES))
+        self._prm = self._views["prm"]
         self._prm[_P["scale"]] = plan.scale
         self._prm[_P["goal_cap"]] = UNCROSS_M * plan.s
-        self._tmp = np.zeros(8)
-        self._wq = np.zeros((sk.n_joints, 4))
-        self._wp = np.zeros((sk.n_joints, 3))
-        self._cq = np.zeros((max(plan.arm.shape[1], 1), 4))
 
     def quiescent(self) -> bool:
         return not self.enabled
@@ -111,11 +143,29 @@ class Safety(Filter):
                 "on": [p for p in PARTS if self.enabled and not pending and self.params[p] and p not in off],
                 "off": dict(off), "pending": pending}
 
-    def _taper(self, ahead: int) -> F64:
-        if self._taper_for is None or self._taper_for[0] != ahead:
+    def _configure(self, plan: Plan) -> None:
+        p = self.params
+        on = [bool(p[part] and plan.has[part]) for part in PARTS]
+        self._any_on = any(on)
+        self._flags[4:8] = on
+        prm = self._prm
+        s = plan.s
+        prm[_P["margin"]] = math.radians(p["hinge_margin_deg"])
+        c0 = p["contact_m"] * s
+        c1 = max(p["release_m"], p["contact_m"] + 1e-3) * s
+        prm[_P["c0"]] = c0
+        prm[_P["inv"]] = 1.0 / (c1 - c0)
+        prm[_P["r_t"]] = TORSO_M * s
+        prm[_P["r_h"]] = THIGH_M * s
+        prm[_P["clearance"]] = p["clearance_m"] * s
+
+    def _set_taper(self, ahead: int) -> None:
+        """The pin weight's taper over the frames around one (its length follows the look-ahead there is)."""
+        if self._taper_for != ahead:
             k = np.arange(-self.spread, min(self.spread, ahead) + 1)
-            self._taper_for = (ahead, np.ascontiguousarray(1.0 - np.abs(k) / (self.spread + 1.0)))
-        return self._taper_for[1]
+            self._views["taper"][: len(k)] = 1.0 - np.abs(k) / (self.spread + 1.0)
+            self._pi[self._taper_at + 1] = len(k)
+            self._taper_for = ahead
 
     def process(self, data: F64, start: int, n: int) -> F64:
         x = self.center(data, n)
@@ -128,22 +178,13 @@ class Safety(Filter):
         plan = self.plan
         assert plan is not None
         p = self.params
-        has = plan.has
-        fl = self._flags
-        on = [bool(p[part] and has[part]) for part in PARTS]
-        if not any(on):
+        key = (p["heading"], p["hinges"], p["feet"], p["self_contact"], p["hinge_margin_deg"], p["contact_m"],
+               p["release_m"], p["clearance_m"])
+        if key != self._key:  # the live parameters changed (or the first call): the kernel's flags and values
+            self._key = key
+            self._configure(plan)
+        if not self._any_on:
             return x
-        fl[4:8] = on
-        prm = self._prm
-        s = plan.s
-        prm[_P["margin"]] = math.radians(p["hinge_margin_deg"])
-        c0 = p["contact_m"] * s
-        c1 = max(p["release_m"], p["contact_m"] + 1e-3) * s
-        prm[_P["c0"]] = c0
-        prm[_P["inv"]] = 1.0 / (c1 - c0)
-        prm[_P["r_t"]] = TORSO_M * s
-        prm[_P["r_h"]] = THIGH_M * s
-        prm[_P["clearance"]] = p["clearance_m"] * s
         rc = self._cache
         ahead = self.source_ahead if self.source is not None else self.lookahead
         lo_f = start - self.history
@@ -154,11 +195,7 @@ class Safety(Filter):
         rc.extend(len(src) - f0)
         win = rc.window(lo_f, start + n + ahead)  # the kernel fills the new rows in place: a view, rows contiguous
         assert win.flags.c_contiguous
-        safety_pass(src, f0, win, out, self.history, ahead, fl, prm, self._state, self._taper(ahead), self._tmp,
-                    plan.fkj, plan.parents, plan.offsets, plan.off_m, plan.hchain,
-                    plan.hinge, plan.hpar,
-                    plan.legs, plan.legpar, plan.footj, plan.footoff, plan.toes, plan.toe_of, plan.legf, plan.fv,
-                    plan.arm, plan.armpar, plan.elbow_at, plan.endj, plan.endoff, plan.spine, plan.thopp, plan.invl,
-                    self._wq, self._wp, self._cq)
+        self._set_taper(ahead)
+        safety_pass(src, f0, win, out, self.history, ahead, self._pi, self._pf)
         rc.trim(start + n - self.history)
         return out

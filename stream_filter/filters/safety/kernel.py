@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from stream_filter.jit import kernel
+from stream_filter.jit import inline, kernel
 from stream_filter.kinematics import fk_row
 
 from .contact import arms_d2, guard_arms
@@ -21,7 +21,7 @@ from .heading import input_heading, keep_heading
 from .hinges import input_hinges, limit_hinges_local, limit_hinges_world
 from .plan import C_DARM
 
-__all__ = ["safety_pass", "F_NAMES", "P_NAMES"]
+__all__ = ["safety_pass", "F_NAMES", "P_NAMES", "INTS", "FLOATS", "H_INTS", "H_FLOATS"]
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -31,29 +31,63 @@ F_NAMES = ("has_heading", "has_hinges", "has_feet", "has_contact", "do_heading",
            "do_guard", "hinge_local", "same_chain", "rigid", "up", "pos_col", "need_heading")
 #: the float64 parameters, in order
 P_NAMES = ("margin", "c0", "inv", "r_t", "r_h", "clearance", "scale", "goal_cap")
-
-_ARGS = ("float64[:, ::1]", "int64", "float64[:, ::1]", "float64[:, ::1]", "int64", "int64", "int64[::1]",
-         "float64[::1]", "float64[::1]", "float64[::1]", "float64[::1]",
-         "int64[::1]", "int64[::1]", "float64[:, ::1]", "float64[:, ::1]", "int64[::1]",  # kinematics, heading
-         "int64[:, ::1]", "int64[::1]",  # hinges
-         "int64[:, ::1]", "int64[::1]", "int64[:, ::1]", "float64[:, :, ::1]", "int64[::1]", "int64[::1]",
-         "float64[:, ::1]", "float64[::1]",  # feet
-         "int64[:, ::1]", "int64[::1]", "int64[::1]", "int64[::1]", "float64[:, ::1]", "int64[::1]",
-         "int64[:, ::1]", "float64[:, :, ::1]",  # contact
-         "float64[:, ::1]", "float64[:, ::1]", "float64[:, ::1]")  # scratch
+#: the plan's int64 arrays, packed into one (``pi``) after the flags and a table of (start, shape) per array
+INTS = ("fkj", "parents", "hchain", "hinge", "hpar", "legs", "legpar", "footj", "toes", "toe_of", "arm", "armpar",
+        "elbow_at", "endj", "spine", "thopp")
+#: the float64 ones (parameters, running state, scratch and the plan's tables), packed into ``pf``
+FLOATS = ("prm", "st", "tmp", "taper", "offsets", "off_m", "footoff", "legf", "fv", "endoff", "invl", "wq", "wp", "cq")
+H_INTS = 16  # where the table of ``pi``'s arrays starts (the flags come first)
+H_FLOATS = H_INTS + 4 * len(INTS)  # and the table of ``pf``'s (in ``pi`` too)
 
 
-@kernel("void(" + ", ".join(_ARGS) + ")")
-def safety_pass(src: F64, f0: int, win: F64, out: F64, hist: int, ahead: int, flags: I64, prm: F64, st: F64,
-                taper: F64, tmp: F64,
-                fkj: I64, parents: I64, offsets: F64, off_m: F64, hchain: I64,
-                hinge: I64, hpar: I64,
-                legs: I64, legpar: I64, footj: I64, footoff: F64, toes: I64, toe_of: I64, legf: F64, fv: F64,
-                armj: I64, armpar: I64, elbow_at: I64, endj: I64, endoff: F64, spine: I64, thopp: I64, invl: F64,
-                wq: F64, wp: F64, cq: F64) -> None:
-    """``src``: the input rows from ``hist`` frames before the first output frame to the look-ahead; rows
-    ``f0 ...`` are new (their cache rows, the same rows of ``win``, are filled here). ``out``: the styled
-    frames, corrected in place. ``st``: the running state; ``tmp`` (8), ``wq``, ``wp``, ``cq``: scratch."""
+@inline
+def _i1(pi: I64, k: int) -> I64:
+    h = H_INTS + 4 * k
+    return pi[pi[h] : pi[h] + pi[h + 1]]
+
+
+@inline
+def _i2(pi: I64, k: int) -> I64:
+    h = H_INTS + 4 * k
+    return pi[pi[h] : pi[h] + pi[h + 1] * pi[h + 2]].reshape((pi[h + 1], pi[h + 2]))
+
+
+@inline
+def _f1(pi: I64, pf: F64, k: int) -> F64:
+    h = H_FLOATS + 4 * k
+    return pf[pi[h] : pi[h] + pi[h + 1]]
+
+
+@inline
+def _f2(pi: I64, pf: F64, k: int) -> F64:
+    h = H_FLOATS + 4 * k
+    return pf[pi[h] : pi[h] + pi[h + 1] * pi[h + 2]].reshape((pi[h + 1], pi[h + 2]))
+
+
+@inline
+def _f3(pi: I64, pf: F64, k: int) -> F64:
+    h = H_FLOATS + 4 * k
+    n = pi[h + 1] * pi[h + 2] * pi[h + 3]
+    return pf[pi[h] : pi[h] + n].reshape((pi[h + 1], pi[h + 2], pi[h + 3]))
+
+
+@kernel("void(float64[:, ::1], int64, float64[:, ::1], float64[:, ::1], int64, int64, int64[::1], float64[::1])")
+def safety_pass(src: F64, f0: int, win: F64, out: F64, hist: int, ahead: int, pi: I64, pf: F64) -> None:
+    """The pass over one block. ``src``: the input rows from ``hist`` frames before the first output frame to
+    the look-ahead; rows ``f0 ...`` are new (their cache rows, the same rows of ``win``, are filled here).
+    ``out``: the styled frames, corrected in place. ``pi`` and ``pf`` pack the flags, the plan, the
+    parameters, the running state and scratch (eight arguments: a call's cost is mostly unboxing them)."""
+    flags = pi[:14]
+    prm, st, tmp, taper = _f1(pi, pf, 0), _f1(pi, pf, 1), _f1(pi, pf, 2), _f1(pi, pf, 3)
+    fkj, parents, hchain = _i1(pi, 0), _i1(pi, 1), _i1(pi, 2)
+    offsets, off_m = _f2(pi, pf, 4), _f2(pi, pf, 5)
+    hinge, hpar = _i2(pi, 3), _i1(pi, 4)
+    legs, legpar, footj, toes, toe_of = _i2(pi, 5), _i1(pi, 6), _i2(pi, 7), _i1(pi, 8), _i1(pi, 9)
+    footoff, legf, fv = _f3(pi, pf, 6), _f2(pi, pf, 7), _f1(pi, pf, 8)
+    armj, armpar, elbow_at, endj, spine, thopp = _i2(pi, 10), _i1(pi, 11), _i1(pi, 12), _i1(pi, 13), _i1(pi, 14), \
+        _i2(pi, 15)
+    endoff, invl = _f2(pi, pf, 9), _f3(pi, pf, 10)
+    wq, wp, cq = _f2(pi, pf, 11), _f2(pi, pf, 12), _f2(pi, pf, 13)
     has_hinge, has_feet, has_contact = flags[1] != 0, flags[2] != 0, flags[3] != 0
     do_head, do_hinge, do_feet, do_guard = flags[4] != 0, flags[5] != 0, flags[6] != 0, flags[7] != 0
     local, same_chain, rigid = flags[8] != 0, flags[9] != 0, flags[10] != 0
