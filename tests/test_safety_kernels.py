@@ -25,7 +25,7 @@ from stream_filter import jit
 from stream_filter.config import load_config
 from stream_filter.filters import FILTERS
 from stream_filter.pipeline import Pipeline
-from stream_filter.pose import FrameBlock
+from stream_filter.pose import FrameBlock, Layout, Skeleton
 from stream_filter.synthetic import SyntheticPerformer
 
 TOL = 1e-12
@@ -76,6 +76,48 @@ def test_frame_at_a_time_equals_the_oracle_and_each_part_alone() -> None:
     parts = ("heading", "hinges", "feet", "self_contact")
     for part in parts:
         _agree(c.frames[1:401], c.fps, tuple(f"safety.{p}={'true' if p == part else 'false'}" for p in parts))
+
+
+def _twist_arms(frames: FrameBlock) -> FrameBlock:
+    """The CMU take with a twist joint halfway down each upper arm (identity rotation, the bone split in
+    two): the same world motion, but the elbows are no plain parent → child → grandchild chains, so the
+    pass reads its hinges from the kinematics."""
+    sk = frames.layout.skeleton
+    names, parents, offsets = list(sk.names), list(sk.parents), np.array(sk.offsets)
+    at = [names.index(f"{side}ForeArm") for side in ("Right", "Left")]  # the later one first
+    order = list(range(sk.n_joints))
+    for f in sorted(at, reverse=True):
+        order.insert(order.index(f), -1 - f)  # a new joint just before each forearm
+    new_of = {j: i for i, j in enumerate(order)}
+    n_names, n_par, n_off = [], [], []
+    for j in order:
+        if j >= 0:
+            up = parents[j]
+            n_names.append(names[j])
+            n_par.append(new_of[-1 - j] if j in at else (new_of[up] if up >= 0 else -1))
+            n_off.append(offsets[j] / 2 if j in at else offsets[j])
+        else:
+            f = -1 - j
+            n_names.append(names[f].replace("ForeArm", "ArmTwist"))
+            n_par.append(new_of[parents[f]])
+            n_off.append(offsets[f] / 2)
+    tw = Skeleton(tuple(n_names), tuple(n_par), np.array(n_off), unit_m=sk.unit_m, up_axis=sk.up_axis)
+    rot = np.zeros((len(frames), len(order), 4))
+    rot[..., 3] = 1.0
+    old = frames.rot
+    for i, j in enumerate(order):
+        if j >= 0:
+            rot[:, i] = old[:, j]
+    return FrameBlock.from_arrays(Layout(tw), frames.meta[:, 0], frames.root, rot)
+
+
+def test_hinges_from_the_kinematics_equal_the_oracle() -> None:
+    c = clip("cmu_13_26_direct_traffic_wave.bvh")
+    frames = _twist_arms(c.frames[1:401])
+    pipe = Pipeline(frames.layout.skeleton, load_config(preset="cartoony").chain, c.fps)
+    assert pipe.filter("safety").plan.hinge_local is False  # type: ignore[attr-defined]
+    _agree(frames, c.fps)
+    _agree(frames, c.fps, ("safety.feet=false", "safety.self_contact=false"), one_at_a_time=True)
 
 
 def test_a_sender_with_positions_and_one_without_equal_the_oracle() -> None:
