@@ -24,7 +24,7 @@ applies them after the streaming chain. Live, they are ignored.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -110,6 +110,9 @@ class Timing(Filter):
         if "min_segment_ms" in changes and self.tracker is not None:
             self.tracker.detector.min_segment = frames_for_ms(changes["min_segment_ms"], self.ctx.fps)
 
+    def quiescent(self) -> bool:
+        return self.params["mode"] == "off" and self.tracker is None  # with a tracker: key detection runs
+
     def _steps_sources(self, start: int, n: int) -> F64:
         """Offsets (frames, <= 0) from each output frame to the pose it holds."""
         src = np.empty(n)
@@ -152,22 +155,6 @@ class Timing(Filter):
             else:
                 src[i] = (since - half) * span / (span - hold) - since
         return src
-
-    @classmethod
-    def process_rows(cls, filters: Sequence[Filter], windows: Sequence[F64], starts: Sequence[int]) -> Sequence[F64]:
-        """One frame of many performers (see :meth:`Filter.process_rows`). Rows with timing off and no
-        key detection to keep current (no look-ahead reserved) are their centre row with no numpy call;
-        the others run as :meth:`process`."""
-        out: list[F64] = []
-        for f, w, s in zip(filters, windows, starts, strict=True):
-            assert isinstance(f, Timing)
-            if f.tracker is None and f.params["mode"] == "off":
-                f._hold_start = None
-                h = f.history
-                out.append(w[h : h + 1])
-            else:
-                out.append(f.process(w, s, 1))
-        return out
 
     def process(self, data: F64, start: int, n: int) -> F64:
         mode = self.params["mode"]
