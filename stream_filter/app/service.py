@@ -374,14 +374,16 @@ class Service:
                 finished.set_result(secs or 0.0)
 
         def work() -> None:
+            error: BaseException | None = None
+            secs = 0.0
             try:
                 t0 = time.monotonic()
                 jit.warm(progress)
                 secs = time.monotonic() - t0
             except BaseException as e:  # handed to the loop: start-up fails with it, named
-                loop.call_soon_threadsafe(settle, None, e)
-            else:
-                loop.call_soon_threadsafe(settle, secs, None)
+                error = e
+            with contextlib.suppress(RuntimeError):  # the loop is gone: the service stopped while compiling
+                loop.call_soon_threadsafe(settle, secs, error)
 
         threading.Thread(target=work, name="compile-filters", daemon=True).start()
         stopped: asyncio.Future[Any] = asyncio.ensure_future(self._stop.wait())
