@@ -10,7 +10,7 @@ import http.client
 import json
 import socket
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
@@ -54,22 +54,29 @@ def vmc_datagram() -> bytes:
 
 
 @pytest.fixture
-def held_compiler(monkeypatch: pytest.MonkeyPatch) -> tuple[threading.Event, list[int]]:
-    """``jit.warm`` as if the cache were cold: it reports progress, then waits for ``release``."""
-    release = threading.Event()
+def held_compiler(monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[threading.Event, list[int]]]:
+    """``jit.warm`` as if the cache were cold: it reports progress, then waits for ``release``. The
+    compiler thread has ended before the fixture's patches are undone."""
+    release, ended = threading.Event(), threading.Event()
     calls: list[int] = []
+    warmed = [False]
 
-    def slow_warm(progress: Callable[[int, int, str], None] | None = None, only: str | None = None) -> float:
+    def slow_warm(progress: Callable[[int, int, str], None] | None = None, only: str | None = None) -> int:
         calls.append(1)
-        if progress is not None:
-            progress(1, 3, "stream_filter.filters.cartoon._cartoon")
-        release.wait(30)
-        monkeypatch.setattr(jit, "warmed", lambda: True)
-        return 0.0
+        try:
+            if progress is not None:
+                progress(1, 3, "stream_filter.filters.cartoon._cartoon")
+            release.wait(30)
+            warmed[0] = True
+            return 3
+        finally:
+            ended.set()
 
-    monkeypatch.setattr(jit, "warmed", lambda: False)
+    monkeypatch.setattr(jit, "warmed", lambda: warmed[0])
     monkeypatch.setattr(jit, "warm", slow_warm)
-    return release, calls
+    yield release, calls
+    release.set()
+    assert ended.wait(10) or not calls, "the compiler thread did not end"
 
 
 def service() -> Service:
