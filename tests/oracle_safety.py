@@ -75,7 +75,7 @@ from numpy.typing import NDArray
 
 from stream_filter import quat as Q
 from stream_filter.filters.base import Filter, FilterContext, RowCache, frames_for_ms
-from stream_filter.filters.params import Param
+from stream_filter.filters.safety import Safety
 from stream_filter.logs import get_logger
 from stream_filter.rig import SIDES, EndPoint, Rig, rig_of
 
@@ -432,24 +432,7 @@ def _seg_min_d2(pts: F64, a: F64, ab: F64, inv_len2: F64 | None) -> F64:
 class OracleSafety(Filter):
     name = "safety"
     WANTS_SOURCE = True
-    PARAMS = (
-        Param("enabled", "bool", False, live=False, doc="the body-safety pass on or off"),
-        Param("lookahead_ms", "float", 0.0, lo=0.0, hi=1000.0, live=False, unit="ms",
-              doc="its own look-ahead: more of the input's future for contact detection (the stages before "
-                  "it lend theirs anyway)"),
-        Param("heading", "bool", True, doc="keep the input's facing direction (pelvis yaw)"),
-        Param("hinges", "bool", True, doc="keep knee and elbow flexion inside the input's range (+ margin)"),
-        Param("hinge_margin_deg", "float", 10.0, lo=0.0, hi=45.0, unit="deg",
-              doc="how far past the input's own flexion range a knee or elbow may go"),
-        Param("feet", "bool", True, doc="pin feet where the input plants them (two-bone IK); uncross ankles"),
-        Param("contact_m", "float", 0.06, lo=0.01, hi=0.3, unit="m",
-              doc="a foot point this close to the input's floor is in contact, pinned (scaled by leg length)"),
-        Param("release_m", "float", 0.12, lo=0.02, hi=0.5, unit="m",
-              doc="height above the floor where the pin has faded out (scaled by leg length)"),
-        Param("self_contact", "bool", True, doc="keep forearms and hands out of the torso and the opposite thigh"),
-        Param("clearance_m", "float", 0.02, lo=0.0, hi=0.2, unit="m",
-              doc="clearance beyond the measures' radii (0.12 torso, 0.07 thigh; scaled by leg length)"),
-    )
+    PARAMS = Safety.PARAMS  # the same parameters: the oracle restates the math, not the interface
 
     @classmethod
     def lookahead_for(cls, params: Mapping[str, Any], fps: float) -> int:

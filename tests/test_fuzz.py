@@ -548,6 +548,36 @@ def test_mqtt_status_payloads(payload: bytes) -> None:
         assert parse_status(payload)["state"] in ("online", "offline")
 
 
+@budget(2000)
+@given(st.one_of(
+    st.binary(max_size=200), JSON_VALUES.map(lambda v: json_text(v).encode()),
+    st.builds(lambda node, session, seq, t, cand, claims, extra: json_text(
+        {"v": 1, "node": node, "session": session, "seq": seq, "t": t, "candidate": cand, "claims": claims,
+         **extra}).encode(),
+        junk_or(st.text(max_size=8)), junk_or(st.text(max_size=70)), junk_or(st.integers(-2, 2**40)),
+        junk_or(st.floats(allow_nan=False, allow_infinity=False)), junk_or(st.booleans()),
+        junk_or(st.dictionaries(st.text(max_size=70), junk_or(st.integers(-3, 10**6)), max_size=70)),
+        st.dictionaries(st.text(max_size=5), JSON_VALUES, max_size=2))))
+def test_mqtt_heartbeat_payloads(payload: bytes) -> None:
+    """Heartbeats carry each node's claims (issue 21, the hand-over): what the membership and ownership
+    tables take from another node is checked here, or refused with the one documented error."""
+    from protocols.mqtt.codec import MAX_CLAIMS, heartbeat_payload, parse_heartbeat
+
+    try:
+        hb = parse_heartbeat(payload)
+    except DecodeError:
+        return
+    assert isinstance(hb.node, str) and isinstance(hb.session, str) and 0 < len(hb.session) <= 64
+    assert isinstance(hb.seq, int) and hb.seq >= 0 and math.isfinite(hb.t)
+    assert len(hb.claims) <= MAX_CLAIMS
+    assert all(isinstance(p, str) and isinstance(f, int) and not isinstance(f, bool) and f >= -1
+               for p, f in hb.claims.items())
+    again = parse_heartbeat(heartbeat_payload(hb.node, hb.session, hb.seq, hb.t, hb.candidate, hb.claims))
+    assert (again.node, again.session, again.seq, again.candidate, dict(again.claims)) == \
+        (hb.node, hb.session, hb.seq, hb.candidate, dict(hb.claims))
+    assert abs(again.t - hb.t) <= 1e-6 * max(1.0, abs(hb.t))  # the payload keeps t to 6 decimals
+
+
 # =========================================================================================================
 # Control JSON (stream_filter/control.py)
 # =========================================================================================================
