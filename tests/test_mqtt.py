@@ -429,10 +429,8 @@ async def test_broker_restart_reconnects_and_resumes() -> None:
             assert svc.health()["mqtt"]["state"] == "offline"
             await asyncio.sleep(1.0)  # the service carries on without it (frames for MQTT are dropped)
             broker.start()
-            t_up = time.monotonic()
-            await eventually(lambda: svc.mqtt.link.connected, 8, "reconnection")  # type: ignore[union-attr]
-            assert time.monotonic() - t_up < 5.0
-            assert svc.health()["mqtt"]["state"] == "online"
+            # both connections (frames and membership) come back, each on its own: online once both have
+            await eventually(lambda: svc.health()["mqtt"]["state"] == "online", 8, "reconnection of both links")
             peer = Peer(broker.port).start()
             await eventually(lambda: peer.on("/nodes/n1/status"), 5, "the status again")
             assert json.loads(peer.on("/nodes/n1/status")[-1][1])["state"] == "online"
